@@ -1,0 +1,124 @@
+//! Knowledge amalgamation (Luo et al. 2019, common feature learning), the paper's baseline,
+//! adapted to velocity fields as `../shared/reference/pointflowmatch.md` describes:
+//! the fully connected variant of the common feature block sits on the last hidden features
+//! of the student and of each frozen expert; the losses are the output distillation (the
+//! student's velocity against its task's expert at the same `(z_t, t, s)`), an MMD between
+//! the student's and each expert's common features (per task batch) and the reconstruction of
+//! each expert's features from its common features.
+
+use burn::module::Module;
+use burn::nn::Linear;
+use burn::tensor::Tensor;
+use burn::tensor::activation::relu;
+use burn::tensor::Device;
+use rand::Rng;
+
+use super::loss::{distill_loss, l2_normalize_rows, mmd2};
+use super::net::{VelocityNet, seeded_linear};
+use super::train::Batch;
+
+/// Kernel bandwidths of the multi-kernel MMD on unit-norm features (squared distances lie
+/// in `[0, 4]`).
+pub const MMD_BANDWIDTHS: [f32; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
+
+/// The common feature block: an alignment layer per expert and one for the student
+/// (`Linear(H, 2h)` + ReLU), a shared extractor (`2h -> h -> h`, ReLU between), and a
+/// decoder per expert (`Linear(h, H_k)`).
+#[derive(Module, Debug)]
+pub struct CommonFeatureBlock {
+    align_student: Linear,
+    align_experts: Vec<Linear>,
+    extract1: Linear,
+    extract2: Linear,
+    decoders: Vec<Linear>,
+}
+
+impl CommonFeatureBlock {
+    pub fn new<R: Rng + ?Sized>(
+        rng: &mut R,
+        student_dim: usize,
+        expert_dims: &[usize],
+        h: usize,
+        device: &Device,
+    ) -> Self {
+        Self {
+            align_student: seeded_linear(rng, student_dim, 2 * h, device),
+            align_experts: expert_dims.iter().map(|&d| seeded_linear(rng, d, 2 * h, device)).collect(),
+            extract1: seeded_linear(rng, 2 * h, h, device),
+            extract2: seeded_linear(rng, h, h, device),
+            decoders: expert_dims.iter().map(|&d| seeded_linear(rng, h, d, device)).collect(),
+        }
+    }
+
+    fn extract(&self, aligned: Tensor<2>) -> Tensor<2> {
+        self.extract2.forward(relu(self.extract1.forward(aligned)))
+    }
+
+    /// Common features of the student's hidden features `[N, H]`: `[N, h]`.
+    pub fn student_common(&self, feats: Tensor<2>) -> Tensor<2> {
+        self.extract(relu(self.align_student.forward(feats)))
+    }
+
+    /// Common features of expert `k`'s hidden features: `[N, h]`.
+    pub fn expert_common(&self, k: usize, feats: Tensor<2>) -> Tensor<2> {
+        self.extract(relu(self.align_experts[k].forward(feats)))
+    }
+
+    /// Expert `k`'s features reconstructed from its common features.
+    pub fn decode(&self, k: usize, common: Tensor<2>) -> Tensor<2> {
+        self.decoders[k].forward(common)
+    }
+}
+
+/// The student network and its common feature block, trained together.
+#[derive(Module, Debug)]
+pub struct AmalgamStudent<N: VelocityNet> {
+    pub net: N,
+    pub block: CommonFeatureBlock,
+}
+
+/// The three terms of the amalgamation loss, each a scalar tensor.
+pub struct AmalgamLoss {
+    pub output: Tensor<1>,
+    pub mmd: Tensor<1>,
+    pub recon: Tensor<1>,
+}
+
+impl AmalgamLoss {
+    /// `output + weight * (mmd + recon)` (the reference code's weighting is 10).
+    pub fn total(self, weight: f64) -> Tensor<1> {
+        self.output + (self.mmd + self.recon).mul_scalar(weight)
+    }
+}
+
+/// The amalgamation loss on one batch; `experts[k]` is task `k`'s frozen expert (plain
+/// device). Task segments index experts through `local`, the task's position in the set.
+pub fn amalgam_loss<N: VelocityNet>(
+    student: &AmalgamStudent<N>,
+    experts: &[N],
+    batch: &Batch,
+) -> AmalgamLoss {
+    let (v, feats) = student.net.forward_features(batch.zt.clone(), batch.t.clone(), batch.cond.clone());
+    let mut teacher_v = Vec::new();
+    let mut mmd: Option<Tensor<1>> = None;
+    let mut recon: Option<Tensor<1>> = None;
+    for &(k, start, len) in &batch.segments {
+        let zt = Batch::rows(&batch.zt, start, len);
+        let t = Batch::rows(&batch.t, start, len);
+        // Experts are single-task models: they see no task conditioning.
+        let (vk, fk) = experts[k].forward_features(zt, t, None);
+        teacher_v.push(vk);
+        let common_t = student.block.expert_common(k, fk.clone());
+        let common_s = student.block.student_common(Batch::rows(&feats, start, len));
+        let m = mmd2(l2_normalize_rows(common_s), l2_normalize_rows(common_t.clone()), &MMD_BANDWIDTHS);
+        let r = (student.block.decode(k, common_t) - fk).square().mean();
+        mmd = Some(match mmd { None => m, Some(a) => a + m });
+        recon = Some(match recon { None => r, Some(a) => a + r });
+    }
+    let n = batch.segments.len() as f64;
+    AmalgamLoss {
+        output: distill_loss(v, Tensor::cat(teacher_v, 0)),
+        mmd: mmd.expect("a batch has at least one task").div_scalar(n),
+        recon: recon.expect("a batch has at least one task").div_scalar(n),
+    }
+}

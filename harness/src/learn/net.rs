@@ -1,0 +1,123 @@
+//! Velocity networks and their seeded initialisation.
+//!
+//! Every network here is initialised from a caller-owned RNG, never from the backend's
+//! global one: cells train in parallel, and a cell's weights must be a function of its seed
+//! alone.
+
+use burn::module::{Module, Param};
+use burn::nn::Linear;
+use burn::tensor::activation::silu;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+
+/// A conditional velocity field `v_theta(z_t, t | s)`.
+///
+/// Shapes: `z` is `[B, D]` (the flow variable: an action, flattened), `t` is `[B, 1]`,
+/// `cond` is `[B, C]` or `None` (unconditioned). Returns the velocity `[B, D]` and the
+/// features of the last hidden layer `[B, H]` (where knowledge amalgamation attaches).
+pub trait VelocityNet: Module + Clone + Send + std::fmt::Debug {
+    fn forward_features(
+        &self,
+        z: Tensor<2>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+    ) -> (Tensor<2>, Tensor<2>);
+
+    fn forward(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
+        self.forward_features(z, t, cond).0
+    }
+
+    /// `H`, the width of the features [`forward_features`](Self::forward_features) returns.
+    fn feature_dim(&self) -> usize;
+}
+
+/// A `Linear` layer initialised like PyTorch's default (uniform in `+-1/sqrt(d_in)` for
+/// weights and biases), from `rng`.
+pub fn seeded_linear<R: Rng + ?Sized>(
+    rng: &mut R,
+    d_in: usize,
+    d_out: usize,
+    device: &Device,
+) -> Linear {
+    let bound = 1.0 / (d_in as f32).sqrt();
+    let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
+    let w = draw(d_in * d_out);
+    let b = draw(d_out);
+    Linear {
+        weight: Param::from_tensor(Tensor::from_data(TensorData::new(w, [d_in, d_out]), device)),
+        bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(b, [d_out]), device))),
+    }
+}
+
+/// Sinusoidal embedding of `t` (`[B, 1]` -> `[B, dim]`), as in Diffusion Policy / PFP:
+/// `[sin(s t f_i), cos(s t f_i)]` with `f_i = 10000^(-i / (dim/2 - 1))`.
+pub fn sinusoidal_embedding(t: Tensor<2>, dim: usize, scale: f32) -> Tensor<2> {
+    let half = dim / 2;
+    let denom = (half.max(2) - 1) as f32;
+    let freqs: Vec<f32> = (0..half).map(|i| (-(10000f32).ln() * i as f32 / denom).exp() * scale).collect();
+    let device = t.device();
+    let f = Tensor::<2>::from_data(TensorData::new(freqs, [1, half]), &device);
+    let arg = t.matmul(f);
+    Tensor::cat(vec![arg.clone().sin(), arg.cos()], 1)
+}
+
+/// Configuration of [`ToyMlp`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct ToyMlpConfig {
+    /// Width of the flow variable `D` (1 for the toy).
+    pub d_action: usize,
+    /// Width of the conditioning vector `C` (0: unconditioned).
+    pub d_cond: usize,
+    pub hidden: usize,
+    pub layers: usize,
+    pub time_dim: usize,
+    pub time_scale: f32,
+}
+
+impl ToyMlpConfig {
+    pub fn init<R: Rng + ?Sized>(&self, rng: &mut R, device: &Device) -> ToyMlp {
+        let mut hidden = Vec::with_capacity(self.layers);
+        let mut d_in = self.d_action + self.time_dim + self.d_cond;
+        for _ in 0..self.layers {
+            hidden.push(seeded_linear(rng, d_in, self.hidden, device));
+            d_in = self.hidden;
+        }
+        let out = seeded_linear(rng, self.hidden, self.d_action, device);
+        ToyMlp { hidden, out, time_dim: self.time_dim, time_scale: self.time_scale, width: self.hidden }
+    }
+}
+
+/// The toy's velocity net: an MLP on `(z, sinusoidal(t)[, cond])` with SiLU activations.
+#[derive(Module, Debug)]
+pub struct ToyMlp {
+    hidden: Vec<Linear>,
+    out: Linear,
+    #[module(skip)]
+    time_dim: usize,
+    #[module(skip)]
+    time_scale: f32,
+    #[module(skip)]
+    width: usize,
+}
+
+impl VelocityNet for ToyMlp {
+    fn forward_features(
+        &self,
+        z: Tensor<2>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+    ) -> (Tensor<2>, Tensor<2>) {
+        let temb = sinusoidal_embedding(t, self.time_dim, self.time_scale);
+        let mut parts = vec![z, temb];
+        parts.extend(cond);
+        let mut h = Tensor::cat(parts, 1);
+        for layer in &self.hidden {
+            h = silu(layer.forward(h));
+        }
+        (self.out.forward(h.clone()), h)
+    }
+
+    fn feature_dim(&self) -> usize {
+        self.width
+    }
+}

@@ -1,0 +1,332 @@
+//! The training loop every method shares: seeded batches, AdamW, warm-up + cosine learning
+//! rate, optional EMA of the weights, and a guard against NaN and divergence.
+//!
+//! What is learned is the caller's: it passes a loss closure over a [`Batch`]. The loop never
+//! knows which method runs.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+/// Optimisation settings (paper: AdamW, lr 3e-5, weight decay 1e-6; PFP: betas (0.95,
+/// 0.999), cosine schedule with warm-up, EMA of the weights).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OptimConfig {
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    /// AdamW's epsilon; burn defaults to 1e-5, PyTorch to 1e-8 (we follow PyTorch).
+    pub eps: f64,
+    pub warmup_steps: usize,
+    /// Cosine decay to zero after the warm-up; constant when false.
+    pub cosine: bool,
+    /// EMA decay of the weights (0: no EMA; the trained weights are used as they are).
+    pub ema_decay: f64,
+    /// Loss above this (or not finite) stops the cell as diverged.
+    pub divergence_threshold: f64,
+}
+
+impl OptimConfig {
+    /// Learning rate at `step` (0-based).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup_steps {
+            return self.lr * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        if !self.cosine {
+            return self.lr;
+        }
+        let span = (self.steps - self.warmup_steps).max(1) as f64;
+        let p = ((step - self.warmup_steps) as f64 / span).min(1.0);
+        self.lr * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+}
+
+/// A training set of `n` examples: the task of each, its flow target `z1` (an action,
+/// width `d`) and its conditioning vector (width `c`, or none).
+#[derive(Debug, Clone, Default)]
+pub struct TrainSet {
+    pub d: usize,
+    pub c: usize,
+    pub task: Vec<usize>,
+    pub action: Vec<f32>,
+    pub cond: Vec<f32>,
+}
+
+impl TrainSet {
+    pub fn len(&self) -> usize {
+        self.task.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.task.is_empty()
+    }
+    pub fn push(&mut self, task: usize, action: &[f32], cond: &[f32]) {
+        debug_assert_eq!(action.len(), self.d);
+        debug_assert_eq!(cond.len(), self.c);
+        self.task.push(task);
+        self.action.extend_from_slice(action);
+        self.cond.extend_from_slice(cond);
+    }
+    pub fn extend(&mut self, other: &TrainSet) {
+        self.task.extend_from_slice(&other.task);
+        self.action.extend_from_slice(&other.action);
+        self.cond.extend_from_slice(&other.cond);
+    }
+}
+
+/// One minibatch, on the plain (non-autodiff) device, rows grouped by task.
+///
+/// Shapes: `z0`, `z1`, `zt` `[B, D]`; `t` `[B, 1]`; `cond` `[B, C]` or none. `segments`
+/// lists `(task, first row, rows)` for each task present.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub z0: Tensor<2>,
+    pub z1: Tensor<2>,
+    pub zt: Tensor<2>,
+    pub t: Tensor<2>,
+    pub t_values: Vec<f32>,
+    pub cond: Option<Tensor<2>>,
+    pub segments: Vec<(usize, usize, usize)>,
+}
+
+impl Batch {
+    /// Rows `[start, start + len)` of `x`.
+    pub fn rows(x: &Tensor<2>, start: usize, len: usize) -> Tensor<2> {
+        x.clone().narrow(0, start, len)
+    }
+}
+
+/// Draws batches: an epoch is a seeded permutation of the examples; `t ~ U(0, 1)`,
+/// `z0 ~ N(0, I)`, `z_t` by Eq. 2.
+pub struct Batcher<'a> {
+    data: &'a TrainSet,
+    order: Vec<usize>,
+    pos: usize,
+    batch_size: usize,
+}
+
+impl<'a> Batcher<'a> {
+    pub fn new(data: &'a TrainSet, batch_size: usize) -> Self {
+        Self { data, order: (0..data.len()).collect(), pos: data.len(), batch_size }
+    }
+
+    pub fn next(&mut self, rng: &mut ChaCha8Rng, device: &Device) -> Batch {
+        let (d, c, b) = (self.data.d, self.data.c, self.batch_size);
+        let mut idx = Vec::with_capacity(b);
+        while idx.len() < b {
+            if self.pos >= self.order.len() {
+                self.order.shuffle(rng);
+                self.pos = 0;
+            }
+            idx.push(self.order[self.pos]);
+            self.pos += 1;
+        }
+        // Group rows by task so each teacher sees one contiguous slice.
+        idx.sort_by_key(|&i| self.data.task[i]);
+        let mut segments: Vec<(usize, usize, usize)> = Vec::new();
+        for (row, &i) in idx.iter().enumerate() {
+            let k = self.data.task[i];
+            match segments.last_mut() {
+                Some((task, _, len)) if *task == k => *len += 1,
+                _ => segments.push((k, row, 1)),
+            }
+        }
+        let mut z1 = Vec::with_capacity(b * d);
+        let mut cond = Vec::with_capacity(b * c);
+        for &i in &idx {
+            z1.extend_from_slice(&self.data.action[i * d..(i + 1) * d]);
+            cond.extend_from_slice(&self.data.cond[i * c..(i + 1) * c]);
+        }
+        let z0: Vec<f32> = (0..b * d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+        let t_values: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+        let zt: Vec<f32> = (0..b * d)
+            .map(|j| {
+                let t = t_values[j / d];
+                (1.0 - t) * z0[j] + t * z1[j]
+            })
+            .collect();
+        let mk = |v: Vec<f32>, w: usize| Tensor::<2>::from_data(TensorData::new(v, [b, w]), device);
+        Batch {
+            z0: mk(z0, d),
+            z1: mk(z1, d),
+            zt: mk(zt, d),
+            t: mk(t_values.clone(), 1),
+            t_values,
+            cond: (c > 0).then(|| mk(cond, c)),
+            segments,
+        }
+    }
+}
+
+/// Why training stopped early.
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum TrainError {
+    #[error("loss became {loss} at step {step} (not finite)")]
+    NotFinite { step: usize, loss: f64 },
+    #[error("loss {loss:.3e} at step {step} exceeds the divergence threshold {threshold:.1e}")]
+    Diverged { step: usize, loss: f64, threshold: f64 },
+}
+
+/// What training returns: the model to evaluate (the EMA weights when EMA is on) and the
+/// loss curve (`(step, loss)` every `log_every` steps and at the last step).
+pub struct Trained<M> {
+    pub model: M,
+    pub curve: Vec<(usize, f64)>,
+}
+
+/// Trains `model` on `data` with `loss` for `cfg.steps` steps.
+///
+/// `model` lives on the autodiff device; batches are built on `plain` (the same backend
+/// without autodiff), so teachers run without a graph. Returns the model moved to the plain
+/// device (`valid()`).
+pub fn train<M, L>(
+    model: M,
+    cfg: &OptimConfig,
+    data: &TrainSet,
+    rng: &mut ChaCha8Rng,
+    plain: &Device,
+    log_every: usize,
+    mut loss: L,
+    mut on_log: impl FnMut(usize, f64),
+) -> Result<Trained<M>, TrainError>
+where
+    M: Module + Clone,
+    L: FnMut(&M, &Batch) -> Tensor<1>,
+{
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(cfg.beta1 as f32)
+        .with_beta_2(cfg.beta2 as f32)
+        .with_epsilon(cfg.eps as f32)
+        .with_weight_decay(cfg.weight_decay as f32)
+        .init();
+    let mut batcher = Batcher::new(data, cfg.batch_size);
+    let mut model = model;
+    let mut ema = (cfg.ema_decay > 0.0).then(|| model.valid());
+    let mut curve = Vec::new();
+    for step in 0..cfg.steps {
+        let batch = batcher.next(rng, plain);
+        let l = loss(&model, &batch);
+        let want_value = step % log_every == 0 || step + 1 == cfg.steps || step % 25 == 0;
+        if want_value {
+            let v = l.clone().into_scalar::<f32>() as f64;
+            if !v.is_finite() {
+                return Err(TrainError::NotFinite { step, loss: v });
+            }
+            if v > cfg.divergence_threshold {
+                return Err(TrainError::Diverged { step, loss: v, threshold: cfg.divergence_threshold });
+            }
+            if step % log_every == 0 || step + 1 == cfg.steps {
+                curve.push((step, v));
+                on_log(step, v);
+            }
+        }
+        let grads = GradientsParams::from_grads(l.backward(), &model);
+        model = optim.step(cfg.lr_at(step), model, grads);
+        if let Some(e) = ema.take() {
+            ema = Some(ema_update(e, &model, cfg.ema_decay));
+        }
+    }
+    let model = match ema {
+        Some(e) => e,
+        None => model.valid(),
+    };
+    Ok(Trained { model, curve })
+}
+
+struct Flatten(Vec<Tensor<1>>);
+
+impl ModuleVisitor for Flatten {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val().without_autodiff();
+        let n = t.shape().num_elements();
+        self.0.push(t.reshape([n]));
+    }
+}
+
+struct EmaMix {
+    src: std::vec::IntoIter<Tensor<1>>,
+    decay: f64,
+}
+
+impl ModuleMapper for EmaMix {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let src = self.src.next().expect("EMA and model have the same parameters");
+        let decay = self.decay;
+        param.map(|t| {
+            let shape = t.shape();
+            let s: Tensor<D> = src.reshape(shape);
+            t.mul_scalar(decay) + s.mul_scalar(1.0 - decay)
+        })
+    }
+}
+
+/// `ema <- decay * ema + (1 - decay) * model`, parameter by parameter (same visiting order).
+pub fn ema_update<M: Module>(ema: M, model: &M, decay: f64) -> M {
+    let mut flat = Flatten(Vec::new());
+    model.visit(&mut flat);
+    ema.map(&mut EmaMix { src: flat.0.into_iter(), decay })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn cfg() -> OptimConfig {
+        OptimConfig {
+            steps: 100,
+            batch_size: 4,
+            lr: 1.0,
+            weight_decay: 0.0,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            warmup_steps: 10,
+            cosine: true,
+            ema_decay: 0.0,
+            divergence_threshold: 1e6,
+        }
+    }
+
+    #[test]
+    fn warmup_then_cosine() {
+        let c = cfg();
+        assert!((c.lr_at(0) - 0.1).abs() < 1e-12);
+        assert!((c.lr_at(9) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(10) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(55) - 0.5).abs() < 1e-12);
+        assert!(c.lr_at(99) < 0.01);
+        let flat = OptimConfig { cosine: false, warmup_steps: 0, ..c };
+        assert_eq!(flat.lr_at(99), 1.0);
+    }
+
+    #[test]
+    fn batches_are_grouped_by_task_and_seeded() {
+        let mut data = TrainSet { d: 1, c: 0, ..Default::default() };
+        for i in 0..10 {
+            data.push(i % 3, &[i as f32], &[]);
+        }
+        let dev = Device::flex();
+        let draw = |seed| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut b = Batcher::new(&data, 7);
+            let x = b.next(&mut rng, &dev);
+            (x.segments.clone(), x.z1.into_data().try_to_vec::<f32>().unwrap())
+        };
+        let (segs, z1) = draw(5);
+        assert_eq!(draw(5).1, z1);
+        assert_eq!(segs.iter().map(|s| s.2).sum::<usize>(), 7);
+        for &(task, start, len) in &segs {
+            for row in start..start + len {
+                assert_eq!(z1[row] as usize % 3, task);
+            }
+        }
+    }
+}

@@ -1,0 +1,52 @@
+//! Where a result came from: the source revision, the versions and the machine.
+
+use std::collections::BTreeMap;
+use std::process::Command;
+
+/// `git` revision of the working tree, with `-dirty` when it has uncommitted changes;
+/// `unknown` outside a git checkout.
+pub fn revision() -> String {
+    let out = |args: &[&str]| {
+        Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match out(&["rev-parse", "HEAD"]) {
+        None => "unknown".into(),
+        Some(rev) => {
+            let dirty = out(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            if dirty { format!("{rev}-dirty") } else { rev }
+        }
+    }
+}
+
+pub fn versions() -> BTreeMap<String, String> {
+    [
+        ("flowdistill", env!("CARGO_PKG_VERSION")),
+        ("learn_version", crate::plan::LEARN_VERSION),
+        ("rustc", env!("FLOWDISTILL_RUSTC")),
+        ("burn", "0.22.1"),
+        ("polars", "0.55"),
+        ("profile", if cfg!(debug_assertions) { "debug" } else { "release" }),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v.to_string()))
+    .collect()
+}
+
+pub fn machine() -> BTreeMap<String, String> {
+    let mut m = BTreeMap::new();
+    m.insert("os".into(), std::env::consts::OS.into());
+    m.insert("arch".into(), std::env::consts::ARCH.into());
+    m.insert(
+        "cpus".into(),
+        std::thread::available_parallelism().map(|n| n.get().to_string()).unwrap_or_else(|_| "?".into()),
+    );
+    if let Ok(h) = std::fs::read_to_string("/etc/hostname") {
+        m.insert("hostname".into(), h.trim().into());
+    }
+    m
+}

@@ -1,0 +1,124 @@
+//! Reading archive tables into plain rows (the reports' only view of the archive).
+
+use polars::prelude::*;
+
+use crate::archive::{Archive, ArchiveError};
+
+fn col<'a>(df: &'a DataFrame, name: &str) -> PolarsResult<&'a Series> {
+    Ok(df.column(name)?.as_materialized_series())
+}
+
+pub fn strs(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<String>>> {
+    Ok(col(df, name)?.str()?.iter().map(|s| s.map(str::to_string)).collect())
+}
+
+pub fn floats(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<f64>>> {
+    Ok(col(df, name)?.cast(&DataType::Float64)?.f64()?.iter().collect())
+}
+
+pub fn uints(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<u64>>> {
+    Ok(col(df, name)?.cast(&DataType::UInt64)?.u64()?.iter().collect())
+}
+
+/// Which model a row is about (the key columns every table shares).
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct ModelKey {
+    pub task_set: String,
+    pub variant: String,
+    pub method: String,
+    pub label: String,
+    pub schedule: Option<String>,
+}
+
+/// One row of `metrics.parquet`.
+#[derive(Debug, Clone)]
+pub struct MetricRow {
+    pub cell: String,
+    pub model: ModelKey,
+    pub lambda: Option<f64>,
+    pub seed: u64,
+    pub task: Option<String>,
+    pub metric: String,
+    pub value: f64,
+}
+
+fn model_keys(df: &DataFrame) -> PolarsResult<Vec<ModelKey>> {
+    let ts = strs(df, "task_set")?;
+    let va = strs(df, "variant")?;
+    let me = strs(df, "method")?;
+    let la = strs(df, "label")?;
+    let sc = strs(df, "schedule")?;
+    Ok((0..df.height())
+        .map(|i| ModelKey {
+            task_set: ts[i].clone().unwrap_or_default(),
+            variant: va[i].clone().unwrap_or_default(),
+            method: me[i].clone().unwrap_or_default(),
+            label: la[i].clone().unwrap_or_default(),
+            schedule: sc[i].clone(),
+        })
+        .collect())
+}
+
+fn polars_err(archive: &Archive, table: &str) -> impl FnOnce(PolarsError) -> ArchiveError {
+    let path = archive.table_path(table);
+    move |source| ArchiveError::Polars { path, source }
+}
+
+pub fn metrics(archive: &Archive) -> Result<Vec<MetricRow>, ArchiveError> {
+    let df = archive.read_table("metrics")?;
+    let read = || -> PolarsResult<Vec<MetricRow>> {
+        let keys = model_keys(&df)?;
+        let cell = strs(&df, "cell")?;
+        let lambda = floats(&df, "lambda")?;
+        let seed = uints(&df, "seed")?;
+        let task = strs(&df, "task")?;
+        let metric = strs(&df, "metric")?;
+        let value = floats(&df, "value")?;
+        Ok((0..df.height())
+            .map(|i| MetricRow {
+                cell: cell[i].clone().unwrap_or_default(),
+                model: keys[i].clone(),
+                lambda: lambda[i],
+                seed: seed[i].unwrap_or_default(),
+                task: task[i].clone(),
+                metric: metric[i].clone().unwrap_or_default(),
+                value: value[i].unwrap_or(f64::NAN),
+            })
+            .collect())
+    };
+    read().map_err(polars_err(archive, "metrics"))
+}
+
+/// Rows of a per-model table as `(cell, model, seed, task, columns...)` for the figure.
+pub struct Table {
+    pub cell: Vec<String>,
+    pub model: Vec<ModelKey>,
+    pub seed: Vec<u64>,
+    pub task: Vec<Option<String>>,
+    pub df: DataFrame,
+}
+
+pub fn table(archive: &Archive, name: &str) -> Result<Table, ArchiveError> {
+    let df = archive.read_table(name)?;
+    let read = || -> PolarsResult<Table> {
+        let task = if df.schema().contains("task") { strs(&df, "task")? } else { vec![None; df.height()] };
+        Ok(Table {
+            cell: strs(&df, "cell")?.into_iter().map(Option::unwrap_or_default).collect(),
+            model: model_keys(&df)?,
+            seed: uints(&df, "seed")?.into_iter().map(Option::unwrap_or_default).collect(),
+            task,
+            df: df.clone(),
+        })
+    };
+    read().map_err(polars_err(archive, name))
+}
+
+pub fn table_floats(archive: &Archive, t: &Table, name: &str, column: &str) -> Result<Vec<f64>, ArchiveError> {
+    floats(&t.df, column)
+        .map(|v| v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
+        .map_err(polars_err(archive, name))
+}
+
+pub fn table_strs(archive: &Archive, t: &Table, name: &str, column: &str) -> Result<Vec<Option<String>>, ArchiveError> {
+    strs(&t.df, column).map_err(polars_err(archive, name))
+}

@@ -1,0 +1,314 @@
+//! Tables and figures, regenerated from an archive alone (its manifest and parquet tables).
+//!
+//! Outputs (in the report folder): `metrics.md`, `metrics.tex` (booktabs), `metrics.csv`
+//! (long form, aggregated over seeds: mean, 95% t-interval, n), and the toy figure
+//! `toy_figure[-<set>].png` / `.svg` (a panel per model, the first seed).
+
+pub mod figure;
+pub mod frame;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use statrs::distribution::{ContinuousCDF, StudentsT};
+
+use crate::archive::{Archive, ArchiveError, atomic_write};
+use frame::{MetricRow, ModelKey};
+
+/// Mean, 95% half-interval (Student t; none for one value) and count of `xs`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Agg {
+    pub n: usize,
+    pub mean: f64,
+    pub half: Option<f64>,
+}
+
+pub fn aggregate(xs: &[f64]) -> Agg {
+    let n = xs.len();
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    if n < 2 {
+        return Agg { n, mean, half: None };
+    }
+    let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    let t = StudentsT::new(0.0, 1.0, (n - 1) as f64).expect("n > 1").inverse_cdf(0.975);
+    Agg { n, mean, half: Some(t * (var / n as f64).sqrt()) }
+}
+
+fn method_rank(m: &str) -> usize {
+    ["expert", "naive", "amalgamation", "target", "velocity"].iter().position(|x| *x == m).unwrap_or(9)
+}
+
+/// A model's name in tables: `Expert (a)`, `Velocity λ=0.5`.
+pub fn display_name(m: &ModelKey) -> String {
+    match m.method.as_str() {
+        "expert" => format!("Expert ({})", m.label.trim_start_matches("expert[").trim_end_matches(']')),
+        "naive" => "Naive multi-task".into(),
+        "amalgamation" => "Amalgamation".into(),
+        "target" => "Target distillation".into(),
+        "velocity" => format!("Velocity λ={}", m.schedule.as_deref().unwrap_or("?")),
+        other => other.into(),
+    }
+}
+
+fn model_order(a: &ModelKey, b: &ModelKey, lambdas: &BTreeMap<ModelKey, Option<f64>>) -> std::cmp::Ordering {
+    (a.task_set.as_str(), a.variant.as_str(), method_rank(&a.method))
+        .cmp(&(b.task_set.as_str(), b.variant.as_str(), method_rank(&b.method)))
+        .then_with(|| {
+            let la = lambdas.get(a).copied().flatten().unwrap_or(f64::INFINITY);
+            let lb = lambdas.get(b).copied().flatten().unwrap_or(f64::INFINITY);
+            la.total_cmp(&lb)
+        })
+        .then_with(|| a.label.cmp(&b.label))
+}
+
+/// `(model, metric, task) -> values over seeds`, and models in table order.
+pub struct Summary {
+    pub models: Vec<ModelKey>,
+    pub lambda: BTreeMap<ModelKey, Option<f64>>,
+    pub values: BTreeMap<(ModelKey, String, Option<String>), Vec<f64>>,
+    pub tasks: BTreeMap<String, Vec<String>>,
+}
+
+pub fn summarize(rows: &[MetricRow]) -> Summary {
+    let mut values: BTreeMap<(ModelKey, String, Option<String>), Vec<f64>> = BTreeMap::new();
+    let mut lambda = BTreeMap::new();
+    let mut tasks: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    for r in rows {
+        values.entry((r.model.clone(), r.metric.clone(), r.task.clone())).or_default().push(r.value);
+        lambda.insert(r.model.clone(), r.lambda);
+        if let Some(t) = &r.task {
+            let list = tasks.entry(r.model.task_set.clone()).or_default();
+            if !list.contains(t) && r.model.method != "expert" {
+                list.push(t.clone());
+            }
+        }
+    }
+    let mut models: Vec<ModelKey> = lambda.keys().cloned().collect();
+    models.sort_by(|a, b| model_order(a, b, &lambda));
+    Summary { models, lambda, values, tasks }
+}
+
+impl Summary {
+    pub fn get(&self, m: &ModelKey, metric: &str, task: Option<&str>) -> Option<Agg> {
+        self.values.get(&(m.clone(), metric.to_string(), task.map(str::to_string))).map(|v| aggregate(v))
+    }
+    fn groups(&self) -> Vec<(String, String)> {
+        let mut g: Vec<(String, String)> = self.models.iter().map(|m| (m.task_set.clone(), m.variant.clone())).collect();
+        g.dedup();
+        g
+    }
+}
+
+/// How a cell of a table shows an aggregate.
+#[derive(Clone, Copy)]
+enum Style {
+    Markdown,
+    Latex,
+}
+
+fn fmt_agg(a: Option<Agg>, style: Style) -> String {
+    match a {
+        None => "–".into(),
+        Some(a) => match (a.half, style) {
+            (None, _) => format!("{:.3}", a.mean),
+            (Some(h), Style::Markdown) => format!("{:.3} ± {:.3}", a.mean, h),
+            (Some(h), Style::Latex) => format!("${:.3} \\pm {:.3}$", a.mean, h),
+        },
+    }
+}
+
+struct TableData {
+    caption: String,
+    header: Vec<String>,
+    rows: Vec<Vec<String>>,
+}
+
+fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
+    let mut out = Vec::new();
+    for (set, variant) in s.groups() {
+        let models: Vec<&ModelKey> = s.models.iter().filter(|m| m.task_set == set && m.variant == variant).collect();
+        let tasks = s.tasks.get(&set).cloned().unwrap_or_default();
+        let n_of = |m: &ModelKey| s.get(m, "w1_pooled", None).map(|a| a.n).unwrap_or(0);
+        let where_ = if variant.is_empty() { format!("tasks {set}") } else { format!("tasks {set}, {variant}") };
+        // 1. Pooled metrics.
+        let mut header = vec!["model".to_string(), "n".into(), "W1 pooled".into()];
+        header.extend(tasks.iter().map(|t| format!("W1 {t}")));
+        header.extend(["mass error".to_string(), "between modes".into()]);
+        let rows = models
+            .iter()
+            .map(|m| {
+                let mut r = vec![display_name(m), n_of(m).to_string(), fmt_agg(s.get(m, "w1_pooled", None), style)];
+                for t in &tasks {
+                    r.push(if m.method == "expert" && !m.label.contains(&format!("[{t}]")) {
+                        "".into()
+                    } else {
+                        fmt_agg(s.get(m, "w1_task", Some(t)), style)
+                    });
+                }
+                r.push(fmt_agg(s.get(m, "mass_error", None), style));
+                r.push(fmt_agg(s.get(m, "between_frac", None), style));
+                r
+            })
+            .collect();
+        out.push(TableData {
+            caption: format!("Distribution metrics ({where_}); mean ± 95% interval over n seeds. An expert's W1 pooled is to its own task."),
+            header,
+            rows,
+        });
+        // 2. Per mode.
+        let mut rows = Vec::new();
+        for m in &models {
+            for t in &tasks {
+                if s.get(m, "mass", Some(t)).is_none() {
+                    continue;
+                }
+                rows.push(vec![
+                    display_name(m),
+                    t.clone(),
+                    fmt_agg(s.get(m, "mean", Some(t)), style),
+                    fmt_agg(s.get(m, "std", Some(t)), style),
+                    fmt_agg(s.get(m, "mass", Some(t)), style),
+                ]);
+            }
+        }
+        out.push(TableData {
+            caption: format!("Each mode's samples: mean, standard deviation and mass ({where_})."),
+            header: ["model", "task", "mean", "std", "mass"].map(String::from).to_vec(),
+            rows,
+        });
+        // 3. Sensitivity to lambda (lambda = 0 is the naive cell).
+        let mut lam: Vec<(String, &ModelKey)> = Vec::new();
+        for m in &models {
+            match m.method.as_str() {
+                "naive" => lam.push(("0".into(), m)),
+                "velocity" => lam.push((m.schedule.clone().unwrap_or_default(), m)),
+                _ => {}
+            }
+        }
+        if lam.len() > 1 {
+            let mut header = vec!["metric".to_string()];
+            header.extend(lam.iter().map(|(l, _)| format!("λ={l}")));
+            let rows = ["w1_pooled", "mass_error"]
+                .iter()
+                .map(|metric| {
+                    let mut r = vec![metric.replace('_', " ")];
+                    r.extend(lam.iter().map(|(_, m)| fmt_agg(s.get(m, metric, None), style)));
+                    r
+                })
+                .collect();
+            out.push(TableData { caption: format!("Sensitivity to λ ({where_}); λ=0 is the naive model."), header, rows });
+        }
+    }
+    out
+}
+
+fn markdown(title: &str, tables: &[TableData]) -> String {
+    let mut s = format!("# {title}\n");
+    for t in tables {
+        s.push_str(&format!("\n{}\n\n", t.caption));
+        s.push_str(&format!("| {} |\n", t.header.join(" | ")));
+        s.push_str(&format!("|{}|\n", t.header.iter().map(|_| "---").collect::<Vec<_>>().join("|")));
+        for r in &t.rows {
+            s.push_str(&format!("| {} |\n", r.join(" | ")));
+        }
+    }
+    s
+}
+
+fn latex_escape(s: &str) -> String {
+    s.replace('\\', "\\textbackslash{}")
+        .replace('_', "\\_")
+        .replace('&', "\\&")
+        .replace('%', "\\%")
+        .replace('#', "\\#")
+        .replace('λ', "$\\lambda$")
+        .replace('±', "$\\pm$")
+}
+
+fn latex(tables: &[TableData]) -> String {
+    let mut s = String::from("% Generated by `flowdistill report`; needs \\usepackage{booktabs}.\n");
+    for t in tables {
+        s.push_str("\\begin{table}[t]\n\\centering\n");
+        s.push_str(&format!("\\caption{{{}}}\n\\footnotesize\n", latex_escape(&t.caption)));
+        s.push_str(&format!("\\begin{{tabular}}{{l{}}}\n\\toprule\n", "c".repeat(t.header.len() - 1)));
+        s.push_str(&format!("{} \\\\\n\\midrule\n", t.header.iter().map(|h| latex_escape(h)).collect::<Vec<_>>().join(" & ")));
+        for r in &t.rows {
+            let cells: Vec<String> = r.iter().map(|c| if c.starts_with('$') { c.clone() } else { latex_escape(c) }).collect();
+            s.push_str(&format!("{} \\\\\n", cells.join(" & ")));
+        }
+        s.push_str("\\bottomrule\n\\end{tabular}\n\\end{table}\n\n");
+    }
+    s
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
+}
+
+fn csv(s: &Summary) -> String {
+    let mut out = String::from("task_set,variant,method,label,lambda,metric,task,n,mean,ci95_low,ci95_high\n");
+    for m in &s.models {
+        for ((mk, metric, task), vals) in s.values.range((m.clone(), String::new(), None)..) {
+            if mk != m {
+                break;
+            }
+            let a = aggregate(vals);
+            let (lo, hi) = match a.half {
+                Some(h) => (format!("{}", a.mean - h), format!("{}", a.mean + h)),
+                None => (String::new(), String::new()),
+            };
+            out.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{},{},{}\n",
+                csv_field(&m.task_set),
+                csv_field(&m.variant),
+                m.method,
+                csv_field(&m.label),
+                m.schedule.as_deref().map(csv_field).unwrap_or_default(),
+                metric,
+                task.as_deref().unwrap_or(""),
+                a.n,
+                a.mean,
+                lo,
+                hi
+            ));
+        }
+    }
+    out
+}
+
+/// Writes the whole report for `archive` into `out`; returns the files written.
+pub fn write(archive: &Archive, out: &Path) -> Result<Vec<PathBuf>, ArchiveError> {
+    let manifest = archive.read_manifest()?;
+    let rows = frame::metrics(archive)?;
+    let summary = summarize(&rows);
+    let mut files = Vec::new();
+    let title = format!("flowdistill report: {}", manifest.spec_name);
+    let mut put = |name: &str, bytes: &[u8]| -> Result<(), ArchiveError> {
+        let p = out.join(name);
+        atomic_write(&p, bytes)?;
+        files.push(p);
+        Ok(())
+    };
+    put("metrics.md", markdown(&title, &tables_for(&summary, Style::Markdown)).as_bytes())?;
+    put("metrics.tex", latex(&tables_for(&summary, Style::Latex)).as_bytes())?;
+    put("metrics.csv", csv(&summary).as_bytes())?;
+    for (name, bytes) in figure::toy_figures(archive, &manifest, &summary)? {
+        put(&name, &bytes)?;
+    }
+    Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn interval_by_hand() {
+        // n = 3, mean 2, s = 1, t_{0.975, 2} = 4.302653
+        let a = aggregate(&[1.0, 2.0, 3.0]);
+        assert_eq!(a.n, 3);
+        assert!((a.mean - 2.0).abs() < 1e-12);
+        assert!((a.half.unwrap() - 4.302653 / 3f64.sqrt()).abs() < 1e-5);
+        assert_eq!(aggregate(&[5.0]).half, None);
+    }
+}

@@ -1,0 +1,275 @@
+//! Scalar hyper-parameters: their names, types, ranges, profile defaults, and whether an
+//! expert depends on them. One table, [`SETTINGS`], is the single source of truth: the spec
+//! validates against it, the plan hashes through it, the docs list it.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::learn::sampler::{SamplerConfig, Solver, TimeGrid};
+use crate::learn::train::OptimConfig;
+
+/// A scalar as written in a spec.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Scalar {
+    Bool(bool),
+    Int(i64),
+    Float(f64),
+    Str(String),
+}
+
+impl std::fmt::Display for Scalar {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Scalar::Bool(b) => write!(f, "{b}"),
+            Scalar::Int(i) => write!(f, "{i}"),
+            Scalar::Float(x) => write!(f, "{x}"),
+            Scalar::Str(s) => write!(f, "{s:?}"),
+        }
+    }
+}
+
+/// What kind of value a setting takes.
+#[derive(Debug, Clone, Copy)]
+pub enum Kind {
+    /// An integer `>= min`.
+    Count { min: i64 },
+    /// A finite number in `[min, max]` (`max_open`: `max` itself excluded).
+    Number { min: f64, max: f64, min_open: bool, max_open: bool },
+    Flag,
+    Choice(&'static [&'static str]),
+}
+
+/// Who depends on a setting: a cell's hash covers the settings its method depends on, so
+/// an expert is not retrained when only a student setting changes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    /// Training and evaluation of every model, experts included.
+    Shared,
+    /// Only the students of these methods (spec names).
+    Students(&'static [&'static str]),
+}
+
+/// One setting.
+#[derive(Debug, Clone, Copy)]
+pub struct SettingDef {
+    pub name: &'static str,
+    pub kind: Kind,
+    pub scope: Scope,
+    pub smoke: Value,
+    pub default: Value,
+    pub doc: &'static str,
+}
+
+/// A validated setting value.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum Value {
+    Bool(bool),
+    Int(i64),
+    Float(f64),
+    Str(&'static str),
+}
+
+const POS: Kind = Kind::Count { min: 1 };
+const NONNEG: Kind = Kind::Count { min: 0 };
+const fn positive(max: f64) -> Kind {
+    Kind::Number { min: 0.0, max, min_open: true, max_open: false }
+}
+const fn unit_open() -> Kind {
+    Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: true }
+}
+
+use Scope::{Shared, Students};
+const ALL_STUDENTS: Scope = Students(&["naive", "amalgamation", "target", "velocity"]);
+use Value::{Bool as B, Float as F, Int as I, Str as S};
+
+/// Every setting a spec may name under `settings:`, `grid:` or `zip:`.
+pub const SETTINGS: &[SettingDef] = &[
+    SettingDef { name: "steps", kind: POS, scope: Shared, smoke: I(150), default: I(1500), doc: "optimiser steps per model" },
+    SettingDef { name: "batch_size", kind: POS, scope: Shared, smoke: I(128), default: I(256), doc: "examples per step" },
+    SettingDef { name: "lr", kind: positive(10.0), scope: Shared, smoke: F(3e-3), default: F(3e-3), doc: "AdamW learning rate (the paper's PFP runs: 3e-5)" },
+    SettingDef { name: "weight_decay", kind: Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: false }, scope: Shared, smoke: F(1e-6), default: F(1e-6), doc: "AdamW weight decay (paper: 1e-6)" },
+    SettingDef { name: "beta1", kind: unit_open(), scope: Shared, smoke: F(0.9), default: F(0.9), doc: "AdamW beta1 (PFP: 0.95)" },
+    SettingDef { name: "beta2", kind: unit_open(), scope: Shared, smoke: F(0.999), default: F(0.999), doc: "AdamW beta2" },
+    SettingDef { name: "eps", kind: positive(1.0), scope: Shared, smoke: F(1e-8), default: F(1e-8), doc: "AdamW epsilon (PyTorch's 1e-8, not burn's 1e-5)" },
+    SettingDef { name: "warmup_steps", kind: NONNEG, scope: Shared, smoke: I(10), default: I(100), doc: "linear warm-up steps" },
+    SettingDef { name: "cosine", kind: Kind::Flag, scope: Shared, smoke: B(true), default: B(true), doc: "cosine decay of the learning rate after warm-up" },
+    SettingDef { name: "ema_decay", kind: unit_open(), scope: Shared, smoke: F(0.0), default: F(0.99), doc: "EMA decay of the weights (0: off)" },
+    SettingDef { name: "hidden", kind: POS, scope: Shared, smoke: I(64), default: I(64), doc: "width of the MLP's hidden layers" },
+    SettingDef { name: "layers", kind: POS, scope: Shared, smoke: I(3), default: I(3), doc: "hidden layers of the MLP" },
+    SettingDef { name: "time_dim", kind: Kind::Count { min: 2 }, scope: Shared, smoke: I(16), default: I(16), doc: "width of the sinusoidal time embedding" },
+    SettingDef { name: "time_scale", kind: positive(1e4), scope: Shared, smoke: F(20.0), default: F(20.0), doc: "t is multiplied by this before the embedding (PFP: 20)" },
+    SettingDef { name: "n_data", kind: POS, scope: Shared, smoke: I(500), default: I(2000), doc: "training examples per task" },
+    SettingDef { name: "n_eval", kind: Kind::Count { min: 2 }, scope: Shared, smoke: I(1000), default: I(4000), doc: "samples drawn to evaluate a model" },
+    SettingDef { name: "solver", kind: Kind::Choice(&["euler", "midpoint", "rk4"]), scope: Shared, smoke: S("euler"), default: S("euler"), doc: "ODE solver" },
+    SettingDef { name: "time_grid", kind: Kind::Choice(&["uniform", "exp"]), scope: Shared, smoke: S("exp"), default: S("exp"), doc: "step placement (exp: PFP's dt ~ exp(-4t))" },
+    SettingDef { name: "sample_steps", kind: POS, scope: Shared, smoke: I(20), default: I(50), doc: "ODE steps per sample (PFP: 50)" },
+    SettingDef { name: "divergence_threshold", kind: positive(f64::MAX), scope: Shared, smoke: F(1e6), default: F(1e6), doc: "a loss above this fails the cell as diverged" },
+    SettingDef { name: "condition", kind: Kind::Choice(&["none", "task_id"]), scope: ALL_STUDENTS, smoke: S("none"), default: S("none"), doc: "students' conditioning (paper: none)" },
+    SettingDef { name: "target_samples_per_state", kind: POS, scope: Students(&["target"]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
+    SettingDef { name: "ka_weight", kind: Kind::Number { min: 0.0, max: 1e6, min_open: false, max_open: false }, scope: Students(&["amalgamation"]), smoke: F(10.0), default: F(10.0), doc: "amalgamation: weight of MMD + reconstruction (reference: 10)" },
+    SettingDef { name: "ka_hidden", kind: POS, scope: Students(&["amalgamation"]), smoke: I(32), default: I(32), doc: "amalgamation: width h of the common feature space" },
+];
+
+pub fn def(name: &str) -> Option<&'static SettingDef> {
+    SETTINGS.iter().find(|d| d.name == name)
+}
+
+/// Checks `raw` against `def` and converts it.
+pub fn check(def: &SettingDef, raw: &Scalar) -> Result<Value, String> {
+    match (def.kind, raw) {
+        (Kind::Count { min }, Scalar::Int(i)) => {
+            if *i < min {
+                Err(format!("`{}` must be an integer >= {min}, got {i}", def.name))
+            } else {
+                Ok(Value::Int(*i))
+            }
+        }
+        (Kind::Count { min }, other) => Err(format!("`{}` must be an integer >= {min}, got {other}", def.name)),
+        (Kind::Number { min, max, min_open, max_open }, Scalar::Int(_) | Scalar::Float(_)) => {
+            let x = match raw {
+                Scalar::Int(i) => *i as f64,
+                Scalar::Float(x) => *x,
+                _ => unreachable!(),
+            };
+            let lo_ok = if min_open { x > min } else { x >= min };
+            let hi_ok = if max_open { x < max } else { x <= max };
+            if !x.is_finite() || !lo_ok || !hi_ok {
+                let lb = if min_open { "(" } else { "[" };
+                let rb = if max_open { ")" } else { "]" };
+                Err(format!("`{}` must be a number in {lb}{min}, {max}{rb}, got {x}", def.name))
+            } else {
+                Ok(Value::Float(x))
+            }
+        }
+        (Kind::Number { .. }, other) => Err(format!("`{}` must be a number, got {other}", def.name)),
+        (Kind::Flag, Scalar::Bool(b)) => Ok(Value::Bool(*b)),
+        (Kind::Flag, other) => Err(format!("`{}` must be true or false, got {other}", def.name)),
+        (Kind::Choice(options), Scalar::Str(s)) => match options.iter().find(|o| **o == s) {
+            Some(o) => Ok(Value::Str(o)),
+            None => Err(format!("`{}` must be one of {}, got {s:?}", def.name, options.join(", "))),
+        },
+        (Kind::Choice(options), other) => {
+            Err(format!("`{}` must be one of {}, got {other}", def.name, options.join(", ")))
+        }
+    }
+}
+
+/// A complete, validated assignment of every setting.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Settings(pub BTreeMap<&'static str, Value>);
+
+impl Settings {
+    pub fn profile(smoke: bool) -> Self {
+        Settings(SETTINGS.iter().map(|d| (d.name, if smoke { d.smoke } else { d.default })).collect())
+    }
+
+    /// The settings a model trained by `method` (a spec name) depends on, for its hash.
+    pub fn relevant_to(&self, method: &str) -> BTreeMap<&'static str, Value> {
+        self.0
+            .iter()
+            .filter(|(k, _)| {
+                def(k).is_some_and(|d| match d.scope {
+                    Scope::Shared => true,
+                    Scope::Students(methods) => methods.contains(&method),
+                })
+            })
+            .map(|(k, v)| (*k, *v))
+            .collect()
+    }
+
+    fn get(&self, name: &str) -> Value {
+        *self.0.get(name).unwrap_or_else(|| panic!("setting {name} is in SETTINGS"))
+    }
+    pub fn count(&self, name: &str) -> usize {
+        match self.get(name) {
+            Value::Int(i) => i as usize,
+            v => panic!("setting {name} is a count, found {v:?}"),
+        }
+    }
+    pub fn number(&self, name: &str) -> f64 {
+        match self.get(name) {
+            Value::Float(x) => x,
+            Value::Int(i) => i as f64,
+            v => panic!("setting {name} is a number, found {v:?}"),
+        }
+    }
+    pub fn flag(&self, name: &str) -> bool {
+        match self.get(name) {
+            Value::Bool(b) => b,
+            v => panic!("setting {name} is a flag, found {v:?}"),
+        }
+    }
+    pub fn choice(&self, name: &str) -> &'static str {
+        match self.get(name) {
+            Value::Str(s) => s,
+            v => panic!("setting {name} is a choice, found {v:?}"),
+        }
+    }
+
+    pub fn optim(&self) -> OptimConfig {
+        OptimConfig {
+            steps: self.count("steps"),
+            batch_size: self.count("batch_size"),
+            lr: self.number("lr"),
+            weight_decay: self.number("weight_decay"),
+            beta1: self.number("beta1"),
+            beta2: self.number("beta2"),
+            eps: self.number("eps"),
+            warmup_steps: self.count("warmup_steps"),
+            cosine: self.flag("cosine"),
+            ema_decay: self.number("ema_decay"),
+            divergence_threshold: self.number("divergence_threshold"),
+        }
+    }
+
+    pub fn sampler(&self) -> SamplerConfig {
+        SamplerConfig {
+            solver: match self.choice("solver") {
+                "euler" => Solver::Euler,
+                "midpoint" => Solver::Midpoint,
+                _ => Solver::Rk4,
+            },
+            grid: match self.choice("time_grid") {
+                "uniform" => TimeGrid::Uniform,
+                _ => TimeGrid::Exp,
+            },
+            steps: self.count("sample_steps"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn profiles_are_complete_and_valid() {
+        for smoke in [true, false] {
+            let s = Settings::profile(smoke);
+            for d in SETTINGS {
+                let raw = match s.0[d.name] {
+                    Value::Bool(b) => Scalar::Bool(b),
+                    Value::Int(i) => Scalar::Int(i),
+                    Value::Float(x) => Scalar::Float(x),
+                    Value::Str(x) => Scalar::Str(x.into()),
+                };
+                assert!(check(d, &raw).is_ok(), "{} profile value {raw}", d.name);
+            }
+            let _ = (s.optim(), s.sampler());
+        }
+    }
+
+    #[test]
+    fn checks_reject_out_of_range() {
+        assert!(check(def("batch_size").unwrap(), &Scalar::Int(0)).is_err());
+        assert!(check(def("steps").unwrap(), &Scalar::Int(-3)).is_err());
+        assert!(check(def("lr").unwrap(), &Scalar::Float(f64::NAN)).is_err());
+        assert!(check(def("lr").unwrap(), &Scalar::Int(0)).is_err());
+        assert!(check(def("ema_decay").unwrap(), &Scalar::Float(1.0)).is_err());
+        assert!(check(def("solver").unwrap(), &Scalar::Str("heun".into())).is_err());
+        assert_eq!(check(def("lr").unwrap(), &Scalar::Int(1)).unwrap(), Value::Float(1.0));
+    }
+}

@@ -1,0 +1,495 @@
+//! What to run: a sweep spec in YAML, parsed into raw serde structs (`deny_unknown_fields`,
+//! every value with its location), then validated into a resolved [`Spec`].
+//!
+//! Every error names `FILE:LINE:COL`, says what is wrong and what was expected. Nothing here
+//! writes anything.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use serde_saphyr::{Location, Spanned};
+use tasks::ToyTask;
+
+use crate::learn::lambda::LambdaSchedule;
+use crate::settings::{self, Scalar, Settings, Value};
+
+/// A spec that cannot be used, with where and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{}:{line}:{column}: {message}", file.display())]
+pub struct SpecError {
+    pub file: PathBuf,
+    pub line: u64,
+    pub column: u64,
+    pub message: String,
+}
+
+/// The method names a spec may list.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MethodName {
+    Expert,
+    Naive,
+    Amalgamation,
+    Target,
+    Velocity,
+}
+
+impl MethodName {
+    pub const ALL: [MethodName; 5] = [
+        MethodName::Expert,
+        MethodName::Naive,
+        MethodName::Amalgamation,
+        MethodName::Target,
+        MethodName::Velocity,
+    ];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MethodName::Expert => "expert",
+            MethodName::Naive => "naive",
+            MethodName::Amalgamation => "amalgamation",
+            MethodName::Target => "target",
+            MethodName::Velocity => "velocity",
+        }
+    }
+}
+
+/// The task suite a spec runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Suite {
+    Toy,
+}
+
+/// A validated spec: everything the planner needs, nothing left to default.
+#[derive(Debug, Clone, Serialize)]
+pub struct Spec {
+    pub name: String,
+    pub description: Option<String>,
+    pub suite: Suite,
+    pub profile: String,
+    pub tasks: Vec<ToyTask>,
+    /// Indices into `tasks`.
+    pub task_sets: Vec<Vec<usize>>,
+    pub methods: Vec<MethodName>,
+    /// Constant lambdas first (in spec order), then schedules.
+    pub lambdas: Vec<LambdaSchedule>,
+    pub seeds: Vec<u64>,
+    /// One resolved setting assignment per point of the `grid` x `zip` expansion.
+    pub variants: Vec<Variant>,
+    #[serde(skip)]
+    pub source: String,
+    #[serde(skip)]
+    pub path: PathBuf,
+}
+
+/// One point of the hyper-parameter expansion: the full settings and what the axes set.
+#[derive(Debug, Clone, Serialize)]
+pub struct Variant {
+    pub settings: Settings,
+    pub axes: BTreeMap<&'static str, Value>,
+}
+
+impl Variant {
+    /// `steps=300,lr=0.001`, or empty when no axis is swept.
+    pub fn label(&self) -> String {
+        self.axes
+            .iter()
+            .map(|(k, v)| match v {
+                Value::Bool(b) => format!("{k}={b}"),
+                Value::Int(i) => format!("{k}={i}"),
+                Value::Float(x) => format!("{k}={x}"),
+                Value::Str(s) => format!("{k}={s}"),
+            })
+            .collect::<Vec<_>>()
+            .join(",")
+    }
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSpec {
+    name: Spanned<String>,
+    #[serde(default)]
+    description: Option<String>,
+    #[serde(default)]
+    suite: Option<Spanned<String>>,
+    #[serde(default)]
+    profile: Option<Spanned<String>>,
+    #[serde(default)]
+    tasks: Option<Spanned<Vec<Spanned<RawToyTask>>>>,
+    #[serde(default)]
+    task_sets: Option<Spanned<Vec<Spanned<Vec<Spanned<String>>>>>>,
+    #[serde(default)]
+    k: Option<Spanned<Vec<Spanned<i64>>>>,
+    methods: Spanned<Vec<Spanned<String>>>,
+    #[serde(default)]
+    lambda: Option<Spanned<Vec<Spanned<f64>>>>,
+    #[serde(default)]
+    lambda_schedules: Option<Spanned<Vec<Spanned<LambdaSchedule>>>>,
+    seeds: Spanned<Vec<Spanned<i64>>>,
+    #[serde(default)]
+    settings: Option<BTreeMap<String, Spanned<Scalar>>>,
+    #[serde(default)]
+    grid: Option<BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>>,
+    #[serde(default)]
+    zip: Option<BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawToyTask {
+    name: Spanned<String>,
+    mu: Spanned<f64>,
+    sigma: Spanned<f64>,
+}
+
+/// Names of specs, tasks and axes: `[a-z0-9_-]+`.
+pub fn valid_name(s: &str) -> bool {
+    !s.is_empty() && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
+}
+
+struct Ctx<'a> {
+    file: &'a Path,
+}
+
+impl Ctx<'_> {
+    fn at(&self, loc: Location, message: impl Into<String>) -> SpecError {
+        SpecError {
+            file: self.file.to_path_buf(),
+            line: loc.line().max(1),
+            column: loc.column().max(1),
+            message: message.into(),
+        }
+    }
+    fn top(&self, message: impl Into<String>) -> SpecError {
+        SpecError { file: self.file.to_path_buf(), line: 1, column: 1, message: message.into() }
+    }
+}
+
+fn yaml_options() -> serde_saphyr::Options {
+    let mut budget = serde_saphyr::Budget::default();
+    // A sweep spec is small; these bounds stop alias bombs and runaway documents early.
+    budget.max_events = 100_000;
+    budget.max_aliases = 1_000;
+    budget.max_anchors = 1_000;
+    budget.max_nodes = 50_000;
+    budget.max_depth = 32;
+    let mut options = serde_saphyr::Options::default();
+    options.budget = Some(budget);
+    options.duplicate_keys = serde_saphyr::DuplicateKeyPolicy::Error;
+    options
+}
+
+/// Reads and validates the spec at `path`.
+pub fn load(path: &Path) -> Result<Spec, SpecError> {
+    let ctx = Ctx { file: path };
+    let text = std::fs::read_to_string(path).map_err(|e| ctx.top(format!("cannot read the spec: {e}")))?;
+    parse(&text, path)
+}
+
+/// Validates `text` as the spec of `path` (the path is used in messages only).
+pub fn parse(text: &str, path: &Path) -> Result<Spec, SpecError> {
+    let ctx = Ctx { file: path };
+    if text.lines().all(|l| l.trim().is_empty() || l.trim_start().starts_with('#')) {
+        return Err(ctx.top("the spec is empty; expected a mapping with at least `name`, `methods` and `seeds`"));
+    }
+    let raw: RawSpec = serde_saphyr::from_str_with_options(text, yaml_options()).map_err(|e| {
+        let loc = e.location().unwrap_or(Location::UNKNOWN);
+        let msg = e.without_snippet().to_string();
+        let msg = msg.trim().lines().next().unwrap_or("not a valid spec").to_string();
+        ctx.at(loc, format!("{msg} (expected a spec mapping: name, methods, seeds, ...; see README)"))
+    })?;
+    resolve(raw, text, &ctx)
+}
+
+fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
+    // name
+    if !valid_name(&raw.name.value) {
+        return Err(ctx.at(
+            raw.name.referenced,
+            format!("spec name {:?} is not valid; expected letters a-z, digits, `_` or `-`", raw.name.value),
+        ));
+    }
+    // suite
+    let suite = match &raw.suite {
+        None => Suite::Toy,
+        Some(s) if s.value == "toy" => Suite::Toy,
+        Some(s) => {
+            return Err(ctx.at(s.referenced, format!("unknown suite {:?}; expected `toy`", s.value)));
+        }
+    };
+    // profile
+    let (profile, smoke) = match &raw.profile {
+        None => ("default".to_string(), false),
+        Some(p) if p.value == "default" => ("default".into(), false),
+        Some(p) if p.value == "smoke" => ("smoke".into(), true),
+        Some(p) => {
+            return Err(ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value)));
+        }
+    };
+    // tasks
+    let tasks = match &raw.tasks {
+        None => ToyTask::paper_pair(),
+        Some(list) => {
+            if list.value.is_empty() {
+                return Err(ctx.at(list.referenced, "`tasks` is empty; expected at least one task"));
+            }
+            let mut out: Vec<ToyTask> = Vec::new();
+            for t in &list.value {
+                let t = &t.value;
+                if !valid_name(&t.name.value) {
+                    return Err(ctx.at(
+                        t.name.referenced,
+                        format!("task name {:?} is not valid; expected letters a-z, digits, `_` or `-`", t.name.value),
+                    ));
+                }
+                if out.iter().any(|o| o.name == t.name.value) {
+                    return Err(ctx.at(t.name.referenced, format!("task {:?} is defined twice", t.name.value)));
+                }
+                if !t.mu.value.is_finite() {
+                    return Err(ctx.at(t.mu.referenced, format!("mu must be a finite number, got {}", t.mu.value)));
+                }
+                if !(t.sigma.value.is_finite() && t.sigma.value > 0.0) {
+                    return Err(ctx.at(
+                        t.sigma.referenced,
+                        format!("sigma must be a finite number > 0, got {}", t.sigma.value),
+                    ));
+                }
+                out.push(ToyTask::new(t.name.value.clone(), t.mu.value, t.sigma.value));
+            }
+            out
+        }
+    };
+    // task sets
+    let task_sets: Vec<Vec<usize>> = match (&raw.task_sets, &raw.k) {
+        (Some(s), Some(_)) => {
+            return Err(ctx.at(s.referenced, "give either `task_sets` or `k`, not both"));
+        }
+        (Some(sets), None) => {
+            if sets.value.is_empty() {
+                return Err(ctx.at(sets.referenced, "`task_sets` is empty; expected at least one list of task names"));
+            }
+            let mut out = Vec::new();
+            for set in &sets.value {
+                if set.value.is_empty() {
+                    return Err(ctx.at(set.referenced, "a task set is empty; expected at least one task name"));
+                }
+                let mut ids = Vec::new();
+                for name in &set.value {
+                    let Some(i) = tasks.iter().position(|t| t.name == name.value) else {
+                        let known: Vec<&str> = tasks.iter().map(|t| t.name.as_str()).collect();
+                        return Err(ctx.at(
+                            name.referenced,
+                            format!("unknown task {:?}; expected one of {}", name.value, known.join(", ")),
+                        ));
+                    };
+                    if ids.contains(&i) {
+                        return Err(ctx.at(name.referenced, format!("task {:?} appears twice in this set", name.value)));
+                    }
+                    ids.push(i);
+                }
+                out.push(ids);
+            }
+            out
+        }
+        (None, Some(ks)) => {
+            if ks.value.is_empty() {
+                return Err(ctx.at(ks.referenced, "`k` is empty; expected at least one task-set size"));
+            }
+            let mut out = Vec::new();
+            for k in &ks.value {
+                if k.value < 1 || k.value as usize > tasks.len() {
+                    return Err(ctx.at(
+                        k.referenced,
+                        format!("k = {} is out of range; expected 1 to {} (the number of tasks)", k.value, tasks.len()),
+                    ));
+                }
+                out.push((0..k.value as usize).collect());
+            }
+            out
+        }
+        (None, None) => vec![(0..tasks.len()).collect()],
+    };
+    // methods
+    if raw.methods.value.is_empty() {
+        return Err(ctx.at(raw.methods.referenced, "`methods` is empty; expected at least one of expert, naive, amalgamation, target, velocity"));
+    }
+    let mut methods = Vec::new();
+    for m in &raw.methods.value {
+        let Some(name) = MethodName::ALL.into_iter().find(|n| n.as_str() == m.value) else {
+            return Err(ctx.at(
+                m.referenced,
+                format!("unknown method {:?}; expected one of expert, naive, amalgamation, target, velocity", m.value),
+            ));
+        };
+        if methods.contains(&name) {
+            return Err(ctx.at(m.referenced, format!("method {:?} is listed twice", m.value)));
+        }
+        methods.push(name);
+    }
+    // lambdas
+    let mut lambdas = Vec::new();
+    if let Some(ls) = &raw.lambda {
+        if ls.value.is_empty() {
+            return Err(ctx.at(ls.referenced, "`lambda` is empty; expected numbers in [0, 1]"));
+        }
+        for l in &ls.value {
+            if !(0.0..=1.0).contains(&l.value) {
+                return Err(ctx.at(l.referenced, format!("lambda must be a number in [0, 1], got {}", l.value)));
+            }
+            let s = LambdaSchedule::Constant { value: l.value };
+            if lambdas.contains(&s) {
+                return Err(ctx.at(l.referenced, format!("lambda {} is listed twice", l.value)));
+            }
+            lambdas.push(s);
+        }
+    }
+    if let Some(ss) = &raw.lambda_schedules {
+        if ss.value.is_empty() {
+            return Err(ctx.at(ss.referenced, "`lambda_schedules` is empty; expected schedules such as {kind: linear, start: 1, end: 0}"));
+        }
+        for s in &ss.value {
+            for (what, x) in s.value.parameters() {
+                if !(0.0..=1.0).contains(&x) {
+                    return Err(ctx.at(s.referenced, format!("schedule parameter `{what}` must be in [0, 1], got {x}")));
+                }
+            }
+            if lambdas.contains(&s.value) {
+                return Err(ctx.at(s.referenced, "this lambda schedule is listed twice"));
+            }
+            lambdas.push(s.value);
+        }
+    }
+    if methods.contains(&MethodName::Velocity) && lambdas.is_empty() {
+        // The paper's setting.
+        lambdas.push(LambdaSchedule::Constant { value: 0.5 });
+    }
+    if !methods.contains(&MethodName::Velocity) && !lambdas.is_empty() {
+        let loc = raw.lambda.as_ref().map(|l| l.referenced).or(raw.lambda_schedules.as_ref().map(|l| l.referenced));
+        return Err(ctx.at(loc.unwrap_or(Location::UNKNOWN), "lambda values are given but `velocity` is not among the methods; expected `velocity` in `methods`"));
+    }
+    // seeds
+    if raw.seeds.value.is_empty() {
+        return Err(ctx.at(raw.seeds.referenced, "`seeds` is empty; expected at least one seed >= 0"));
+    }
+    let mut seeds = Vec::new();
+    for s in &raw.seeds.value {
+        if s.value < 0 {
+            return Err(ctx.at(s.referenced, format!("seed must be an integer >= 0, got {}", s.value)));
+        }
+        if seeds.contains(&(s.value as u64)) {
+            return Err(ctx.at(s.referenced, format!("seed {} is listed twice", s.value)));
+        }
+        seeds.push(s.value as u64);
+    }
+    // settings: profile, then `settings`, then the axes.
+    let mut base = Settings::profile(smoke);
+    for (key, v) in raw.settings.iter().flatten() {
+        let def = setting_def(ctx, key, v.referenced)?;
+        let value = settings::check(def, &v.value).map_err(|m| ctx.at(v.referenced, m))?;
+        base.0.insert(def.name, value);
+    }
+    let variants = expand_axes(ctx, &base, raw.grid.as_ref(), raw.zip.as_ref())?;
+    Ok(Spec {
+        name: raw.name.value,
+        description: raw.description,
+        suite,
+        profile,
+        tasks,
+        task_sets,
+        methods,
+        lambdas,
+        seeds,
+        variants,
+        source: text.to_string(),
+        path: ctx.file.to_path_buf(),
+    })
+}
+
+fn setting_def(ctx: &Ctx<'_>, key: &str, loc: Location) -> Result<&'static settings::SettingDef, SpecError> {
+    settings::def(key).ok_or_else(|| {
+        let names: Vec<&str> = settings::SETTINGS.iter().map(|d| d.name).collect();
+        ctx.at(loc, format!("unknown setting `{key}`; expected one of {}", names.join(", ")))
+    })
+}
+
+type Axes = BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>;
+
+fn axis_values(ctx: &Ctx<'_>, axes: Option<&Axes>) -> Result<Vec<(&'static str, Location, Vec<Value>)>, SpecError> {
+    let mut out = Vec::new();
+    for (key, list) in axes.into_iter().flatten() {
+        let def = setting_def(ctx, key, list.referenced)?;
+        if list.value.is_empty() {
+            return Err(ctx.at(list.referenced, format!("axis `{key}` is empty; expected at least one value")));
+        }
+        let mut values = Vec::new();
+        for v in &list.value {
+            values.push(settings::check(def, &v.value).map_err(|m| ctx.at(v.referenced, m))?);
+        }
+        out.push((def.name, list.referenced, values));
+    }
+    Ok(out)
+}
+
+/// `grid`: the product of its axes; `zip`: its axes side by side (equal lengths); the two
+/// combine as a product.
+fn expand_axes(ctx: &Ctx<'_>, base: &Settings, grid: Option<&Axes>, zip: Option<&Axes>) -> Result<Vec<Variant>, SpecError> {
+    let grid = axis_values(ctx, grid)?;
+    let zip = axis_values(ctx, zip)?;
+    let mut seen = BTreeSet::new();
+    for (name, loc, _) in grid.iter().chain(&zip) {
+        if !seen.insert(*name) {
+            return Err(ctx.at(*loc, format!("setting `{name}` is swept in both `grid` and `zip`; expected it in one")));
+        }
+    }
+    if let Some((_, loc, first)) = zip.first() {
+        for (name, l, vals) in &zip {
+            if vals.len() != first.len() {
+                return Err(ctx.at(
+                    *l,
+                    format!("zip axis `{name}` has {} values but the first has {}; expected equal lengths", vals.len(), first.len()),
+                ));
+            }
+        }
+        let _ = loc;
+    }
+    let mut points: Vec<BTreeMap<&'static str, Value>> = vec![BTreeMap::new()];
+    for (name, _, vals) in &grid {
+        points = points
+            .into_iter()
+            .flat_map(|p| {
+                vals.iter().map(move |v| {
+                    let mut q = p.clone();
+                    q.insert(*name, *v);
+                    q
+                })
+            })
+            .collect();
+    }
+    if let Some((_, _, first)) = zip.first() {
+        let rows: Vec<BTreeMap<&'static str, Value>> = (0..first.len())
+            .map(|i| zip.iter().map(|(name, _, vals)| (*name, vals[i])).collect())
+            .collect();
+        points = points
+            .into_iter()
+            .flat_map(|p| {
+                rows.iter().map(move |r| {
+                    let mut q = p.clone();
+                    q.extend(r.iter().map(|(k, v)| (*k, *v)));
+                    q
+                })
+            })
+            .collect();
+    }
+    Ok(points
+        .into_iter()
+        .map(|axes| {
+            let mut settings = base.clone();
+            for (k, v) in &axes {
+                settings.0.insert(k, *v);
+            }
+            Variant { settings, axes }
+        })
+        .collect())
+}

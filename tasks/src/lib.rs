@@ -1,0 +1,13 @@
+//! Task suites for flowdistill.
+//!
+//! A task suite says what data a task offers and how a trained model is judged on it. It
+//! knows nothing of methods, networks, sweeps or the disk: the harness hands it samples and
+//! gets metrics back.
+//!
+//! Suites today:
+//! - [`toy`]: the paper's 1-D toy (Section IV-A): each task is a 1-D Gaussian target, the
+//!   source is N(0, 1).
+
+pub mod toy;
+
+pub use toy::{Metric, ToyTask};
