@@ -192,4 +192,45 @@ mod tests {
         assert_eq!(isolate(|| Ok::<_, String>(3)).unwrap(), 3);
         assert_eq!(isolate(|| Err::<(), _>("nan".to_string())).unwrap_err(), "nan");
     }
+
+    fn tiny() -> (Spec, Plan) {
+        let text = "name: resume\nprofile: smoke\nmethods: [velocity]\nlambda: [1]\nseeds: [0]\n\
+                    settings: {steps: 30, n_data: 64, n_eval: 100, sample_steps: 4, batch_size: 32}\n";
+        let spec = crate::spec::parse(text, std::path::Path::new("r.yaml")).unwrap();
+        let plan = crate::plan::plan(&spec);
+        (spec, plan)
+    }
+
+    #[test]
+    fn resume_after_a_simulated_crash_trains_only_the_lost_cell() {
+        let dir = tempfile::tempdir().unwrap();
+        let (spec, plan) = tiny();
+        let opts = RunOptions { out: dir.path().join("a"), jobs: 2 };
+        let first = run(&spec, &plan, &opts).unwrap();
+        assert_eq!((first.trained, first.cached, first.failed.len()), (3, 0, 0));
+        let archive = Archive::new(&opts.out);
+        // A crash while the student was being written: its result never landed, a
+        // temporary file and a stale lock were left behind.
+        let student = plan.cells.iter().find(|c| !c.deps.is_empty()).unwrap();
+        let dir_s = archive.cell(&student.id);
+        std::fs::remove_file(dir_s.result_path()).unwrap();
+        std::fs::write(dir_s.0.join(".tmp-half-written"), b"partial").unwrap();
+        std::fs::write(opts.out.join(".lock"), b"999999999\n").unwrap();
+        let before = std::fs::read(archive.cell(&plan.cells[0].id).checkpoint_path()).unwrap();
+        let second = run(&spec, &plan, &opts).unwrap();
+        assert_eq!((second.trained, second.cached), (1, 2));
+        assert!(dir_s.is_done());
+        assert!(!dir_s.0.join(".tmp-half-written").exists());
+        // The experts were not trained again.
+        assert_eq!(before, std::fs::read(archive.cell(&plan.cells[0].id).checkpoint_path()).unwrap());
+        assert!(archive.verify().unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_live_lock_refuses_a_second_writer() {
+        let dir = tempfile::tempdir().unwrap();
+        let archive = Archive::new(dir.path());
+        let _held = archive.lock().unwrap();
+        assert!(archive.lock().is_err());
+    }
 }

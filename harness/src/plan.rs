@@ -226,3 +226,114 @@ pub fn plan(spec: &Spec) -> Plan {
     // Experts have no deps and were added before their students: the order is topological.
     Plan { spec: spec.name.clone(), learn_version: LEARN_VERSION, cells: b.cells, notes }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::spec;
+    use std::path::Path;
+
+    fn parse(text: &str) -> Spec {
+        spec::parse(text, Path::new("t.yaml")).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    const SNAPSHOT_SPEC: &str = "\
+name: snap
+profile: smoke
+tasks:
+  - {name: a, mu: -5, sigma: 0.2}
+  - {name: b, mu: 5, sigma: 0.2}
+  - {name: c, mu: 0, sigma: 0.5}
+k: [2, 3]
+methods: [expert, naive, amalgamation, target, velocity]
+lambda: [0, 0.5]
+lambda_schedules:
+  - {kind: linear, start: 1, end: 0}
+seeds: [0, 1]
+zip:
+  steps: [100, 200]
+  lr: [0.001, 0.002]
+";
+
+    #[test]
+    fn plan_expansion_snapshot() {
+        let p = plan(&parse(SNAPSHOT_SPEC));
+        let rows: Vec<String> = p
+            .cells
+            .iter()
+            .map(|c| {
+                format!(
+                    "{} {:<24} tasks={:<6} seed={} variant={:<18} deps={} aliases={}",
+                    c.id,
+                    c.method.label(),
+                    c.task_names(),
+                    c.seed,
+                    c.variant_label,
+                    c.deps.join("+"),
+                    c.aliases.join("+")
+                )
+            })
+            .collect();
+        insta::assert_snapshot!(format!("{}\n{}", rows.join("\n"), p.notes.join("\n")));
+    }
+
+    #[test]
+    fn experts_are_shared_between_task_sets_and_students() {
+        let p = plan(&parse(SNAPSHOT_SPEC));
+        let experts: Vec<&Cell> = p.cells.iter().filter(|c| c.is_expert()).collect();
+        // 3 tasks x 2 seeds x 2 variants, even though task a and b are in both task sets.
+        assert_eq!(experts.len(), 12);
+        let students: Vec<&Cell> = p.cells.iter().filter(|c| !c.is_expert()).collect();
+        // per (set, seed, variant): naive, amalgamation, target, velocity[0.5], velocity[linear]
+        assert_eq!(students.len(), 2 * 2 * 2 * 5);
+        for s in &students {
+            for d in &s.deps {
+                let e = p.cell(d).expect("deps are in the plan");
+                assert!(e.is_expert());
+                assert_eq!((e.seed, e.variant), (s.seed, s.variant));
+                assert!(s.tasks.contains(&e.tasks[0]));
+            }
+            let pos = |id: &str| p.cells.iter().position(|c| c.id == id).unwrap();
+            assert!(s.deps.iter().all(|d| pos(d) < pos(&s.id)), "deps come first");
+        }
+        // The K = 2 and K = 3 students of one seed and variant use the same experts of a, b.
+        let k2 = students.iter().find(|c| c.tasks.len() == 2 && c.seed == 0 && c.variant == 0 && c.method == Method::Target).unwrap();
+        let k3 = students.iter().find(|c| c.tasks.len() == 3 && c.seed == 0 && c.variant == 0 && c.method == Method::Target).unwrap();
+        assert_eq!(k2.deps[..], k3.deps[..2]);
+    }
+
+    #[test]
+    fn ids_cover_exactly_what_a_method_depends_on() {
+        let base = "name: h\nmethods: [expert, naive, amalgamation]\nseeds: [0]\n";
+        let ids = |extra: &str| -> Vec<(String, String)> {
+            plan(&parse(&format!("{base}{extra}"))).cells.iter().map(|c| (c.method.label(), c.id.clone())).collect()
+        };
+        let a = ids("");
+        let ka = ids("settings: {ka_weight: 3.0}\n");
+        let lr = ids("settings: {lr: 0.01}\n");
+        let get = |v: &[(String, String)], m: &str| v.iter().find(|x| x.0 == m).unwrap().1.clone();
+        // A student-only setting retrains only the student that reads it.
+        assert_eq!(get(&a, "expert[a]"), get(&ka, "expert[a]"));
+        assert_eq!(get(&a, "naive"), get(&ka, "naive"));
+        assert_ne!(get(&a, "amalgamation"), get(&ka, "amalgamation"));
+        // A shared setting changes everything.
+        assert_ne!(get(&a, "expert[a]"), get(&lr, "expert[a]"));
+        assert_ne!(get(&a, "naive"), get(&lr, "naive"));
+        // The spec's name and its other cells do not.
+        let renamed: Vec<(String, String)> =
+            plan(&parse(&base.replace("name: h", "name: other"))).cells.iter().map(|c| (c.method.label(), c.id.clone())).collect();
+        assert_eq!(a, renamed);
+    }
+
+    #[test]
+    fn lambda_zero_is_the_naive_cell() {
+        let p = plan(&parse("name: z\nmethods: [naive, velocity]\nlambda: [0, 1]\nseeds: [0]\n"));
+        let naive: Vec<&Cell> = p.cells.iter().filter(|c| c.method == Method::Naive).collect();
+        assert_eq!(naive.len(), 1);
+        assert_eq!(naive[0].aliases, vec!["velocity[0]".to_string()]);
+        assert!(p.notes.iter().any(|n| n.contains("lambda = 0")));
+        // With lambda = 0 only, no expert is needed.
+        let p = plan(&parse("name: z\nmethods: [velocity]\nlambda: [0]\nseeds: [0]\n"));
+        assert_eq!(p.cells.len(), 1);
+    }
+}

@@ -89,7 +89,7 @@ use Value::{Bool as B, Float as F, Int as I, Str as S};
 pub const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "steps", kind: POS, scope: Shared, smoke: I(150), default: I(1500), doc: "optimiser steps per model" },
     SettingDef { name: "batch_size", kind: POS, scope: Shared, smoke: I(128), default: I(256), doc: "examples per step" },
-    SettingDef { name: "lr", kind: positive(10.0), scope: Shared, smoke: F(3e-3), default: F(3e-3), doc: "AdamW learning rate (the paper's PFP runs: 3e-5)" },
+    SettingDef { name: "lr", kind: positive(1e4), scope: Shared, smoke: F(3e-3), default: F(3e-3), doc: "AdamW learning rate (the paper's PFP runs: 3e-5)" },
     SettingDef { name: "weight_decay", kind: Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: false }, scope: Shared, smoke: F(1e-6), default: F(1e-6), doc: "AdamW weight decay (paper: 1e-6)" },
     SettingDef { name: "beta1", kind: unit_open(), scope: Shared, smoke: F(0.9), default: F(0.9), doc: "AdamW beta1 (PFP: 0.95)" },
     SettingDef { name: "beta2", kind: unit_open(), scope: Shared, smoke: F(0.999), default: F(0.999), doc: "AdamW beta2" },

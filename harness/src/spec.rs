@@ -493,3 +493,64 @@ fn expand_axes(ctx: &Ctx<'_>, base: &Settings, grid: Option<&Axes>, zip: Option<
         })
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> SpecError {
+        parse(text, Path::new("s.yaml")).expect_err("the spec is rejected")
+    }
+
+    #[test]
+    fn errors_point_at_the_offending_value() {
+        let e = err("name: x\nmethods: [velocity]\nseeds: [0]\nlambda: [0.5, 2]\n");
+        assert_eq!((e.line, e.column), (4, 15), "{e}");
+        assert_eq!(e.to_string(), "s.yaml:4:15: lambda must be a number in [0, 1], got 2");
+        let e = err("name: x\nmethods: [naive, nope]\nseeds: [0]\n");
+        assert_eq!((e.line, e.column), (2, 18), "{e}");
+        let e = err("name: x\nmethods: [naive]\nseeds: [3, -1]\n");
+        assert_eq!((e.line, e.column), (3, 12), "{e}");
+        let e = err("name: x\nmethods: [naive]\nseeds: [0]\nsettings:\n  batch_size: 0\n");
+        assert_eq!((e.line, e.column), (5, 15), "{e}");
+    }
+
+    #[test]
+    fn defaults_are_filled_in() {
+        let s = parse("name: x\nmethods: [velocity]\nseeds: [0]\n", Path::new("s.yaml")).unwrap();
+        assert_eq!(s.suite, Suite::Toy);
+        assert_eq!(s.tasks, ToyTask::paper_pair());
+        assert_eq!(s.task_sets, vec![vec![0, 1]]);
+        assert_eq!(s.lambdas, vec![LambdaSchedule::Constant { value: 0.5 }]);
+        assert_eq!(s.variants.len(), 1);
+        assert_eq!(s.variants[0].settings, Settings::profile(false));
+    }
+
+    #[test]
+    fn grid_and_zip_expand() {
+        let s = parse(
+            "name: x\nmethods: [naive]\nseeds: [0]\ngrid:\n  hidden: [32, 64]\n  layers: [2, 3, 4]\nzip:\n  steps: [10, 20]\n  lr: [0.1, 0.2]\n",
+            Path::new("s.yaml"),
+        )
+        .unwrap();
+        assert_eq!(s.variants.len(), 2 * 3 * 2);
+        let labels: BTreeSet<String> = s.variants.iter().map(Variant::label).collect();
+        assert_eq!(labels.len(), 12);
+        assert!(labels.contains("hidden=32,layers=4,lr=0.2,steps=20"));
+        assert!(!labels.iter().any(|l| l.contains("lr=0.1") && l.contains("steps=20")), "zip pairs values");
+        let e = err("name: x\nmethods: [naive]\nseeds: [0]\nzip:\n  steps: [10, 20]\n  lr: [0.1]\n");
+        assert!(e.message.contains("equal lengths"), "{e}");
+    }
+
+    #[test]
+    fn k_takes_the_first_tasks() {
+        let s = parse(
+            "name: x\nmethods: [naive]\nseeds: [0]\ntasks:\n  - {name: a, mu: 0, sigma: 1}\n  - {name: b, mu: 1, sigma: 1}\n  - {name: c, mu: 2, sigma: 1}\nk: [1, 3]\n",
+            Path::new("s.yaml"),
+        )
+        .unwrap();
+        assert_eq!(s.task_sets, vec![vec![0], vec![0, 1, 2]]);
+        let e = err("name: x\nmethods: [naive]\nseeds: [0]\nk: [3]\n");
+        assert!(e.message.contains("expected 1 to 2"), "{e}");
+    }
+}

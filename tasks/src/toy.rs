@@ -222,13 +222,18 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut xs = tasks[0].sample(3000, &mut rng);
         xs.extend(tasks[1].sample(1000, &mut rng));
-        xs.extend([0.0f32, 1.0, 9.0]); // two between the modes, one outside both
         let ms = evaluate(&xs, &tasks);
         assert!((get(&ms, "mean", Some("a")) + 5.0).abs() < 0.02);
         assert!((get(&ms, "std", Some("b")) - 0.2).abs() < 0.02);
-        assert!((get(&ms, "mass", Some("a")) - 3000.5 / 4003.0).abs() < 1e-3);
-        assert!((get(&ms, "between_frac", None) - 2.0 / 4003.0).abs() < 1e-12);
+        assert!((get(&ms, "mass", Some("a")) - 0.75).abs() < 1e-12);
+        assert!((get(&ms, "mass_error", None) - 0.25).abs() < 1e-12);
         assert!(get(&ms, "w1_task", Some("a")) < 0.03);
+        assert_eq!(get(&ms, "between_frac", None), 0.0);
+        // Two between the modes, one outside both; 0.0 is a tie and goes to the first mode.
+        xs.extend([0.0f32, 1.0, 9.0]);
+        let ms = evaluate(&xs, &tasks);
+        assert!((get(&ms, "between_frac", None) - 2.0 / 4003.0).abs() < 1e-12);
+        assert!((get(&ms, "mass", Some("a")) - 3001.0 / 4003.0).abs() < 1e-12);
     }
 
     #[test]

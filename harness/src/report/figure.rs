@@ -163,7 +163,7 @@ where
         .map_err(e)?;
     c.configure_mesh().disable_mesh().x_labels(7).y_labels(0).x_desc("final samples x").label_style(("sans-serif", 10)).draw().map_err(e)?;
     let step = (p.finals.len() / 1500).max(1);
-    c.draw_series(p.finals.iter().enumerate().step_by(step).map(|(i, &x)| {
+    c.draw_series(p.finals.iter().enumerate().step_by(step).filter(|(_, x)| **x > lo && **x < hi).map(|(i, &x)| {
         let jitter = ((i as u64).wrapping_mul(2654435761) % 1000) as f64 / 1000.0;
         Circle::new((x, 0.1 + 0.8 * jitter), 1, RGBColor(40, 40, 160).mix(0.5).filled())
     }))
@@ -265,14 +265,14 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
     }
     let mut panels: BTreeMap<String, Panel> = BTreeMap::new();
     for (m, (seed, cell)) in &first {
-        let w1 = summary
-            .values
-            .get(&(m.clone(), "w1_pooled".into(), None))
-            .and_then(|_| None::<f64>);
-        let _ = w1;
+        let w1 = summary.values.get(&(m.clone(), "w1_pooled".into(), None)).and_then(|v| v.first());
+        let title = match w1 {
+            Some(w) => format!("{} (seed {seed}, W1 {w:.3})", display_name(m)),
+            None => format!("{} (seed {seed})", display_name(m)),
+        };
         panels.insert(
             cell.clone(),
-            Panel { title: format!("{} (seed {seed})", display_name(m)), targets: targets.get(cell).cloned().unwrap_or_default(), ..Default::default() },
+            Panel { title, targets: targets.get(cell).cloned().unwrap_or_default(), ..Default::default() },
         );
     }
     // Density grid.
@@ -312,9 +312,8 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
         if *task != field.task[i] {
             continue;
         }
+        // Every other time and position of the grid (row-major: x fastest, odd width).
         let ti = t_index[&f_t[i].to_bits()];
-        let xi = ((f_x[i] - p.xs.first().copied().unwrap_or(0.0)) * 1000.0) as i64;
-        let _ = xi;
         if ti % 2 == 0 && f_t[i] < 1.0 && i % 2 == 0 {
             p.field.push((f_t[i], f_x[i], f_v[i]));
         }
@@ -336,14 +335,12 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
     }
     // One figure per (task set, variant), panels in table order.
     let mut out = Vec::new();
-    let mut groups: Vec<(String, String)> = summary.models.iter().map(|m| (m.task_set.clone(), m.variant.clone())).collect();
-    groups.dedup();
+    let groups = summary.groups();
     let n_groups = groups.len();
     for (set, variant) in groups {
         let list: Vec<Panel> = summary
-            .models
-            .iter()
-            .filter(|m| m.task_set == set && m.variant == variant)
+            .group_models(&set, &variant)
+            .into_iter()
             .filter_map(|m| first.get(m).and_then(|(_, cell)| panels.get(cell)).cloned())
             .collect();
         if list.is_empty() {

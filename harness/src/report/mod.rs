@@ -66,36 +66,50 @@ pub struct Summary {
     pub models: Vec<ModelKey>,
     pub lambda: BTreeMap<ModelKey, Option<f64>>,
     pub values: BTreeMap<(ModelKey, String, Option<String>), Vec<f64>>,
-    pub tasks: BTreeMap<String, Vec<String>>,
 }
 
 pub fn summarize(rows: &[MetricRow]) -> Summary {
     let mut values: BTreeMap<(ModelKey, String, Option<String>), Vec<f64>> = BTreeMap::new();
     let mut lambda = BTreeMap::new();
-    let mut tasks: BTreeMap<String, Vec<String>> = BTreeMap::new();
     for r in rows {
         values.entry((r.model.clone(), r.metric.clone(), r.task.clone())).or_default().push(r.value);
         lambda.insert(r.model.clone(), r.lambda);
-        if let Some(t) = &r.task {
-            let list = tasks.entry(r.model.task_set.clone()).or_default();
-            if !list.contains(t) && r.model.method != "expert" {
-                list.push(t.clone());
-            }
-        }
     }
     let mut models: Vec<ModelKey> = lambda.keys().cloned().collect();
     models.sort_by(|a, b| model_order(a, b, &lambda));
-    Summary { models, lambda, values, tasks }
+    Summary { models, lambda, values }
 }
 
 impl Summary {
     pub fn get(&self, m: &ModelKey, metric: &str, task: Option<&str>) -> Option<Agg> {
         self.values.get(&(m.clone(), metric.to_string(), task.map(str::to_string))).map(|v| aggregate(v))
     }
-    fn groups(&self) -> Vec<(String, String)> {
-        let mut g: Vec<(String, String)> = self.models.iter().map(|m| (m.task_set.clone(), m.variant.clone())).collect();
+
+    /// The `(task set, variant)` groups a report shows: one per student task set; experts
+    /// alone form groups only when no student was trained.
+    pub fn groups(&self) -> Vec<(String, String)> {
+        let mut g: Vec<(String, String)> =
+            self.models.iter().filter(|m| m.method != "expert").map(|m| (m.task_set.clone(), m.variant.clone())).collect();
+        if g.is_empty() {
+            g = self.models.iter().map(|m| (m.task_set.clone(), m.variant.clone())).collect();
+        }
+        g.sort();
         g.dedup();
         g
+    }
+
+    /// The models of a group, in table order: the experts of its tasks, then its students.
+    pub fn group_models(&self, set: &str, variant: &str) -> Vec<&ModelKey> {
+        let tasks: Vec<&str> = set.split(',').collect();
+        let mut out: Vec<&ModelKey> = tasks
+            .iter()
+            .filter_map(|t| self.models.iter().find(|m| m.method == "expert" && m.variant == variant && m.task_set == *t))
+            .collect();
+        out.extend(self.models.iter().filter(|m| m.method != "expert" && m.variant == variant && m.task_set == set));
+        if out.is_empty() {
+            out.extend(self.models.iter().filter(|m| m.variant == variant && m.task_set == set));
+        }
+        out
     }
 }
 
@@ -126,8 +140,8 @@ struct TableData {
 fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
     let mut out = Vec::new();
     for (set, variant) in s.groups() {
-        let models: Vec<&ModelKey> = s.models.iter().filter(|m| m.task_set == set && m.variant == variant).collect();
-        let tasks = s.tasks.get(&set).cloned().unwrap_or_default();
+        let models = s.group_models(&set, &variant);
+        let tasks: Vec<String> = set.split(',').map(str::to_string).collect();
         let n_of = |m: &ModelKey| s.get(m, "w1_pooled", None).map(|a| a.n).unwrap_or(0);
         let where_ = if variant.is_empty() { format!("tasks {set}") } else { format!("tasks {set}, {variant}") };
         // 1. Pooled metrics.
@@ -139,11 +153,7 @@ fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
             .map(|m| {
                 let mut r = vec![display_name(m), n_of(m).to_string(), fmt_agg(s.get(m, "w1_pooled", None), style)];
                 for t in &tasks {
-                    r.push(if m.method == "expert" && !m.label.contains(&format!("[{t}]")) {
-                        "".into()
-                    } else {
-                        fmt_agg(s.get(m, "w1_task", Some(t)), style)
-                    });
+                    r.push(if m.method == "expert" && m.task_set != *t { String::new() } else { fmt_agg(s.get(m, "w1_task", Some(t)), style) });
                 }
                 r.push(fmt_agg(s.get(m, "mass_error", None), style));
                 r.push(fmt_agg(s.get(m, "between_frac", None), style));
