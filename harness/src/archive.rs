@@ -37,6 +37,12 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), ArchiveError> {
     fs::create_dir_all(dir).map_err(io(dir))?;
     let mut tmp = tempfile::Builder::new().prefix(".tmp-").tempfile_in(dir).map_err(io(dir))?;
     tmp.write_all(bytes).map_err(io(path))?;
+    // Temporary files are private (0600); results are for everyone who may read the folder.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        tmp.as_file().set_permissions(fs::Permissions::from_mode(0o644)).map_err(io(path))?;
+    }
     tmp.as_file().sync_all().map_err(io(path))?;
     tmp.persist(path).map_err(|e| ArchiveError::Io { path: path.to_path_buf(), source: e.error })?;
     Ok(())

@@ -19,7 +19,11 @@ use super::train::Batch;
 
 /// Kernel bandwidths of the multi-kernel MMD on unit-norm features (squared distances lie
 /// in `[0, 4]`).
-pub const MMD_BANDWIDTHS: [f32; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
+pub const MMD_BANDWIDTHS: [f32; 3] = [0.5, 1.0, 2.0];
+
+/// At most this many rows of each task's batch enter its MMD (the MMD's cost grows with the
+/// square of the rows; batch rows are already in random order).
+pub const MMD_ROWS: usize = 64;
 
 /// The common feature block: an alignment layer per expert and one for the student
 /// (`Linear(H, 2h)` + ReLU), a shared extractor (`2h -> h -> h`, ReLU between), and a
@@ -110,7 +114,12 @@ pub fn amalgam_loss<N: VelocityNet>(
         teacher_v.push(vk);
         let common_t = student.block.expert_common(k, fk.clone());
         let common_s = student.block.student_common(Batch::rows(&feats, start, len));
-        let m = mmd2(l2_normalize_rows(common_s), l2_normalize_rows(common_t.clone()), &MMD_BANDWIDTHS);
+        let rows = len.min(MMD_ROWS);
+        let m = mmd2(
+            l2_normalize_rows(common_s.narrow(0, 0, rows)),
+            l2_normalize_rows(common_t.clone().narrow(0, 0, rows)),
+            &MMD_BANDWIDTHS,
+        );
         let r = (student.block.decode(k, common_t) - fk).square().mean();
         mmd = Some(match mmd { None => m, Some(a) => a + m });
         recon = Some(match recon { None => r, Some(a) => a + r });

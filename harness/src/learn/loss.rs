@@ -56,7 +56,8 @@ fn pairwise_sq_dist(x: Tensor<2>, y: Tensor<2>) -> Tensor<2> {
 }
 
 /// Biased estimate of the squared maximum mean discrepancy between the row sets `x` and
-/// `y`, with a sum of Gaussian kernels `exp(-d^2 / (2 s^2))` over `bandwidths` `s`.
+/// `y`, with a sum of Gaussian kernels `exp(-d^2 / (2 s^2))` over `bandwidths` `s`:
+/// `mean k(x, x') + mean k(y, y') - 2 mean k(x, y)`.
 pub fn mmd2(x: Tensor<2>, y: Tensor<2>, bandwidths: &[f32]) -> Tensor<1> {
     let kernel = |d: Tensor<2>| -> Tensor<1> {
         let mut total: Option<Tensor<2>> = None;

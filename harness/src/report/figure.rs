@@ -38,6 +38,8 @@ pub struct Panel {
     pub finals: Vec<f64>,
     /// `(mu, sigma)` of the tasks the model targets.
     pub targets: Vec<(f64, f64)>,
+    /// The x range drawn (shared by the panels of one figure).
+    pub range: (f64, f64),
 }
 
 const PANEL_W: u32 = 620;
@@ -62,8 +64,7 @@ where
     let (main, strip) = rest.split_vertically(h - 30 - 70);
     let (left, mr) = main.split_horizontally((w as f64 * 0.13) as u32);
     let (center, right) = mr.split_horizontally((w as f64 * 0.62) as u32);
-    let lo = *p.xs.first().unwrap_or(&-6.0) - p.bin / 2.0;
-    let hi = *p.xs.last().unwrap_or(&6.0) + p.bin / 2.0;
+    let (lo, hi) = p.range;
 
     // p0 on the left.
     let mut c = ChartBuilder::on(&left)
@@ -135,8 +136,9 @@ where
     c.configure_mesh().disable_mesh().x_labels(3).y_labels(0).x_desc("p1").label_style(("sans-serif", 11)).draw().map_err(e)?;
     let nf = p.finals.len().max(1) as f64;
     let mut hist = vec![0.0; p.xs.len()];
+    let base = p.xs.first().map(|x| x - p.bin / 2.0).unwrap_or(lo);
     for &x in &p.finals {
-        let j = ((x - lo) / p.bin).floor();
+        let j = ((x - base) / p.bin).floor();
         if j >= 0.0 && (j as usize) < hist.len() {
             hist[j as usize] += 1.0 / (nf * p.bin);
         }
@@ -338,11 +340,16 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
     let groups = summary.groups();
     let n_groups = groups.len();
     for (set, variant) in groups {
-        let list: Vec<Panel> = summary
+        let mut list: Vec<Panel> = summary
             .group_models(&set, &variant)
             .into_iter()
             .filter_map(|m| first.get(m).and_then(|(_, cell)| panels.get(cell)).cloned())
             .collect();
+        let lo = list.iter().filter_map(|p| p.xs.first().map(|x| x - p.bin / 2.0)).fold(f64::INFINITY, f64::min);
+        let hi = list.iter().filter_map(|p| p.xs.last().map(|x| x + p.bin / 2.0)).fold(f64::NEG_INFINITY, f64::max);
+        for p in &mut list {
+            p.range = if lo < hi { (lo, hi) } else { (-6.0, 6.0) };
+        }
         if list.is_empty() {
             continue;
         }
