@@ -42,9 +42,9 @@ fn training(c: &mut Criterion) {
     let steps = 50;
     let mut g = c.benchmark_group("toy_train");
     g.throughput(Throughput::Elements(steps as u64));
-    // Baseline: the forward pass alone on the same batches (autodiff device, no backward).
+    // Baseline: the inference forward pass and loss on the same batches (plain device).
     g.bench_function("forward_only_x50", |b| {
-        let model = net(&ad);
+        let model = net(&plain);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let mut batcher = Batcher::new(&data, optim.batch_size);
         b.iter(|| {

@@ -322,15 +322,8 @@ impl Drop for ArchiveLock {
 #[derive(Default)]
 struct Rows {
     // cells
-    c_id: Vec<String>,
-    c_method: Vec<String>,
-    c_label: Vec<String>,
-    c_tasks: Vec<String>,
+    c: Key,
     c_k: Vec<u32>,
-    c_lambda: Vec<Option<f64>>,
-    c_schedule: Vec<Option<String>>,
-    c_seed: Vec<u64>,
-    c_variant: Vec<String>,
     c_status: Vec<String>,
     c_reason: Vec<Option<String>>,
     c_train_s: Vec<Option<f64>>,
@@ -406,16 +399,8 @@ impl Key {
 
 impl Rows {
     fn add(&mut self, cell: &Cell, result: Result<&ToyResult, &str>) {
-        let lambda = cell.method.lambda();
-        self.c_id.push(cell.id.clone());
-        self.c_method.push(cell.method.name().as_str().into());
-        self.c_label.push(cell.method.label());
-        self.c_tasks.push(cell.task_names());
+        self.c.push(cell, 1);
         self.c_k.push(cell.tasks.len() as u32);
-        self.c_lambda.push(lambda.and_then(|l| l.constant()));
-        self.c_schedule.push(lambda.map(|l| l.label()));
-        self.c_seed.push(cell.seed);
-        self.c_variant.push(cell.variant_label.clone());
         self.c_deps.push(cell.deps.join(","));
         self.c_aliases.push(cell.aliases.join(","));
         let r = match result {
@@ -476,16 +461,9 @@ impl Rows {
     }
 
     fn frames(self) -> PolarsResult<Vec<(&'static str, DataFrame)>> {
-        let cells = DataFrame::new_infer_height(vec![
-            Column::new("cell".into(), self.c_id),
-            Column::new("method".into(), self.c_method),
-            Column::new("label".into(), self.c_label),
-            Column::new("task_set".into(), self.c_tasks),
+        let mut c = self.c.columns();
+        c.extend([
             Column::new("k".into(), self.c_k),
-            Column::new("lambda".into(), self.c_lambda),
-            Column::new("schedule".into(), self.c_schedule),
-            Column::new("seed".into(), self.c_seed),
-            Column::new("variant".into(), self.c_variant),
             Column::new("status".into(), self.c_status),
             Column::new("reason".into(), self.c_reason),
             Column::new("train_seconds".into(), self.c_train_s),
@@ -493,7 +471,8 @@ impl Rows {
             Column::new("final_loss".into(), self.c_final_loss),
             Column::new("deps".into(), self.c_deps),
             Column::new("aliases".into(), self.c_aliases),
-        ])?;
+        ]);
+        let cells = DataFrame::new_infer_height(c)?;
         let mut m = self.m.columns();
         m.push(Column::new("task".into(), self.m_task));
         m.push(Column::new("metric".into(), self.m_metric));

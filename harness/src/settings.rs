@@ -263,6 +263,14 @@ mod tests {
     }
 
     #[test]
+    fn readme_documents_every_setting() {
+        let readme = include_str!("../../README.md");
+        for d in SETTINGS {
+            assert!(readme.contains(&format!("`{}`", d.name)), "README's settings table lacks `{}`", d.name);
+        }
+    }
+
+    #[test]
     fn checks_reject_out_of_range() {
         assert!(check(def("batch_size").unwrap(), &Scalar::Int(0)).is_err());
         assert!(check(def("steps").unwrap(), &Scalar::Int(-3)).is_err());
