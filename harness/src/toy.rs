@@ -318,3 +318,70 @@ fn evaluate(cell: &Cell, net: &ToyMlp, conditioned: bool, sampler: &SamplerConfi
         log: Vec::new(),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn plan(text: &str) -> crate::plan::Plan {
+        crate::plan::plan(&crate::spec::parse(text, Path::new("t.yaml")).unwrap())
+    }
+
+    fn metric(r: &ToyResult, name: &str, task: &str) -> f64 {
+        r.metrics.iter().find(|m| m.name == name && m.task.as_deref() == Some(task)).unwrap().value
+    }
+
+    /// The issue's bar: an expert's samples have its target's mean and spread within 0.05.
+    #[test]
+    fn a_default_profile_expert_reaches_its_target() {
+        let p = plan("name: e\nmethods: [expert]\nseeds: [0]\ntasks:\n  - {name: a, mu: -5, sigma: 0.2}\n");
+        let (r, ckpt) = run_cell(&p.cells[0], &[]).unwrap();
+        assert!((metric(&r, "mean", "a") + 5.0).abs() < 0.05, "{:?}", r.metrics);
+        assert!((metric(&r, "std", "a") - 0.2).abs() < 0.05, "{:?}", r.metrics);
+        // The checkpoint loads back into the same network.
+        let net = load_expert(&p.cells[0].full_settings, &ckpt, &Device::flex()).unwrap();
+        assert_eq!(net.feature_dim(), 64);
+    }
+
+    /// Every student method, unconditioned and conditioned on the task id, trains a few
+    /// steps and completes one evaluation.
+    #[test]
+    fn every_method_trains_and_samples_under_both_conditionings() {
+        for condition in ["none", "task_id"] {
+            let p = plan(&format!(
+                "name: c\nprofile: smoke\nmethods: [naive, amalgamation, target, velocity]\nlambda: [0.5]\n\
+                 lambda_schedules: [{{kind: step, before: 1, after: 0, at: 0.5}}]\nseeds: [3]\n\
+                 settings: {{steps: 20, n_data: 64, n_eval: 64, sample_steps: 3, batch_size: 32, condition: {condition}}}\n"
+            ));
+            let mut ckpts: std::collections::BTreeMap<String, Vec<u8>> = Default::default();
+            for cell in &p.cells {
+                let experts: Vec<Vec<u8>> = cell.deps.iter().map(|d| ckpts[d].clone()).collect();
+                let (r, ckpt) = run_cell(cell, &experts).unwrap_or_else(|e| panic!("{}: {e}", cell.method.label()));
+                assert_eq!(r.samples.len(), 64, "{}", cell.method.label());
+                assert!(r.samples.iter().all(|x| x.is_finite()));
+                assert!(r.metrics.iter().any(|m| m.name == "w1_pooled"));
+                let conditioned = condition == "task_id" && !cell.is_expert();
+                assert_eq!(r.sample_task.iter().all(Option::is_some), conditioned, "{}", cell.method.label());
+                let field_tasks: std::collections::BTreeSet<Option<String>> = r.field.iter().map(|f| f.task.clone()).collect();
+                let want = if cell.is_expert() { 1 } else if conditioned { 2 } else { 1 };
+                assert_eq!(field_tasks.len(), want, "{}", cell.method.label());
+                ckpts.insert(cell.id.clone(), ckpt);
+            }
+            assert_eq!(p.cells.len(), 2 + 5);
+        }
+    }
+
+    #[test]
+    fn cells_are_reproducible() {
+        let p = plan("name: r\nprofile: smoke\nmethods: [naive]\nseeds: [1]\nsettings: {steps: 15, n_data: 32, n_eval: 32, sample_steps: 2, batch_size: 16}\n");
+        let (a, ca) = run_cell(&p.cells[0], &[]).unwrap();
+        let (b, cb) = run_cell(&p.cells[0], &[]).unwrap();
+        assert_eq!(a.samples, b.samples);
+        assert_eq!(a.curve, b.curve);
+        // Same weights (the safetensors header's key order may differ between writes).
+        assert_eq!(ca.len(), cb.len());
+        let field = |r: &ToyResult| r.field.iter().map(|f| f.v).collect::<Vec<_>>();
+        assert_eq!(field(&a), field(&b));
+    }
+}
