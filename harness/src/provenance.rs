@@ -3,11 +3,15 @@
 use std::collections::BTreeMap;
 use std::process::Command;
 
-/// `git` revision of the working tree, with `-dirty` when it has uncommitted changes;
-/// `unknown` outside a git checkout.
+/// `git` revision of the checkout this binary was built from (not of the current folder),
+/// with `-dirty` when it has uncommitted changes to tracked files; `unknown` when that
+/// checkout is gone or git is missing.
 pub fn revision() -> String {
+    let source = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
     let out = |args: &[&str]| {
         Command::new("git")
+            .arg("-C")
+            .arg(source)
             .args(args)
             .output()
             .ok()

@@ -443,7 +443,7 @@ fn expand_axes(ctx: &Ctx<'_>, base: &Settings, grid: Option<&Axes>, zip: Option<
             return Err(ctx.at(*loc, format!("setting `{name}` is swept in both `grid` and `zip`; expected it in one")));
         }
     }
-    if let Some((_, loc, first)) = zip.first() {
+    if let Some((_, _, first)) = zip.first() {
         for (name, l, vals) in &zip {
             if vals.len() != first.len() {
                 return Err(ctx.at(
@@ -452,7 +452,6 @@ fn expand_axes(ctx: &Ctx<'_>, base: &Settings, grid: Option<&Axes>, zip: Option<
                 ));
             }
         }
-        let _ = loc;
     }
     let mut points: Vec<BTreeMap<&'static str, Value>> = vec![BTreeMap::new()];
     for (name, _, vals) in &grid {

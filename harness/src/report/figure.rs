@@ -301,22 +301,18 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
         p.times = ts;
         p.xs = xs;
     }
-    // Field: every other grid point; for a task-conditioned student, the first task's field.
-    let mut seen_task: BTreeMap<String, Option<String>> = BTreeMap::new();
-    let mut t_index: BTreeMap<u64, usize> = BTreeMap::new();
-    for &t in &f_t {
-        let n = t_index.len();
-        t_index.entry(t.to_bits()).or_insert(n);
-    }
+    // Field: every other time and position of each cell's grid (rows are t-major); for a
+    // task-conditioned student, the first task's field only.
+    let mut seen: BTreeMap<String, (Option<String>, usize)> = BTreeMap::new();
     for i in 0..field.cell.len() {
         let Some(p) = panels.get_mut(&field.cell[i]) else { continue };
-        let task = seen_task.entry(field.cell[i].clone()).or_insert_with(|| field.task[i].clone());
+        let (task, row) = seen.entry(field.cell[i].clone()).or_insert_with(|| (field.task[i].clone(), 0));
         if *task != field.task[i] {
             continue;
         }
-        // Every other time and position of the grid (row-major: x fastest, odd width).
-        let ti = t_index[&f_t[i].to_bits()];
-        if ti % 2 == 0 && f_t[i] < 1.0 && i % 2 == 0 {
+        let (ti, xi) = (*row / crate::toy::FIELD_X, *row % crate::toy::FIELD_X);
+        *row += 1;
+        if ti % 2 == 0 && xi % 2 == 0 && f_t[i] < 1.0 {
             p.field.push((f_t[i], f_x[i], f_v[i]));
         }
     }
