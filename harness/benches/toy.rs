@@ -59,9 +59,18 @@ fn training(c: &mut Criterion) {
         let cfg = harness::learn::train::OptimConfig { steps, ema_decay: 0.0, ..optim.clone() };
         b.iter(|| {
             let mut rng = ChaCha8Rng::seed_from_u64(3);
-            let out = train(net(&ad), &cfg, &data, &mut rng, &plain, steps, |m: &ToyMlp, b: &Batch| {
-                cfm_loss(m.forward(b.zt.clone(), b.t.clone(), None), b.z0.clone(), b.z1.clone())
-            }, |_, _| {})
+            let out = train(
+                net(&ad),
+                &cfg,
+                &data,
+                &mut rng,
+                &plain,
+                steps,
+                |m: &ToyMlp, b: &Batch| {
+                    cfm_loss(m.forward(b.zt.clone(), b.t.clone(), None), b.z0.clone(), b.z1.clone())
+                },
+                |_, _| {},
+            )
             .unwrap();
             black_box(out.curve);
         })
@@ -77,9 +86,18 @@ fn sampling(c: &mut Criterion) {
     let mut g = c.benchmark_group("toy_sample");
     // Baseline: the same integration of a closed-form field (no network).
     g.bench_function("closed_form_4000x50", |b| {
-        b.iter(|| black_box(integrate(&cfg, x0.clone(), |x, t| x.iter().map(|&x| 5.0 - x * (1.0 - t as f32)).collect(), true)))
+        b.iter(|| {
+            black_box(integrate(
+                &cfg,
+                x0.clone(),
+                |x, t| x.iter().map(|&x| 5.0 - x * (1.0 - t as f32)).collect(),
+                true,
+            ))
+        })
     });
-    g.bench_function("mlp_4000x50", |b| b.iter(|| black_box(sample_flow(&model, &cfg, x0.clone(), 1, None, &plain, true))));
+    g.bench_function("mlp_4000x50", |b| {
+        b.iter(|| black_box(sample_flow(&model, &cfg, x0.clone(), 1, None, &plain, true)))
+    });
     // One network evaluation of the batch, for the per-step cost.
     g.bench_function("mlp_forward_4000", |b| {
         let z = Tensor::<2>::from_data(TensorData::new(x0.clone(), [4000, 1]), &plain);
@@ -90,12 +108,15 @@ fn sampling(c: &mut Criterion) {
 }
 
 fn whole_cell(c: &mut Criterion) {
-    let spec = harness::spec::parse("name: bench\nmethods: [expert]\nseeds: [0]\n", Path::new("bench.yaml")).unwrap();
+    let spec = harness::spec::parse("name: bench\nmethods: [expert]\nseeds: [0]\n", Path::new("bench.yaml"))
+        .unwrap();
     let plan = harness::plan::plan(&spec);
     let cell = plan.cells[0].clone();
     let mut g = c.benchmark_group("toy_cell");
     g.sample_size(10);
-    g.bench_function("expert_default_profile", |b| b.iter(|| black_box(harness::toy::run_cell(&cell, &[]).unwrap())));
+    g.bench_function("expert_default_profile", |b| {
+        b.iter(|| black_box(harness::toy::run_cell(&cell, &[]).unwrap()))
+    });
     g.finish();
 }
 

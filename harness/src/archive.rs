@@ -56,7 +56,8 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ArchiveError> 
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ArchiveError> {
     let bytes = fs::read(path).map_err(io(path))?;
-    serde_json::from_slice(&bytes).map_err(|e| ArchiveError::Invalid { path: path.to_path_buf(), message: e.to_string() })
+    serde_json::from_slice(&bytes)
+        .map_err(|e| ArchiveError::Invalid { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// A failed cell's record.
@@ -214,7 +215,8 @@ impl Archive {
         if !p.is_file() {
             return Err(ArchiveError::Invalid {
                 path: self.root.clone(),
-                message: "not an archive (no manifest.json); expected the output folder of `flowdistill run`".into(),
+                message: "not an archive (no manifest.json); expected the output folder of `flowdistill run`"
+                    .into(),
             });
         }
         read_json(&p)
@@ -242,7 +244,9 @@ impl Archive {
             }
         }
         let mut tables = std::collections::BTreeMap::new();
-        for (name, mut df) in rows.frames().map_err(|source| ArchiveError::Polars { path: self.root.clone(), source })? {
+        for (name, mut df) in
+            rows.frames().map_err(|source| ArchiveError::Polars { path: self.root.clone(), source })?
+        {
             let path = self.table_path(name);
             let mut buf = Cursor::new(Vec::new());
             ParquetWriter::new(&mut buf)
@@ -252,7 +256,11 @@ impl Archive {
             atomic_write(&path, &bytes)?;
             tables.insert(
                 name.to_string(),
-                TableEntry { file: format!("{name}.parquet"), rows: df.height(), blake3: blake3::hash(&bytes).to_hex().to_string() },
+                TableEntry {
+                    file: format!("{name}.parquet"),
+                    rows: df.height(),
+                    blake3: blake3::hash(&bytes).to_hex().to_string(),
+                },
             );
         }
         let manifest = Manifest {
@@ -292,7 +300,11 @@ impl Archive {
                 Ok(bytes) => {
                     let h = blake3::hash(&bytes).to_hex().to_string();
                     if h != entry.blake3 {
-                        problems.push(format!("{}: blake3 {h} does not match the manifest's {}", path.display(), entry.blake3));
+                        problems.push(format!(
+                            "{}: blake3 {h} does not match the manifest's {}",
+                            path.display(),
+                            entry.blake3
+                        ));
                     }
                 }
             }

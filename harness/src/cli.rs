@@ -12,7 +12,11 @@ use crate::engine::{self, RunOptions};
 use crate::{compare, plan, report, spec};
 
 #[derive(Debug, Parser)]
-#[command(name = "flowdistill", version, about = "Sweeps of multi-task CFM distillation: plan, train, evaluate, archive, report.")]
+#[command(
+    name = "flowdistill",
+    version,
+    about = "Sweeps of multi-task CFM distillation: plan, train, evaluate, archive, report."
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -116,8 +120,10 @@ fn dispatch(cli: Cli) -> Result<ExitCode, Failure> {
             }
             let p = plan::plan(&s);
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
-            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            let summary = engine::run(&s, &p, &RunOptions { out: out.clone(), jobs }).map_err(Failure::input)?;
+            let jobs =
+                jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let summary =
+                engine::run(&s, &p, &RunOptions { out: out.clone(), jobs }).map_err(Failure::input)?;
             eprintln!(
                 "{}: {} cells ({} trained, {} already finished, {} failed) in {:.1} s",
                 out.display(),
@@ -172,7 +178,10 @@ fn dispatch(cli: Cli) -> Result<ExitCode, Failure> {
 /// The plan as a table for people.
 pub fn render_plan(p: &plan::Plan) -> String {
     let mut s = format!("spec {}: {} cells\n", p.spec, p.cells.len());
-    s.push_str(&format!("{:<16}  {:<22} {:<10} {:>4}  {:<10} deps\n", "cell", "method", "tasks", "seed", "variant"));
+    s.push_str(&format!(
+        "{:<16}  {:<22} {:<10} {:>4}  {:<10} deps\n",
+        "cell", "method", "tasks", "seed", "variant"
+    ));
     for c in &p.cells {
         let mut method = c.method.label();
         if !c.aliases.is_empty() {

@@ -74,9 +74,11 @@ impl Progress {
         let bar = std::io::stderr().is_terminal().then(|| {
             let b = ProgressBar::new(total as u64);
             b.set_style(
-                ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} cells, ETA {eta} {msg}")
-                    .expect("valid template")
-                    .progress_chars("=> "),
+                ProgressStyle::with_template(
+                    "{elapsed_precise} [{bar:30}] {pos}/{len} cells, ETA {eta} {msg}",
+                )
+                .expect("valid template")
+                .progress_chars("=> "),
             );
             b
         });
@@ -111,9 +113,15 @@ pub fn run(spec: &Spec, plan: &Plan, opts: &RunOptions) -> Result<RunSummary, Ar
     let archive = Archive::new(&opts.out);
     let _lock = archive.lock()?;
     let todo: Vec<&Cell> = plan.cells.iter().filter(|c| !archive.cell(&c.id).is_done()).collect();
-    let mut summary = RunSummary { total: plan.cells.len(), cached: plan.cells.len() - todo.len(), ..Default::default() };
+    let mut summary =
+        RunSummary { total: plan.cells.len(), cached: plan.cells.len() - todo.len(), ..Default::default() };
     if summary.cached > 0 {
-        eprintln!("{} of {} cells already finished in {}; skipping them", summary.cached, summary.total, opts.out.display());
+        eprintln!(
+            "{} of {} cells already finished in {}; skipping them",
+            summary.cached,
+            summary.total,
+            opts.out.display()
+        );
     }
     let progress = Progress::new(todo.len());
     let failures: Mutex<Vec<(String, String, String)>> = Mutex::new(Vec::new());

@@ -131,7 +131,14 @@ struct Builder<'s> {
 }
 
 impl Builder<'_> {
-    fn add(&mut self, method: Method, tasks: Vec<ToyTask>, seed: u64, variant: usize, deps: Vec<String>) -> String {
+    fn add(
+        &mut self,
+        method: Method,
+        tasks: Vec<ToyTask>,
+        seed: u64,
+        variant: usize,
+        deps: Vec<String>,
+    ) -> String {
         let v = &self.spec.variants[variant];
         let settings = v.settings.relevant_to(method.name().as_str());
         let id = cell_id(&HashKey {
@@ -185,7 +192,15 @@ pub fn plan(spec: &Spec) -> Plan {
                 let experts: Vec<String> = if needs_experts {
                     tasks
                         .iter()
-                        .map(|t| b.add(Method::Expert { task: t.name.clone() }, vec![t.clone()], seed, variant, vec![]))
+                        .map(|t| {
+                            b.add(
+                                Method::Expert { task: t.name.clone() },
+                                vec![t.clone()],
+                                seed,
+                                variant,
+                                vec![],
+                            )
+                        })
                         .collect()
                 } else {
                     Vec::new()
@@ -208,7 +223,13 @@ pub fn plan(spec: &Spec) -> Plan {
                                     let id = b.add(Method::Naive, tasks.clone(), seed, variant, vec![]);
                                     b.alias(&id, "velocity[0]".into());
                                 } else {
-                                    b.add(Method::Velocity { lambda: *lambda }, tasks.clone(), seed, variant, experts.clone());
+                                    b.add(
+                                        Method::Velocity { lambda: *lambda },
+                                        tasks.clone(),
+                                        seed,
+                                        variant,
+                                        experts.clone(),
+                                    );
                                 }
                             }
                         }
@@ -217,11 +238,14 @@ pub fn plan(spec: &Spec) -> Plan {
             }
         }
     }
-    if spec.methods.contains(&MethodName::Velocity) && spec.lambdas.iter().any(|l| l.constant() == Some(0.0)) {
+    if spec.methods.contains(&MethodName::Velocity) && spec.lambdas.iter().any(|l| l.constant() == Some(0.0))
+    {
         notes.push("velocity with lambda = 0 is Eq. 4 on the pooled data, i.e. `naive`: it is trained once, as the naive cell".into());
     }
     if needs_experts && !spec.methods.contains(&MethodName::Expert) {
-        notes.push("experts are trained because distillation needs them; their metrics are reported too".into());
+        notes.push(
+            "experts are trained because distillation needs them; their metrics are reported too".into(),
+        );
     }
     // Experts have no deps and were added before their students: the order is topological.
     Plan { spec: spec.name.clone(), learn_version: LEARN_VERSION, cells: b.cells, notes }
@@ -297,8 +321,14 @@ zip:
             assert!(s.deps.iter().all(|d| pos(d) < pos(&s.id)), "deps come first");
         }
         // The K = 2 and K = 3 students of one seed and variant use the same experts of a, b.
-        let k2 = students.iter().find(|c| c.tasks.len() == 2 && c.seed == 0 && c.variant == 0 && c.method == Method::Target).unwrap();
-        let k3 = students.iter().find(|c| c.tasks.len() == 3 && c.seed == 0 && c.variant == 0 && c.method == Method::Target).unwrap();
+        let k2 = students
+            .iter()
+            .find(|c| c.tasks.len() == 2 && c.seed == 0 && c.variant == 0 && c.method == Method::Target)
+            .unwrap();
+        let k3 = students
+            .iter()
+            .find(|c| c.tasks.len() == 3 && c.seed == 0 && c.variant == 0 && c.method == Method::Target)
+            .unwrap();
         assert_eq!(k2.deps[..], k3.deps[..2]);
     }
 
@@ -306,7 +336,11 @@ zip:
     fn ids_cover_exactly_what_a_method_depends_on() {
         let base = "name: h\nmethods: [expert, naive, amalgamation]\nseeds: [0]\n";
         let ids = |extra: &str| -> Vec<(String, String)> {
-            plan(&parse(&format!("{base}{extra}"))).cells.iter().map(|c| (c.method.label(), c.id.clone())).collect()
+            plan(&parse(&format!("{base}{extra}")))
+                .cells
+                .iter()
+                .map(|c| (c.method.label(), c.id.clone()))
+                .collect()
         };
         let a = ids("");
         let ka = ids("settings: {ka_weight: 3.0}\n");
@@ -320,8 +354,11 @@ zip:
         assert_ne!(get(&a, "expert[a]"), get(&lr, "expert[a]"));
         assert_ne!(get(&a, "naive"), get(&lr, "naive"));
         // The spec's name and its other cells do not.
-        let renamed: Vec<(String, String)> =
-            plan(&parse(&base.replace("name: h", "name: other"))).cells.iter().map(|c| (c.method.label(), c.id.clone())).collect();
+        let renamed: Vec<(String, String)> = plan(&parse(&base.replace("name: h", "name: other")))
+            .cells
+            .iter()
+            .map(|c| (c.method.label(), c.id.clone()))
+            .collect();
         assert_eq!(a, renamed);
     }
 

@@ -21,7 +21,8 @@ pub fn revision() -> String {
     match out(&["rev-parse", "HEAD"]) {
         None => "unknown".into(),
         Some(rev) => {
-            let dirty = out(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            let dirty =
+                out(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
             if dirty { format!("{rev}-dirty") } else { rev }
         }
     }

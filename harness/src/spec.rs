@@ -192,7 +192,9 @@ pub fn load(path: &Path) -> Result<Spec, SpecError> {
 pub fn parse(text: &str, path: &Path) -> Result<Spec, SpecError> {
     let ctx = Ctx { file: path };
     if text.lines().all(|l| l.trim().is_empty() || l.trim_start().starts_with('#')) {
-        return Err(ctx.top("the spec is empty; expected a mapping with at least `name`, `methods` and `seeds`"));
+        return Err(
+            ctx.top("the spec is empty; expected a mapping with at least `name`, `methods` and `seeds`")
+        );
     }
     let raw: RawSpec = serde_saphyr::from_str_with_options(text, yaml_options()).map_err(|e| {
         let loc = e.location().unwrap_or(Location::UNKNOWN);
@@ -225,7 +227,9 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
         Some(p) if p.value == "default" => ("default".into(), false),
         Some(p) if p.value == "smoke" => ("smoke".into(), true),
         Some(p) => {
-            return Err(ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value)));
+            return Err(
+                ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value))
+            );
         }
     };
     // tasks
@@ -241,14 +245,21 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
                 if !valid_name(&t.name.value) {
                     return Err(ctx.at(
                         t.name.referenced,
-                        format!("task name {:?} is not valid; expected letters a-z, digits, `_` or `-`", t.name.value),
+                        format!(
+                            "task name {:?} is not valid; expected letters a-z, digits, `_` or `-`",
+                            t.name.value
+                        ),
                     ));
                 }
                 if out.iter().any(|o| o.name == t.name.value) {
-                    return Err(ctx.at(t.name.referenced, format!("task {:?} is defined twice", t.name.value)));
+                    return Err(
+                        ctx.at(t.name.referenced, format!("task {:?} is defined twice", t.name.value))
+                    );
                 }
                 if !t.mu.value.is_finite() {
-                    return Err(ctx.at(t.mu.referenced, format!("mu must be a finite number, got {}", t.mu.value)));
+                    return Err(
+                        ctx.at(t.mu.referenced, format!("mu must be a finite number, got {}", t.mu.value))
+                    );
                 }
                 if !(t.sigma.value.is_finite() && t.sigma.value > 0.0) {
                     return Err(ctx.at(
@@ -268,12 +279,16 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
         }
         (Some(sets), None) => {
             if sets.value.is_empty() {
-                return Err(ctx.at(sets.referenced, "`task_sets` is empty; expected at least one list of task names"));
+                return Err(
+                    ctx.at(sets.referenced, "`task_sets` is empty; expected at least one list of task names")
+                );
             }
             let mut out = Vec::new();
             for set in &sets.value {
                 if set.value.is_empty() {
-                    return Err(ctx.at(set.referenced, "a task set is empty; expected at least one task name"));
+                    return Err(
+                        ctx.at(set.referenced, "a task set is empty; expected at least one task name")
+                    );
                 }
                 let mut ids = Vec::new();
                 for name in &set.value {
@@ -285,7 +300,10 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
                         ));
                     };
                     if ids.contains(&i) {
-                        return Err(ctx.at(name.referenced, format!("task {:?} appears twice in this set", name.value)));
+                        return Err(ctx.at(
+                            name.referenced,
+                            format!("task {:?} appears twice in this set", name.value),
+                        ));
                     }
                     ids.push(i);
                 }
@@ -302,7 +320,11 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
                 if k.value < 1 || k.value as usize > tasks.len() {
                     return Err(ctx.at(
                         k.referenced,
-                        format!("k = {} is out of range; expected 1 to {} (the number of tasks)", k.value, tasks.len()),
+                        format!(
+                            "k = {} is out of range; expected 1 to {} (the number of tasks)",
+                            k.value,
+                            tasks.len()
+                        ),
                     ));
                 }
                 out.push((0..k.value as usize).collect());
@@ -313,14 +335,20 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
     };
     // methods
     if raw.methods.value.is_empty() {
-        return Err(ctx.at(raw.methods.referenced, "`methods` is empty; expected at least one of expert, naive, amalgamation, target, velocity"));
+        return Err(ctx.at(
+            raw.methods.referenced,
+            "`methods` is empty; expected at least one of expert, naive, amalgamation, target, velocity",
+        ));
     }
     let mut methods = Vec::new();
     for m in &raw.methods.value {
         let Some(name) = MethodName::ALL.into_iter().find(|n| n.as_str() == m.value) else {
             return Err(ctx.at(
                 m.referenced,
-                format!("unknown method {:?}; expected one of expert, naive, amalgamation, target, velocity", m.value),
+                format!(
+                    "unknown method {:?}; expected one of expert, naive, amalgamation, target, velocity",
+                    m.value
+                ),
             ));
         };
         if methods.contains(&name) {
@@ -336,7 +364,9 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
         }
         for l in &ls.value {
             if !(0.0..=1.0).contains(&l.value) {
-                return Err(ctx.at(l.referenced, format!("lambda must be a number in [0, 1], got {}", l.value)));
+                return Err(
+                    ctx.at(l.referenced, format!("lambda must be a number in [0, 1], got {}", l.value))
+                );
             }
             let s = LambdaSchedule::Constant { value: l.value };
             if lambdas.contains(&s) {
@@ -347,12 +377,18 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
     }
     if let Some(ss) = &raw.lambda_schedules {
         if ss.value.is_empty() {
-            return Err(ctx.at(ss.referenced, "`lambda_schedules` is empty; expected schedules such as {kind: linear, start: 1, end: 0}"));
+            return Err(ctx.at(
+                ss.referenced,
+                "`lambda_schedules` is empty; expected schedules such as {kind: linear, start: 1, end: 0}",
+            ));
         }
         for s in &ss.value {
             for (what, x) in s.value.parameters() {
                 if !(0.0..=1.0).contains(&x) {
-                    return Err(ctx.at(s.referenced, format!("schedule parameter `{what}` must be in [0, 1], got {x}")));
+                    return Err(ctx.at(
+                        s.referenced,
+                        format!("schedule parameter `{what}` must be in [0, 1], got {x}"),
+                    ));
                 }
             }
             if lambdas.contains(&s.value) {
@@ -366,7 +402,8 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
         lambdas.push(LambdaSchedule::Constant { value: 0.5 });
     }
     if !methods.contains(&MethodName::Velocity) && !lambdas.is_empty() {
-        let loc = raw.lambda.as_ref().map(|l| l.referenced).or(raw.lambda_schedules.as_ref().map(|l| l.referenced));
+        let loc =
+            raw.lambda.as_ref().map(|l| l.referenced).or(raw.lambda_schedules.as_ref().map(|l| l.referenced));
         return Err(ctx.at(loc.unwrap_or(Location::UNKNOWN), "lambda values are given but `velocity` is not among the methods; expected `velocity` in `methods`"));
     }
     // seeds
@@ -416,12 +453,17 @@ fn setting_def(ctx: &Ctx<'_>, key: &str, loc: Location) -> Result<&'static setti
 
 type Axes = BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>;
 
-fn axis_values(ctx: &Ctx<'_>, axes: Option<&Axes>) -> Result<Vec<(&'static str, Location, Vec<Value>)>, SpecError> {
+fn axis_values(
+    ctx: &Ctx<'_>,
+    axes: Option<&Axes>,
+) -> Result<Vec<(&'static str, Location, Vec<Value>)>, SpecError> {
     let mut out = Vec::new();
     for (key, list) in axes.into_iter().flatten() {
         let def = setting_def(ctx, key, list.referenced)?;
         if list.value.is_empty() {
-            return Err(ctx.at(list.referenced, format!("axis `{key}` is empty; expected at least one value")));
+            return Err(
+                ctx.at(list.referenced, format!("axis `{key}` is empty; expected at least one value"))
+            );
         }
         let mut values = Vec::new();
         for v in &list.value {
@@ -434,13 +476,21 @@ fn axis_values(ctx: &Ctx<'_>, axes: Option<&Axes>) -> Result<Vec<(&'static str, 
 
 /// `grid`: the product of its axes; `zip`: its axes side by side (equal lengths); the two
 /// combine as a product.
-fn expand_axes(ctx: &Ctx<'_>, base: &Settings, grid: Option<&Axes>, zip: Option<&Axes>) -> Result<Vec<Variant>, SpecError> {
+fn expand_axes(
+    ctx: &Ctx<'_>,
+    base: &Settings,
+    grid: Option<&Axes>,
+    zip: Option<&Axes>,
+) -> Result<Vec<Variant>, SpecError> {
     let grid = axis_values(ctx, grid)?;
     let zip = axis_values(ctx, zip)?;
     let mut seen = BTreeSet::new();
     for (name, loc, _) in grid.iter().chain(&zip) {
         if !seen.insert(*name) {
-            return Err(ctx.at(*loc, format!("setting `{name}` is swept in both `grid` and `zip`; expected it in one")));
+            return Err(ctx.at(
+                *loc,
+                format!("setting `{name}` is swept in both `grid` and `zip`; expected it in one"),
+            ));
         }
     }
     if let Some((_, _, first)) = zip.first() {
@@ -448,7 +498,11 @@ fn expand_axes(ctx: &Ctx<'_>, base: &Settings, grid: Option<&Axes>, zip: Option<
             if vals.len() != first.len() {
                 return Err(ctx.at(
                     *l,
-                    format!("zip axis `{name}` has {} values but the first has {}; expected equal lengths", vals.len(), first.len()),
+                    format!(
+                        "zip axis `{name}` has {} values but the first has {}; expected equal lengths",
+                        vals.len(),
+                        first.len()
+                    ),
                 ));
             }
         }
@@ -467,9 +521,8 @@ fn expand_axes(ctx: &Ctx<'_>, base: &Settings, grid: Option<&Axes>, zip: Option<
             .collect();
     }
     if let Some((_, _, first)) = zip.first() {
-        let rows: Vec<BTreeMap<&'static str, Value>> = (0..first.len())
-            .map(|i| zip.iter().map(|(name, _, vals)| (*name, vals[i])).collect())
-            .collect();
+        let rows: Vec<BTreeMap<&'static str, Value>> =
+            (0..first.len()).map(|i| zip.iter().map(|(name, _, vals)| (*name, vals[i])).collect()).collect();
         points = points
             .into_iter()
             .flat_map(|p| {

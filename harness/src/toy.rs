@@ -127,6 +127,11 @@ fn cond_row(conditioned: bool, k: usize, n: usize) -> Vec<f32> {
     r
 }
 
+/// Eq. 4 on a batch: what experts, naive and target distillation minimise.
+fn cfm_objective(m: &ToyMlp, b: &Batch) -> Tensor<1> {
+    cfm_loss(m.forward(b.zt.clone(), b.t.clone(), b.cond.clone()), b.z0.clone(), b.z1.clone())
+}
+
 fn step_line(step: usize, loss: f64) -> String {
     format!("step {step:>6} loss {loss:.5}")
 }
@@ -153,7 +158,8 @@ pub fn run_cell(cell: &Cell, experts: &[Vec<u8>]) -> Result<(ToyResult, Vec<u8>)
             data.push(i, &[x], &c);
         }
     }
-    let teachers: Vec<ToyMlp> = experts.iter().map(|b| load_expert(s, b, &plain)).collect::<Result<_, _>>()?;
+    let teachers: Vec<ToyMlp> =
+        experts.iter().map(|b| load_expert(s, b, &plain)).collect::<Result<_, _>>()?;
     if teachers.len() != cell.deps.len() {
         return Err(format!("expected {} expert checkpoints, got {}", cell.deps.len(), teachers.len()));
     }
@@ -164,19 +170,30 @@ pub fn run_cell(cell: &Cell, experts: &[Vec<u8>]) -> Result<(ToyResult, Vec<u8>)
     let started = Instant::now();
     let net = net_config(s, d_cond).init(&mut init_rng, &ad);
     let trained: Trained<ToyMlp> = match &cell.method {
-        Method::Expert { .. } | Method::Naive => train(net, &optim, &data, &mut train_rng, &plain, log_every, |m: &ToyMlp, b: &Batch| {
-            cfm_loss(m.forward(b.zt.clone(), b.t.clone(), b.cond.clone()), b.z0.clone(), b.z1.clone())
-        }, |st, l| log.push(step_line(st, l)))
-        .map_err(|e| e.to_string())?,
+        Method::Expert { .. } | Method::Naive => {
+            train(net, &optim, &data, &mut train_rng, &plain, log_every, cfm_objective, |st, l| {
+                log.push(step_line(st, l))
+            })
+            .map_err(|e| e.to_string())?
+        }
         Method::Velocity { lambda } => {
             let lambda = *lambda;
-            train(net, &optim, &data, &mut train_rng, &plain, log_every, |m: &ToyMlp, b: &Batch| {
-                let vt = teacher_velocity(&teachers, b);
-                let lam: Vec<f32> = b.t_values.iter().map(|&t| lambda.at(t as f64) as f32).collect();
-                let lam = Tensor::<2>::from_data(TensorData::new(lam, [b.t_values.len(), 1]), &plain);
-                let v = m.forward(b.zt.clone(), b.t.clone(), b.cond.clone());
-                combined_loss(v, b.z0.clone(), b.z1.clone(), vt, lam)
-            }, |st, l| log.push(step_line(st, l)))
+            train(
+                net,
+                &optim,
+                &data,
+                &mut train_rng,
+                &plain,
+                log_every,
+                |m: &ToyMlp, b: &Batch| {
+                    let vt = teacher_velocity(&teachers, b);
+                    let lam: Vec<f32> = b.t_values.iter().map(|&t| lambda.at(t as f64) as f32).collect();
+                    let lam = Tensor::<2>::from_data(TensorData::new(lam, [b.t_values.len(), 1]), &plain);
+                    let v = m.forward(b.zt.clone(), b.t.clone(), b.cond.clone());
+                    combined_loss(v, b.z0.clone(), b.z1.clone(), vt, lam)
+                },
+                |st, l| log.push(step_line(st, l)),
+            )
             .map_err(|e| e.to_string())?
         }
         Method::Target => {
@@ -193,21 +210,33 @@ pub fn run_cell(cell: &Cell, experts: &[Vec<u8>]) -> Result<(ToyResult, Vec<u8>)
                     extra.push(i, &[x], &c);
                 }
             }
-            log.push(format!("target distillation: {} expert samples added to {} examples", extra.len(), data.len()));
+            log.push(format!(
+                "target distillation: {} expert samples added to {} examples",
+                extra.len(),
+                data.len()
+            ));
             data.extend(&extra);
-            train(net, &optim, &data, &mut train_rng, &plain, log_every, |m: &ToyMlp, b: &Batch| {
-                cfm_loss(m.forward(b.zt.clone(), b.t.clone(), b.cond.clone()), b.z0.clone(), b.z1.clone())
-            }, |st, l| log.push(step_line(st, l)))
+            train(net, &optim, &data, &mut train_rng, &plain, log_every, cfm_objective, |st, l| {
+                log.push(step_line(st, l))
+            })
             .map_err(|e| e.to_string())?
         }
         Method::Amalgamation => {
             let dims: Vec<usize> = teachers.iter().map(|t| t.feature_dim()).collect();
-            let block = CommonFeatureBlock::new(&mut init_rng, net.feature_dim(), &dims, s.count("ka_hidden"), &ad);
+            let block =
+                CommonFeatureBlock::new(&mut init_rng, net.feature_dim(), &dims, s.count("ka_hidden"), &ad);
             let student = AmalgamStudent { net, block };
             let w = s.number("ka_weight");
-            let t = train(student, &optim, &data, &mut train_rng, &plain, log_every, |m: &AmalgamStudent<ToyMlp>, b: &Batch| {
-                amalgam_loss(m, &teachers, b).total(w)
-            }, |st, l| log.push(step_line(st, l)))
+            let t = train(
+                student,
+                &optim,
+                &data,
+                &mut train_rng,
+                &plain,
+                log_every,
+                |m: &AmalgamStudent<ToyMlp>, b: &Batch| amalgam_loss(m, &teachers, b).total(w),
+                |st, l| log.push(step_line(st, l)),
+            )
             .map_err(|e| e.to_string())?;
             Trained { model: t.model.net, curve: t.curve }
         }
@@ -224,7 +253,13 @@ pub fn run_cell(cell: &Cell, experts: &[Vec<u8>]) -> Result<(ToyResult, Vec<u8>)
 }
 
 /// Samples `net` and measures the samples against the cell's tasks.
-fn evaluate(cell: &Cell, net: &ToyMlp, conditioned: bool, sampler: &SamplerConfig, device: &Device) -> ToyResult {
+fn evaluate(
+    cell: &Cell,
+    net: &ToyMlp,
+    conditioned: bool,
+    sampler: &SamplerConfig,
+    device: &Device,
+) -> ToyResult {
     let s = &cell.full_settings;
     let n = s.count("n_eval");
     let k = cell.tasks.len();
@@ -357,14 +392,22 @@ mod tests {
             let mut ckpts: std::collections::BTreeMap<String, Vec<u8>> = Default::default();
             for cell in &p.cells {
                 let experts: Vec<Vec<u8>> = cell.deps.iter().map(|d| ckpts[d].clone()).collect();
-                let (r, ckpt) = run_cell(cell, &experts).unwrap_or_else(|e| panic!("{}: {e}", cell.method.label()));
+                let (r, ckpt) =
+                    run_cell(cell, &experts).unwrap_or_else(|e| panic!("{}: {e}", cell.method.label()));
                 assert_eq!(r.samples.len(), 64, "{}", cell.method.label());
                 assert!(r.samples.iter().all(|x| x.is_finite()));
                 assert!(r.metrics.iter().any(|m| m.name == "w1_pooled"));
                 let conditioned = condition == "task_id" && !cell.is_expert();
                 assert_eq!(r.sample_task.iter().all(Option::is_some), conditioned, "{}", cell.method.label());
-                let field_tasks: std::collections::BTreeSet<Option<String>> = r.field.iter().map(|f| f.task.clone()).collect();
-                let want = if cell.is_expert() { 1 } else if conditioned { 2 } else { 1 };
+                let field_tasks: std::collections::BTreeSet<Option<String>> =
+                    r.field.iter().map(|f| f.task.clone()).collect();
+                let want = if cell.is_expert() {
+                    1
+                } else if conditioned {
+                    2
+                } else {
+                    1
+                };
                 assert_eq!(field_tasks.len(), want, "{}", cell.method.label());
                 ckpts.insert(cell.id.clone(), ckpt);
             }
@@ -374,7 +417,9 @@ mod tests {
 
     #[test]
     fn cells_are_reproducible() {
-        let p = plan("name: r\nprofile: smoke\nmethods: [naive]\nseeds: [1]\nsettings: {steps: 15, n_data: 32, n_eval: 32, sample_steps: 2, batch_size: 16}\n");
+        let p = plan(
+            "name: r\nprofile: smoke\nmethods: [naive]\nseeds: [1]\nsettings: {steps: 15, n_data: 32, n_eval: 32, sample_steps: 2, batch_size: 16}\n",
+        );
         let (a, ca) = run_cell(&p.cells[0], &[]).unwrap();
         let (b, cb) = run_cell(&p.cells[0], &[]).unwrap();
         assert_eq!(a.samples, b.samples);

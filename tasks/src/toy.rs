@@ -108,11 +108,7 @@ pub fn nearest_mode(x: f64, tasks: &[ToyTask]) -> usize {
 fn mean_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len() as f64;
     let mean = xs.iter().sum::<f64>() / n;
-    let var = if xs.len() > 1 {
-        xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
+    let var = if xs.len() > 1 { xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
     (mean, var.sqrt())
 }
 
@@ -143,9 +139,7 @@ pub fn evaluate(samples: &[f32], tasks: &[ToyTask]) -> Vec<Metric> {
     let between = xs
         .iter()
         .filter(|&&x| {
-            x > lo
-                && x < hi
-                && tasks.iter().all(|t| (x - t.mu).abs() > MODE_RADIUS_SIGMAS * t.sigma)
+            x > lo && x < hi && tasks.iter().all(|t| (x - t.mu).abs() > MODE_RADIUS_SIGMAS * t.sigma)
         })
         .count() as f64;
 

@@ -45,7 +45,12 @@ fn not_a_mapping() {
 #[test]
 fn unknown_key() {
     check_rejected("unknown key", "name: x\nmethods: [naive]\nseeds: [0]\nlambdas: [0.5]\n", 4, "lambdas");
-    check_rejected("unknown setting", "name: x\nmethods: [naive]\nseeds: [0]\nsettings:\n  stepz: 3\n", 5, "unknown setting `stepz`");
+    check_rejected(
+        "unknown setting",
+        "name: x\nmethods: [naive]\nseeds: [0]\nsettings:\n  stepz: 3\n",
+        5,
+        "unknown setting `stepz`",
+    );
 }
 
 #[test]
@@ -72,7 +77,12 @@ fn alias_bomb() {
 #[test]
 fn lambda_out_of_range_or_nan() {
     let head = "name: x\nmethods: [velocity]\nseeds: [0]\n";
-    check_rejected("lambda > 1", &format!("{head}lambda: [0.5, 1.5]\n"), 4, "lambda must be a number in [0, 1], got 1.5");
+    check_rejected(
+        "lambda > 1",
+        &format!("{head}lambda: [0.5, 1.5]\n"),
+        4,
+        "lambda must be a number in [0, 1], got 1.5",
+    );
     check_rejected("lambda < 0", &format!("{head}lambda: [-0.1]\n"), 4, "[0, 1]");
     check_rejected("lambda NaN", &format!("{head}lambda: [.nan]\n"), 4, "NaN");
     check_rejected(
@@ -85,33 +95,73 @@ fn lambda_out_of_range_or_nan() {
 
 #[test]
 fn unknown_method() {
-    check_rejected("unknown method", "name: x\nmethods: [naive, distill]\nseeds: [0]\n", 2, "unknown method \"distill\"");
+    check_rejected(
+        "unknown method",
+        "name: x\nmethods: [naive, distill]\nseeds: [0]\n",
+        2,
+        "unknown method \"distill\"",
+    );
 }
 
 #[test]
 fn empty_axis() {
     check_rejected("empty methods", "name: x\nmethods: []\nseeds: [0]\n", 2, "`methods` is empty");
     check_rejected("empty seeds", "name: x\nmethods: [naive]\nseeds: []\n", 3, "`seeds` is empty");
-    check_rejected("empty grid axis", &format!("name: x\n{OK_TAIL}grid:\n  lr: []\n"), 5, "axis `lr` is empty");
-    check_rejected("empty lambda", "name: x\nmethods: [velocity]\nseeds: [0]\nlambda: []\n", 4, "`lambda` is empty");
+    check_rejected(
+        "empty grid axis",
+        &format!("name: x\n{OK_TAIL}grid:\n  lr: []\n"),
+        5,
+        "axis `lr` is empty",
+    );
+    check_rejected(
+        "empty lambda",
+        "name: x\nmethods: [velocity]\nseeds: [0]\nlambda: []\n",
+        4,
+        "`lambda` is empty",
+    );
 }
 
 #[test]
 fn negative_seed_or_count() {
-    check_rejected("negative seed", "name: x\nmethods: [naive]\nseeds: [0, -1]\n", 3, "seed must be an integer >= 0, got -1");
-    check_rejected("negative steps", &format!("name: x\n{OK_TAIL}settings:\n  steps: -5\n"), 5, "`steps` must be an integer >= 1, got -5");
+    check_rejected(
+        "negative seed",
+        "name: x\nmethods: [naive]\nseeds: [0, -1]\n",
+        3,
+        "seed must be an integer >= 0, got -1",
+    );
+    check_rejected(
+        "negative steps",
+        &format!("name: x\n{OK_TAIL}settings:\n  steps: -5\n"),
+        5,
+        "`steps` must be an integer >= 1, got -5",
+    );
     check_rejected("negative k", &format!("name: x\n{OK_TAIL}k: [-2]\n"), 4, "k = -2");
 }
 
 #[test]
 fn zero_batch() {
-    check_rejected("zero batch", &format!("name: x\n{OK_TAIL}settings:\n  batch_size: 0\n"), 5, "`batch_size` must be an integer >= 1, got 0");
-    check_rejected("zero batch in grid", &format!("name: x\n{OK_TAIL}grid:\n  batch_size: [32, 0]\n"), 5, "got 0");
+    check_rejected(
+        "zero batch",
+        &format!("name: x\n{OK_TAIL}settings:\n  batch_size: 0\n"),
+        5,
+        "`batch_size` must be an integer >= 1, got 0",
+    );
+    check_rejected(
+        "zero batch in grid",
+        &format!("name: x\n{OK_TAIL}grid:\n  batch_size: [32, 0]\n"),
+        5,
+        "got 0",
+    );
 }
 
 #[test]
 fn bad_names() {
-    check_rejected("spec name", &format!("name: Toy Run\n{OK_TAIL}"), 1, "spec name \"Toy Run\" is not valid");
+    check_rejected(
+        "spec name",
+        &format!("name: Toy Run\n{OK_TAIL}"),
+        1,
+        "spec name \"Toy Run\" is not valid",
+    );
     check_rejected(
         "task name",
         &format!("name: x\n{OK_TAIL}tasks:\n  - {{name: TaskA, mu: 1, sigma: 0.2}}\n"),

@@ -4,7 +4,8 @@ use std::time::{Duration, Instant};
 
 use crate::support::*;
 
-const ALL: &str = "methods: [expert, naive, amalgamation, target, velocity]\nlambda: [0, 0.5, 1]\nseeds: [0]\n";
+const ALL: &str =
+    "methods: [expert, naive, amalgamation, target, velocity]\nlambda: [0, 0.5, 1]\nseeds: [0]\n";
 
 fn trained_count(err: &str) -> usize {
     // "...: 7 cells (7 trained, 0 already finished, 0 failed) in 0.8 s"
@@ -19,7 +20,14 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
     let o = sb.run(&["run", "spec.yaml", "--out", "arch", "--jobs", "2"]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(trained_count(&stderr(&o)), 7, "{}", stderr(&o));
-    for t in ["manifest.json", "cells.parquet", "metrics.parquet", "toy_field.parquet", "toy_samples.parquet", "toy_density.parquet"] {
+    for t in [
+        "manifest.json",
+        "cells.parquet",
+        "metrics.parquet",
+        "toy_field.parquet",
+        "toy_samples.parquet",
+        "toy_density.parquet",
+    ] {
         assert!(sb.path("arch").join(t).is_file(), "missing {t}");
     }
     // The report goes to reports/<archive name>/.
@@ -27,7 +35,15 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
         assert!(sb.path("reports/arch").join(f).is_file(), "missing report file {f}");
     }
     let md = std::fs::read_to_string(sb.path("reports/arch/metrics.md")).unwrap();
-    for name in ["Expert (a)", "Expert (b)", "Naive multi-task", "Amalgamation", "Target distillation", "Velocity λ=0.5", "Velocity λ=1"] {
+    for name in [
+        "Expert (a)",
+        "Expert (b)",
+        "Naive multi-task",
+        "Amalgamation",
+        "Target distillation",
+        "Velocity λ=0.5",
+        "Velocity λ=1",
+    ] {
         assert!(md.contains(name), "{name} missing from\n{md}");
     }
     let tex = std::fs::read_to_string(sb.path("reports/arch/metrics.tex")).unwrap();
@@ -53,7 +69,10 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
     assert!(c.status.success(), "{}", stderr(&c));
     let text = stdout(&c);
     assert!(text.contains("0 only in A, 0 only in B"), "{text}");
-    assert!(text.lines().filter(|l| l.contains("w1_pooled")).all(|l| l.trim_end().ends_with("+0.00000")), "{text}");
+    assert!(
+        text.lines().filter(|l| l.contains("w1_pooled")).all(|l| l.trim_end().ends_with("+0.00000")),
+        "{text}"
+    );
 
     // Tampering is caught.
     std::fs::write(sb.path("arch/metrics.parquet"), b"not parquet").unwrap();
@@ -118,14 +137,21 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_archive() {
         assert!(line.trim_end().ends_with("+0.00000") || line.trim_end().ends_with("-0.00000"), "{line}");
     }
     // No temporary file survived.
-    assert!(files_under(&sb.path("arch")).iter().all(|p| !p.file_name().unwrap().to_string_lossy().starts_with(".tmp-")));
+    assert!(
+        files_under(&sb.path("arch")).iter().all(|p| !p
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .starts_with(".tmp-"))
+    );
 }
 
 #[test]
 fn a_diverging_cell_fails_alone_and_the_run_says_which() {
     let sb = Sandbox::new();
     // lr = 1000 makes AdamW blow the loss past the threshold; lr = 0.003 trains normally.
-    let extra = "methods: [naive]\nseeds: [0]\ngrid:\n  lr: [0.003, 1000.0]\n  divergence_threshold: [1000]\n";
+    let extra =
+        "methods: [naive]\nseeds: [0]\ngrid:\n  lr: [0.003, 1000.0]\n  divergence_threshold: [1000]\n";
     sb.write("spec.yaml", &tiny_spec("fail", extra).replace("steps: 40", "steps: 300"));
     let o = sb.run(&["run", "spec.yaml", "--out", "arch"]);
     let err = stderr(&o);

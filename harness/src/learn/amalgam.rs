@@ -8,9 +8,9 @@
 
 use burn::module::Module;
 use burn::nn::Linear;
+use burn::tensor::Device;
 use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
-use burn::tensor::Device;
 use rand::Rng;
 
 use super::loss::{distill_loss, l2_normalize_rows, mmd2};
@@ -121,8 +121,14 @@ pub fn amalgam_loss<N: VelocityNet>(
             &MMD_BANDWIDTHS,
         );
         let r = (student.block.decode(k, common_t) - fk).square().mean();
-        mmd = Some(match mmd { None => m, Some(a) => a + m });
-        recon = Some(match recon { None => r, Some(a) => a + r });
+        mmd = Some(match mmd {
+            None => m,
+            Some(a) => a + m,
+        });
+        recon = Some(match recon {
+            None => r,
+            Some(a) => a + r,
+        });
     }
     let n = batch.segments.len() as f64;
     AmalgamLoss {

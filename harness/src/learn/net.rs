@@ -16,12 +16,8 @@ use rand::Rng;
 /// `cond` is `[B, C]` or `None` (unconditioned). Returns the velocity `[B, D]` and the
 /// features of the last hidden layer `[B, H]` (where knowledge amalgamation attaches).
 pub trait VelocityNet: Module + Clone + Send + std::fmt::Debug {
-    fn forward_features(
-        &self,
-        z: Tensor<2>,
-        t: Tensor<2>,
-        cond: Option<Tensor<2>>,
-    ) -> (Tensor<2>, Tensor<2>);
+    fn forward_features(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>)
+    -> (Tensor<2>, Tensor<2>);
 
     fn forward(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
         self.forward_features(z, t, cond).0
@@ -33,12 +29,7 @@ pub trait VelocityNet: Module + Clone + Send + std::fmt::Debug {
 
 /// A `Linear` layer initialised like PyTorch's default (uniform in `+-1/sqrt(d_in)` for
 /// weights and biases), from `rng`.
-pub fn seeded_linear<R: Rng + ?Sized>(
-    rng: &mut R,
-    d_in: usize,
-    d_out: usize,
-    device: &Device,
-) -> Linear {
+pub fn seeded_linear<R: Rng + ?Sized>(rng: &mut R, d_in: usize, d_out: usize, device: &Device) -> Linear {
     let bound = 1.0 / (d_in as f32).sqrt();
     let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
     let w = draw(d_in * d_out);

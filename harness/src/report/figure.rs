@@ -73,9 +73,17 @@ where
         .y_label_area_size(38)
         .build_cartesian_2d(0.0..0.45f64, lo..hi)
         .map_err(e)?;
-    c.configure_mesh().disable_mesh().x_labels(2).y_labels(7).x_desc("p0").label_style(("sans-serif", 11)).draw().map_err(e)?;
+    c.configure_mesh()
+        .disable_mesh()
+        .x_labels(2)
+        .y_labels(7)
+        .x_desc("p0")
+        .label_style(("sans-serif", 11))
+        .draw()
+        .map_err(e)?;
     let n = 200;
-    let curve: Vec<(f64, f64)> = (0..=n).map(|i| lo + (hi - lo) * i as f64 / n as f64).map(|x| (normal_pdf(x, 0.0, 1.0), x)).collect();
+    let curve: Vec<(f64, f64)> =
+        (0..=n).map(|i| lo + (hi - lo) * i as f64 / n as f64).map(|x| (normal_pdf(x, 0.0, 1.0), x)).collect();
     c.draw_series(LineSeries::new(curve, BLUE.stroke_width(2))).map_err(e)?;
 
     // The heatmap, field and trajectories.
@@ -85,7 +93,14 @@ where
         .x_label_area_size(30)
         .build_cartesian_2d(0.0..1.0f64, lo..hi)
         .map_err(e)?;
-    c.configure_mesh().disable_mesh().x_labels(6).y_labels(0).x_desc("t").label_style(("sans-serif", 11)).draw().map_err(e)?;
+    c.configure_mesh()
+        .disable_mesh()
+        .x_labels(6)
+        .y_labels(0)
+        .x_desc("t")
+        .label_style(("sans-serif", 11))
+        .draw()
+        .map_err(e)?;
     let max = p.density.iter().flatten().cloned().fold(0.0, f64::max).max(1e-12);
     let background = ViridisRGB::get_color(0.0f64);
     c.draw_series(std::iter::once(Rectangle::new([(0.0, lo), (1.0, hi)], background.filled()))).map_err(e)?;
@@ -118,22 +133,40 @@ where
             let (bx, by) = (-(ux * c - uy * s) * 4.0, -(ux * s + uy * c) * 4.0);
             (tip.0 + bx / sx, tip.1 + by / sy)
         };
-        c.draw_series(std::iter::once(PathElement::new(vec![(t, x), tip], arrow.stroke_width(1)))).map_err(e)?;
-        c.draw_series(std::iter::once(PathElement::new(vec![back(0.5), tip, back(-0.5)], arrow.stroke_width(1)))).map_err(e)?;
+        c.draw_series(std::iter::once(PathElement::new(vec![(t, x), tip], arrow.stroke_width(1))))
+            .map_err(e)?;
+        c.draw_series(std::iter::once(PathElement::new(
+            vec![back(0.5), tip, back(-0.5)],
+            arrow.stroke_width(1),
+        )))
+        .map_err(e)?;
     }
     for traj in &p.trajectories {
-        c.draw_series(LineSeries::new(traj.iter().copied(), RGBColor(255, 140, 0).stroke_width(1))).map_err(e)?;
+        c.draw_series(LineSeries::new(traj.iter().copied(), RGBColor(255, 140, 0).stroke_width(1)))
+            .map_err(e)?;
     }
 
     // p1 on the right: the samples' histogram and the target density.
-    let xmax = p.targets.iter().map(|&(_, s)| 1.0 / (s * (2.0 * std::f64::consts::PI).sqrt() * p.targets.len() as f64)).fold(0.4, f64::max) * 1.15;
+    let xmax = p
+        .targets
+        .iter()
+        .map(|&(_, s)| 1.0 / (s * (2.0 * std::f64::consts::PI).sqrt() * p.targets.len() as f64))
+        .fold(0.4, f64::max)
+        * 1.15;
     let mut c = ChartBuilder::on(&right)
         .margin_top(5)
         .margin_right(10)
         .x_label_area_size(30)
         .build_cartesian_2d(0.0..xmax, lo..hi)
         .map_err(e)?;
-    c.configure_mesh().disable_mesh().x_labels(3).y_labels(0).x_desc("p1").label_style(("sans-serif", 11)).draw().map_err(e)?;
+    c.configure_mesh()
+        .disable_mesh()
+        .x_labels(3)
+        .y_labels(0)
+        .x_desc("p1")
+        .label_style(("sans-serif", 11))
+        .draw()
+        .map_err(e)?;
     let nf = p.finals.len().max(1) as f64;
     let mut hist = vec![0.0; p.xs.len()];
     let base = p.xs.first().map(|x| x - p.bin / 2.0).unwrap_or(lo);
@@ -144,7 +177,10 @@ where
         }
     }
     c.draw_series(p.xs.iter().zip(&hist).filter(|(_, v)| **v > 0.0).map(|(&x, &v)| {
-        Rectangle::new([(0.0, x - p.bin / 2.0), (v.min(xmax), x + p.bin / 2.0)], RGBColor(90, 90, 200).mix(0.6).filled())
+        Rectangle::new(
+            [(0.0, x - p.bin / 2.0), (v.min(xmax), x + p.bin / 2.0)],
+            RGBColor(90, 90, 200).mix(0.6).filled(),
+        )
     }))
     .map_err(e)?;
     let k = p.targets.len().max(1) as f64;
@@ -163,21 +199,35 @@ where
         .x_label_area_size(22)
         .build_cartesian_2d(lo..hi, 0.0..1.0f64)
         .map_err(e)?;
-    c.configure_mesh().disable_mesh().x_labels(7).y_labels(0).x_desc("final samples x").label_style(("sans-serif", 10)).draw().map_err(e)?;
+    c.configure_mesh()
+        .disable_mesh()
+        .x_labels(7)
+        .y_labels(0)
+        .x_desc("final samples x")
+        .label_style(("sans-serif", 10))
+        .draw()
+        .map_err(e)?;
     let step = (p.finals.len() / 1500).max(1);
-    c.draw_series(p.finals.iter().enumerate().step_by(step).filter(|(_, x)| **x > lo && **x < hi).map(|(i, &x)| {
-        let jitter = ((i as u64).wrapping_mul(2654435761) % 1000) as f64 / 1000.0;
-        Circle::new((x, 0.1 + 0.8 * jitter), 1, RGBColor(40, 40, 160).mix(0.5).filled())
-    }))
+    c.draw_series(p.finals.iter().enumerate().step_by(step).filter(|(_, x)| **x > lo && **x < hi).map(
+        |(i, &x)| {
+            let jitter = ((i as u64).wrapping_mul(2654435761) % 1000) as f64 / 1000.0;
+            Circle::new((x, 0.1 + 0.8 * jitter), 1, RGBColor(40, 40, 160).mix(0.5).filled())
+        },
+    ))
     .map_err(e)?;
     for &(m, _) in &p.targets {
-        c.draw_series(std::iter::once(PathElement::new(vec![(m, 0.0), (m, 1.0)], RED.stroke_width(1)))).map_err(e)?;
+        c.draw_series(std::iter::once(PathElement::new(vec![(m, 0.0), (m, 1.0)], RED.stroke_width(1))))
+            .map_err(e)?;
     }
     Ok(())
 }
 
 /// Draws `panels` in a grid onto `root`.
-pub fn draw<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, caption: &str, panels: &[Panel]) -> Result<(), String>
+pub fn draw<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    caption: &str,
+    panels: &[Panel],
+) -> Result<(), String>
 where
     DB::ErrorType: 'static,
 {
@@ -241,7 +291,11 @@ fn targets_by_cell(manifest: &Manifest) -> BTreeMap<String, Vec<(f64, f64)>> {
 
 /// The figures of an archive: one per (task set, variant), each model's first seed.
 /// Returns `(file name, bytes)`.
-pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) -> Result<Vec<(String, Vec<u8>)>, ArchiveError> {
+pub fn toy_figures(
+    archive: &Archive,
+    manifest: &Manifest,
+    summary: &Summary,
+) -> Result<Vec<(String, Vec<u8>)>, ArchiveError> {
     let targets = targets_by_cell(manifest);
     let dens = frame::table(archive, "toy_density")?;
     let d_t = frame::table_floats(archive, &dens, "toy_density", "t")?;
@@ -297,7 +351,10 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
         xs.sort_by(f64::total_cmp);
         let p = panels.get_mut(&cell).expect("panel exists");
         p.bin = if xs.len() > 1 { xs[1] - xs[0] } else { 1.0 };
-        p.density = ts.iter().map(|t| xs.iter().map(|x| *vals.get(&(t.to_bits(), x.to_bits())).unwrap_or(&0.0)).collect()).collect();
+        p.density = ts
+            .iter()
+            .map(|t| xs.iter().map(|x| *vals.get(&(t.to_bits(), x.to_bits())).unwrap_or(&0.0)).collect())
+            .collect();
         p.times = ts;
         p.xs = xs;
     }
@@ -322,7 +379,9 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
         let Some(p) = panels.get_mut(&samples.cell[i]) else { continue };
         match s_kind[i].as_deref() {
             Some("final") => p.finals.push(s_x[i]),
-            Some("trajectory") => trajs.entry((samples.cell[i].clone(), s_traj[i] as u64)).or_default().push((s_t[i], s_x[i])),
+            Some("trajectory") => {
+                trajs.entry((samples.cell[i].clone(), s_traj[i] as u64)).or_default().push((s_t[i], s_x[i]))
+            }
             _ => {}
         }
     }
@@ -341,8 +400,12 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
             .into_iter()
             .filter_map(|m| first.get(m).and_then(|(_, cell)| panels.get(cell)).cloned())
             .collect();
-        let lo = list.iter().filter_map(|p| p.xs.first().map(|x| x - p.bin / 2.0)).fold(f64::INFINITY, f64::min);
-        let hi = list.iter().filter_map(|p| p.xs.last().map(|x| x + p.bin / 2.0)).fold(f64::NEG_INFINITY, f64::max);
+        let lo =
+            list.iter().filter_map(|p| p.xs.first().map(|x| x - p.bin / 2.0)).fold(f64::INFINITY, f64::min);
+        let hi = list
+            .iter()
+            .filter_map(|p| p.xs.last().map(|x| x + p.bin / 2.0))
+            .fold(f64::NEG_INFINITY, f64::max);
         for p in &mut list {
             p.range = if lo < hi { (lo, hi) } else { (-6.0, 6.0) };
         }
@@ -353,11 +416,15 @@ pub fn toy_figures(archive: &Archive, manifest: &Manifest, summary: &Summary) ->
         if !variant.is_empty() {
             caption.push_str(&format!(", {variant}"));
         }
-        let (png, svg) = render(&caption, &list).map_err(|message| ArchiveError::Invalid { path: archive.root.clone(), message })?;
+        let (png, svg) = render(&caption, &list)
+            .map_err(|message| ArchiveError::Invalid { path: archive.root.clone(), message })?;
         let stem = if n_groups == 1 {
             "toy_figure".to_string()
         } else {
-            let slug: String = format!("{set}-{variant}").chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+            let slug: String = format!("{set}-{variant}")
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' })
+                .collect();
             format!("toy_figure-{}", slug.trim_end_matches('-'))
         };
         out.push((format!("{stem}.png"), png));

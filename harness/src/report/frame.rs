@@ -113,12 +113,22 @@ pub fn table(archive: &Archive, name: &str) -> Result<Table, ArchiveError> {
     read().map_err(polars_err(archive, name))
 }
 
-pub fn table_floats(archive: &Archive, t: &Table, name: &str, column: &str) -> Result<Vec<f64>, ArchiveError> {
+pub fn table_floats(
+    archive: &Archive,
+    t: &Table,
+    name: &str,
+    column: &str,
+) -> Result<Vec<f64>, ArchiveError> {
     floats(&t.df, column)
         .map(|v| v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
         .map_err(polars_err(archive, name))
 }
 
-pub fn table_strs(archive: &Archive, t: &Table, name: &str, column: &str) -> Result<Vec<Option<String>>, ArchiveError> {
+pub fn table_strs(
+    archive: &Archive,
+    t: &Table,
+    name: &str,
+    column: &str,
+) -> Result<Vec<Option<String>>, ArchiveError> {
     strs(&t.df, column).map_err(polars_err(archive, name))
 }

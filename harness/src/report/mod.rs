@@ -88,8 +88,12 @@ impl Summary {
     /// The `(task set, variant)` groups a report shows: one per student task set; experts
     /// alone form groups only when no student was trained.
     pub fn groups(&self) -> Vec<(String, String)> {
-        let mut g: Vec<(String, String)> =
-            self.models.iter().filter(|m| m.method != "expert").map(|m| (m.task_set.clone(), m.variant.clone())).collect();
+        let mut g: Vec<(String, String)> = self
+            .models
+            .iter()
+            .filter(|m| m.method != "expert")
+            .map(|m| (m.task_set.clone(), m.variant.clone()))
+            .collect();
         if g.is_empty() {
             g = self.models.iter().map(|m| (m.task_set.clone(), m.variant.clone())).collect();
         }
@@ -103,9 +107,13 @@ impl Summary {
         let tasks: Vec<&str> = set.split(',').collect();
         let mut out: Vec<&ModelKey> = tasks
             .iter()
-            .filter_map(|t| self.models.iter().find(|m| m.method == "expert" && m.variant == variant && m.task_set == *t))
+            .filter_map(|t| {
+                self.models.iter().find(|m| m.method == "expert" && m.variant == variant && m.task_set == *t)
+            })
             .collect();
-        out.extend(self.models.iter().filter(|m| m.method != "expert" && m.variant == variant && m.task_set == set));
+        out.extend(
+            self.models.iter().filter(|m| m.method != "expert" && m.variant == variant && m.task_set == set),
+        );
         if out.is_empty() {
             out.extend(self.models.iter().filter(|m| m.variant == variant && m.task_set == set));
         }
@@ -143,7 +151,8 @@ fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
         let models = s.group_models(&set, &variant);
         let tasks: Vec<String> = set.split(',').map(str::to_string).collect();
         let n_of = |m: &ModelKey| s.get(m, "w1_pooled", None).map(|a| a.n).unwrap_or(0);
-        let where_ = if variant.is_empty() { format!("tasks {set}") } else { format!("tasks {set}, {variant}") };
+        let where_ =
+            if variant.is_empty() { format!("tasks {set}") } else { format!("tasks {set}, {variant}") };
         // 1. Pooled metrics.
         let mut header = vec!["model".to_string(), "n".into(), "W1 pooled".into()];
         header.extend(tasks.iter().map(|t| format!("W1 {t}")));
@@ -151,9 +160,14 @@ fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
         let rows = models
             .iter()
             .map(|m| {
-                let mut r = vec![display_name(m), n_of(m).to_string(), fmt_agg(s.get(m, "w1_pooled", None), style)];
+                let mut r =
+                    vec![display_name(m), n_of(m).to_string(), fmt_agg(s.get(m, "w1_pooled", None), style)];
                 for t in &tasks {
-                    r.push(if m.method == "expert" && m.task_set != *t { String::new() } else { fmt_agg(s.get(m, "w1_task", Some(t)), style) });
+                    r.push(if m.method == "expert" && m.task_set != *t {
+                        String::new()
+                    } else {
+                        fmt_agg(s.get(m, "w1_task", Some(t)), style)
+                    });
                 }
                 r.push(fmt_agg(s.get(m, "mass_error", None), style));
                 r.push(fmt_agg(s.get(m, "between_frac", None), style));
@@ -206,7 +220,11 @@ fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
                     r
                 })
                 .collect();
-            out.push(TableData { caption: format!("Sensitivity to λ ({where_}); λ=0 is the naive model."), header, rows });
+            out.push(TableData {
+                caption: format!("Sensitivity to λ ({where_}); λ=0 is the naive model."),
+                header,
+                rows,
+            });
         }
     }
     out
@@ -241,9 +259,13 @@ fn latex(tables: &[TableData]) -> String {
         s.push_str("\\begin{table}[t]\n\\centering\n");
         s.push_str(&format!("\\caption{{{}}}\n\\footnotesize\n", latex_escape(&t.caption)));
         s.push_str(&format!("\\begin{{tabular}}{{l{}}}\n\\toprule\n", "c".repeat(t.header.len() - 1)));
-        s.push_str(&format!("{} \\\\\n\\midrule\n", t.header.iter().map(|h| latex_escape(h)).collect::<Vec<_>>().join(" & ")));
+        s.push_str(&format!(
+            "{} \\\\\n\\midrule\n",
+            t.header.iter().map(|h| latex_escape(h)).collect::<Vec<_>>().join(" & ")
+        ));
         for r in &t.rows {
-            let cells: Vec<String> = r.iter().map(|c| if c.starts_with('$') { c.clone() } else { latex_escape(c) }).collect();
+            let cells: Vec<String> =
+                r.iter().map(|c| if c.starts_with('$') { c.clone() } else { latex_escape(c) }).collect();
             s.push_str(&format!("{} \\\\\n", cells.join(" & ")));
         }
         s.push_str("\\bottomrule\n\\end{tabular}\n\\end{table}\n\n");
@@ -256,7 +278,8 @@ fn csv_field(s: &str) -> String {
 }
 
 fn csv(s: &Summary) -> String {
-    let mut out = String::from("task_set,variant,method,label,lambda,metric,task,n,mean,ci95_low,ci95_high\n");
+    let mut out =
+        String::from("task_set,variant,method,label,lambda,metric,task,n,mean,ci95_low,ci95_high\n");
     for m in &s.models {
         for ((mk, metric, task), vals) in s.values.range((m.clone(), String::new(), None)..) {
             if mk != m {
