@@ -108,6 +108,7 @@ impl Variant {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(clippy::type_complexity)] // the shape of the YAML, spans included
 struct RawSpec {
     name: Spanned<String>,
     #[serde(default)]
@@ -119,7 +120,7 @@ struct RawSpec {
     #[serde(default)]
     tasks: Option<Spanned<Vec<Spanned<RawToyTask>>>>,
     #[serde(default)]
-    task_sets: Option<Spanned<Vec<Spanned<Vec<Spanned<String>>>>>>,
+    task_sets: Option<Spanned<Vec<Spanned<Vec<Spanned<String>>>>>>, // [[a, b], ...]
     #[serde(default)]
     k: Option<Spanned<Vec<Spanned<i64>>>>,
     methods: Spanned<Vec<Spanned<String>>>,
@@ -453,10 +454,10 @@ fn setting_def(ctx: &Ctx<'_>, key: &str, loc: Location) -> Result<&'static setti
 
 type Axes = BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>;
 
-fn axis_values(
-    ctx: &Ctx<'_>,
-    axes: Option<&Axes>,
-) -> Result<Vec<(&'static str, Location, Vec<Value>)>, SpecError> {
+/// A validated axis: the setting, where its list is, its values.
+type Axis = (&'static str, Location, Vec<Value>);
+
+fn axis_values(ctx: &Ctx<'_>, axes: Option<&Axes>) -> Result<Vec<Axis>, SpecError> {
     let mut out = Vec::new();
     for (key, list) in axes.into_iter().flatten() {
         let def = setting_def(ctx, key, list.referenced)?;

@@ -180,7 +180,7 @@ mod tests {
     #[test]
     fn quantile_of_one_gaussian_is_its_inverse_cdf() {
         let t = ToyTask::new("a", 2.0, 0.5);
-        assert!((mixture_quantile(&[t.clone()], 0.5) - 2.0).abs() < 1e-9);
+        assert!((mixture_quantile(std::slice::from_ref(&t), 0.5) - 2.0).abs() < 1e-9);
         // The mixture code path with two equal components is the same distribution.
         let q = mixture_quantile(&[t.clone(), t.clone()], 0.975);
         assert!((q - (2.0 + 0.5 * 1.959964)).abs() < 1e-4, "{q}");
@@ -191,7 +191,7 @@ mod tests {
         let t = ToyTask::new("a", -5.0, 0.2);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let xs = t.sample(4000, &mut rng);
-        assert!(w1_to_mixture(&xs, &[t.clone()]) < 0.02);
+        assert!(w1_to_mixture(&xs, std::slice::from_ref(&t)) < 0.02);
         let shifted: Vec<f32> = xs.iter().map(|x| x + 1.0).collect();
         let w = w1_to_mixture(&shifted, &[t]);
         assert!((w - 1.0).abs() < 0.02, "{w}");

@@ -186,6 +186,7 @@ pub struct Trained<M> {
 /// `model` lives on the autodiff device; batches are built on `plain` (the same backend
 /// without autodiff), so teachers run without a graph. Returns the model moved to the plain
 /// device (`valid()`).
+#[allow(clippy::too_many_arguments)] // each is a different concern; a struct would only rename them
 pub fn train<M, L>(
     model: M,
     cfg: &OptimConfig,
@@ -324,9 +325,7 @@ mod tests {
         assert_eq!(draw(5).1, z1);
         assert_eq!(segs.iter().map(|s| s.2).sum::<usize>(), 7);
         for &(task, start, len) in &segs {
-            for row in start..start + len {
-                assert_eq!(z1[row] as usize % 3, task);
-            }
+            assert!(z1[start..start + len].iter().all(|&x| x as usize % 3 == task));
         }
     }
 }

@@ -332,7 +332,9 @@ pub fn toy_figures(
         );
     }
     // Density grid.
-    let mut grid: BTreeMap<String, (Vec<f64>, Vec<f64>, BTreeMap<(u64, u64), f64>)> = BTreeMap::new();
+    // Per cell: times, positions and the density at (t, x) (keyed by their bits).
+    type Grid = (Vec<f64>, Vec<f64>, BTreeMap<(u64, u64), f64>);
+    let mut grid: BTreeMap<String, Grid> = BTreeMap::new();
     for i in 0..dens.cell.len() {
         if !panels.contains_key(&dens.cell[i]) {
             continue;
