@@ -115,7 +115,7 @@ fn whole_cell(c: &mut Criterion) {
     let mut g = c.benchmark_group("toy_cell");
     g.sample_size(10);
     g.bench_function("expert_default_profile", |b| {
-        b.iter(|| black_box(harness::toy::run_cell(&cell, &[]).unwrap()))
+        b.iter(|| black_box(harness::toy::run_cell(&cell, &[], None).unwrap()))
     });
     g.finish();
 }

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::plan::{Cell, Plan};
 use crate::spec::Spec;
-use crate::toy::ToyResult;
+use crate::toy::{ToyResult, TrainedModel};
 
 /// Errors of the archive, with the path involved.
 #[derive(Debug, thiserror::Error)]
@@ -173,6 +173,26 @@ impl Archive {
     }
     pub fn cell(&self, id: &str) -> CellDir {
         CellDir(self.root.join("cells").join(id))
+    }
+    /// `models/<train id>.safetensors` and `.json`: trained weights shared by the cells
+    /// that differ only in how they are evaluated. The JSON is written last.
+    fn model_paths(&self, train_id: &str) -> (PathBuf, PathBuf) {
+        let dir = self.root.join("models");
+        (dir.join(format!("{train_id}.safetensors")), dir.join(format!("{train_id}.json")))
+    }
+    pub fn read_model(&self, train_id: &str) -> Result<Option<TrainedModel>, ArchiveError> {
+        let (weights, meta) = self.model_paths(train_id);
+        if !(weights.is_file() && meta.is_file()) {
+            return Ok(None);
+        }
+        let mut m: TrainedModel = read_json(&meta)?;
+        m.checkpoint = fs::read(&weights).map_err(io(&weights))?;
+        Ok(Some(m))
+    }
+    pub fn write_model(&self, train_id: &str, m: &TrainedModel) -> Result<(), ArchiveError> {
+        let (weights, meta) = self.model_paths(train_id);
+        atomic_write(&weights, &m.checkpoint)?;
+        write_json(&meta, m)
     }
     pub fn manifest_path(&self) -> PathBuf {
         self.root.join("manifest.json")

@@ -125,10 +125,11 @@ fn dispatch(cli: Cli) -> Result<ExitCode, Failure> {
             let summary =
                 engine::run(&s, &p, &RunOptions { out: out.clone(), jobs }).map_err(Failure::input)?;
             eprintln!(
-                "{}: {} cells ({} trained, {} already finished, {} failed) in {:.1} s",
+                "{}: {} cells ({} trained, {} evaluated with reused weights, {} already finished, {} failed) in {:.1} s",
                 out.display(),
                 summary.total,
                 summary.trained,
+                summary.reused,
                 summary.cached,
                 summary.failed.len(),
                 summary.seconds

@@ -34,6 +34,8 @@ pub struct RunSummary {
     pub total: usize,
     pub cached: usize,
     pub trained: usize,
+    /// Cells evaluated with weights an earlier cell had trained (same training id).
+    pub reused: usize,
     /// `(cell label, cell id, reason)`.
     pub failed: Vec<(String, String, String)>,
     pub seconds: f64,
@@ -92,7 +94,7 @@ impl Progress {
             Some(b) => {
                 b.inc(1);
                 b.set_message(describe(cell));
-                if outcome != "ok" {
+                if outcome != "ok" && outcome != "reused" {
                     b.println(line);
                 }
             }
@@ -126,6 +128,7 @@ pub fn run(spec: &Spec, plan: &Plan, opts: &RunOptions) -> Result<RunSummary, Ar
     let progress = Progress::new(todo.len());
     let failures: Mutex<Vec<(String, String, String)>> = Mutex::new(Vec::new());
     let disk_error: Mutex<Option<ArchiveError>> = Mutex::new(None);
+    let reused = Mutex::new(0usize);
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.jobs.max(1))
         .thread_name(|i| format!("cell-{i}"))
@@ -140,7 +143,11 @@ pub fn run(spec: &Spec, plan: &Plan, opts: &RunOptions) -> Result<RunSummary, Ar
                 let dir = archive.cell(&cell.id);
                 let outcome = run_one(&archive, cell);
                 let label = match outcome {
-                    Ok(()) => "ok",
+                    Ok(false) => "ok",
+                    Ok(true) => {
+                        *reused.lock().expect("lock") += 1;
+                        "reused"
+                    }
                     Err(Outcome::Failed(reason)) => {
                         let _ = dir.fail(&reason);
                         failures.lock().expect("lock").push((describe(cell), cell.id.clone(), reason));
@@ -161,7 +168,8 @@ pub fn run(spec: &Spec, plan: &Plan, opts: &RunOptions) -> Result<RunSummary, Ar
     }
     progress.end();
     summary.failed = failures.into_inner().expect("lock");
-    summary.trained = todo.len() - summary.failed.len();
+    summary.reused = reused.into_inner().expect("lock");
+    summary.trained = todo.len() - summary.failed.len() - summary.reused;
     archive.write_tables(spec, plan)?;
     summary.seconds = started.elapsed().as_secs_f64();
     Ok(summary)
@@ -172,19 +180,28 @@ enum Outcome {
     Disk(ArchiveError),
 }
 
-fn run_one(archive: &Archive, cell: &Cell) -> Result<(), Outcome> {
+/// Runs one cell; `Ok(true)` when it reused weights trained for its training id.
+fn run_one(archive: &Archive, cell: &Cell) -> Result<bool, Outcome> {
     let dir = archive.cell(&cell.id);
+    let stored = archive.read_model(&cell.train_id).map_err(Outcome::Disk)?;
     let mut experts = Vec::with_capacity(cell.deps.len());
-    for dep in &cell.deps {
-        let d = archive.cell(dep);
-        if !d.is_done() {
-            return Err(Outcome::Failed(format!("its expert {dep} failed")));
+    if stored.is_none() {
+        for dep in &cell.deps {
+            let d = archive.cell(dep);
+            if !d.is_done() {
+                return Err(Outcome::Failed(format!("its expert {dep} failed")));
+            }
+            experts.push(d.read_checkpoint().map_err(Outcome::Disk)?);
         }
-        experts.push(d.read_checkpoint().map_err(Outcome::Disk)?);
     }
     dir.begin(cell).map_err(Outcome::Disk)?;
-    let (result, checkpoint) = isolate(|| crate::toy::run_cell(cell, &experts)).map_err(Outcome::Failed)?;
-    dir.finish(&result, &checkpoint).map_err(Outcome::Disk)
+    let (result, trained) =
+        isolate(|| crate::toy::run_cell(cell, &experts, stored.as_ref())).map_err(Outcome::Failed)?;
+    if stored.is_none() {
+        archive.write_model(&cell.train_id, &trained).map_err(Outcome::Disk)?;
+    }
+    dir.finish(&result, &trained.checkpoint).map_err(Outcome::Disk)?;
+    Ok(stored.is_some())
 }
 
 #[cfg(test)]
@@ -222,16 +239,22 @@ mod tests {
         let student = plan.cells.iter().find(|c| !c.deps.is_empty()).unwrap();
         let dir_s = archive.cell(&student.id);
         std::fs::remove_file(dir_s.result_path()).unwrap();
+        std::fs::remove_file(opts.out.join("models").join(format!("{}.json", student.train_id))).unwrap();
         std::fs::write(dir_s.0.join(".tmp-half-written"), b"partial").unwrap();
         std::fs::write(opts.out.join(".lock"), b"999999999\n").unwrap();
         let before = std::fs::read(archive.cell(&plan.cells[0].id).checkpoint_path()).unwrap();
         let second = run(&spec, &plan, &opts).unwrap();
-        assert_eq!((second.trained, second.cached), (1, 2));
+        assert_eq!((second.trained, second.reused, second.cached), (1, 0, 2));
         assert!(dir_s.is_done());
         assert!(!dir_s.0.join(".tmp-half-written").exists());
         // The experts were not trained again.
         assert_eq!(before, std::fs::read(archive.cell(&plan.cells[0].id).checkpoint_path()).unwrap());
         assert!(archive.verify().unwrap().is_empty());
+        // A crash after its weights were stored: the cell is only evaluated again.
+        std::fs::remove_file(dir_s.result_path()).unwrap();
+        let third = run(&spec, &plan, &opts).unwrap();
+        assert_eq!((third.trained, third.reused, third.cached), (0, 1, 2));
+        assert!(dir_s.is_done());
     }
 
     #[test]

@@ -77,6 +77,10 @@ pub struct Cell {
     pub settings: BTreeMap<&'static str, Value>,
     /// Ids of the expert cells this one needs, in task order.
     pub deps: Vec<String>,
+    /// Hash of what the trained weights depend on (the id less the evaluation-only
+    /// settings, with the experts' training ids for their ids): cells that differ only in
+    /// how they are evaluated share one trained model.
+    pub train_id: String,
     /// Other names this cell answers to (e.g. `velocity[0]`, which is `naive`).
     pub aliases: Vec<String>,
     #[serde(skip)]
@@ -119,7 +123,21 @@ struct HashKey<'a> {
     deps: &'a [String],
 }
 
-fn cell_id(key: &HashKey<'_>) -> String {
+/// What a cell's trained weights depend on.
+#[derive(Serialize)]
+struct TrainKey<'a> {
+    version: &'static str,
+    purpose: &'static str,
+    suite: Suite,
+    #[serde(flatten)]
+    method: &'a Method,
+    tasks: &'a [ToyTask],
+    seed: u64,
+    settings: &'a BTreeMap<&'static str, Value>,
+    deps: &'a [String],
+}
+
+fn cell_id<K: Serialize>(key: &K) -> String {
     let json = serde_json::to_vec(key).expect("hash keys serialise");
     blake3::hash(&json).to_hex()[..16].to_string()
 }
@@ -141,6 +159,18 @@ impl Builder<'_> {
     ) -> String {
         let v = &self.spec.variants[variant];
         let settings = v.settings.relevant_to(method.name().as_str());
+        let dep_trains: Vec<String> =
+            deps.iter().map(|d| self.cells[self.index[d]].train_id.clone()).collect();
+        let train_id = cell_id(&TrainKey {
+            version: LEARN_VERSION,
+            purpose: "train",
+            suite: self.spec.suite,
+            method: &method,
+            tasks: &tasks,
+            seed,
+            settings: &v.settings.training_of(method.name().as_str()),
+            deps: &dep_trains,
+        });
         let id = cell_id(&HashKey {
             version: LEARN_VERSION,
             suite: self.spec.suite,
@@ -162,6 +192,7 @@ impl Builder<'_> {
                 variant_label: v.label(),
                 settings,
                 deps,
+                train_id,
                 aliases: Vec::new(),
                 full_settings: v.settings.clone(),
             });
@@ -360,6 +391,24 @@ zip:
             .map(|c| (c.method.label(), c.id.clone()))
             .collect();
         assert_eq!(a, renamed);
+    }
+
+    #[test]
+    fn evaluation_settings_change_ids_but_not_training_ids() {
+        let base = "name: t\nmethods: [expert, naive, target, velocity]\nseeds: [0]\n";
+        let cells = |extra: &str| -> Vec<Cell> { plan(&parse(&format!("{base}{extra}"))).cells };
+        let (a, b) = (cells(""), cells("settings: {sample_steps: 8, n_eval: 100}\n"));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.method, y.method);
+            assert_ne!(x.id, y.id, "{}: results differ", x.method.label());
+            // Target distillation samples its experts while it trains; nobody else does.
+            assert_eq!(x.train_id == y.train_id, x.method != Method::Target, "{}", x.method.label());
+        }
+        let c = cells("settings: {n_eval: 100}\n");
+        assert!(a.iter().zip(&c).all(|(x, y)| x.train_id == y.train_id));
+        let d = cells("settings: {lr: 0.01}\n");
+        assert!(a.iter().zip(&d).all(|(x, y)| x.train_id != y.train_id));
     }
 
     #[test]

@@ -56,6 +56,10 @@ pub enum Scope {
     Shared,
     /// Only the students of these methods (spec names).
     Students(&'static [&'static str]),
+    /// Evaluation of every model, and the training of these methods (target distillation
+    /// samples its experts while it trains). A change retrains nobody else: the trained
+    /// weights are reused and only evaluated again.
+    Eval { trains: &'static [&'static str] },
 }
 
 /// One setting.
@@ -88,7 +92,8 @@ const fn unit_open() -> Kind {
     Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: true }
 }
 
-use Scope::{Shared, Students};
+use Scope::{Eval, Shared, Students};
+const SAMPLER: Scope = Eval { trains: &["target"] };
 const ALL_STUDENTS: Scope = Students(&["naive", "amalgamation", "target", "velocity"]);
 use Value::{Bool as B, Float as F, Int as I, Str as S};
 
@@ -110,10 +115,10 @@ pub const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "time_dim", kind: Kind::Count { min: 2 }, scope: Shared, smoke: I(16), default: I(16), doc: "width of the sinusoidal time embedding" },
     SettingDef { name: "time_scale", kind: positive(1e4), scope: Shared, smoke: F(20.0), default: F(20.0), doc: "t is multiplied by this before the embedding (PFP: 20)" },
     SettingDef { name: "n_data", kind: POS, scope: Shared, smoke: I(500), default: I(2000), doc: "training examples per task" },
-    SettingDef { name: "n_eval", kind: Kind::Count { min: 2 }, scope: Shared, smoke: I(1000), default: I(4000), doc: "samples drawn to evaluate a model" },
-    SettingDef { name: "solver", kind: Kind::Choice(&["euler", "midpoint", "rk4"]), scope: Shared, smoke: S("euler"), default: S("euler"), doc: "ODE solver" },
-    SettingDef { name: "time_grid", kind: Kind::Choice(&["uniform", "exp"]), scope: Shared, smoke: S("exp"), default: S("exp"), doc: "step placement (exp: PFP's dt ~ exp(-4t))" },
-    SettingDef { name: "sample_steps", kind: POS, scope: Shared, smoke: I(20), default: I(50), doc: "ODE steps per sample (PFP: 50)" },
+    SettingDef { name: "n_eval", kind: Kind::Count { min: 2 }, scope: Eval { trains: &[] }, smoke: I(1000), default: I(4000), doc: "samples drawn to evaluate a model" },
+    SettingDef { name: "solver", kind: Kind::Choice(&["euler", "midpoint", "rk4"]), scope: SAMPLER, smoke: S("euler"), default: S("euler"), doc: "ODE solver" },
+    SettingDef { name: "time_grid", kind: Kind::Choice(&["uniform", "exp"]), scope: SAMPLER, smoke: S("exp"), default: S("exp"), doc: "step placement (exp: PFP's dt ~ exp(-4t))" },
+    SettingDef { name: "sample_steps", kind: POS, scope: SAMPLER, smoke: I(20), default: I(50), doc: "ODE steps per sample (PFP: 50)" },
     SettingDef { name: "divergence_threshold", kind: positive(f64::MAX), scope: Shared, smoke: F(1e6), default: F(1e6), doc: "a loss above this fails the cell as diverged" },
     SettingDef { name: "condition", kind: Kind::Choice(&["none", "task_id"]), scope: ALL_STUDENTS, smoke: S("none"), default: S("none"), doc: "students' conditioning (paper: none)" },
     SettingDef { name: "target_samples_per_state", kind: POS, scope: Students(&["target"]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
@@ -176,18 +181,25 @@ impl Settings {
         Settings(SETTINGS.iter().map(|d| (d.name, if smoke { d.smoke } else { d.default })).collect())
     }
 
-    /// The settings a model trained by `method` (a spec name) depends on, for its hash.
+    /// The settings the result of a `method` cell (a spec name) depends on: its id's.
     pub fn relevant_to(&self, method: &str) -> BTreeMap<&'static str, Value> {
-        self.0
-            .iter()
-            .filter(|(k, _)| {
-                def(k).is_some_and(|d| match d.scope {
-                    Scope::Shared => true,
-                    Scope::Students(methods) => methods.contains(&method),
-                })
-            })
-            .map(|(k, v)| (*k, *v))
-            .collect()
+        self.select(|scope| match scope {
+            Scope::Shared | Scope::Eval { .. } => true,
+            Scope::Students(methods) => methods.contains(&method),
+        })
+    }
+
+    /// The settings the trained weights of a `method` cell depend on: its training id's.
+    /// (Evaluation-only settings are left out, so their sweeps reuse the weights.)
+    pub fn training_of(&self, method: &str) -> BTreeMap<&'static str, Value> {
+        self.select(|scope| match scope {
+            Scope::Shared => true,
+            Scope::Students(methods) | Scope::Eval { trains: methods } => methods.contains(&method),
+        })
+    }
+
+    fn select(&self, keep: impl Fn(Scope) -> bool) -> BTreeMap<&'static str, Value> {
+        self.0.iter().filter(|(k, _)| def(k).is_some_and(|d| keep(d.scope))).map(|(k, v)| (*k, *v)).collect()
     }
 
     fn get(&self, name: &str) -> Value {

@@ -106,15 +106,30 @@ pub fn checkpoint_bytes<M: Module + ModuleSnapshot>(model: &M) -> Result<Vec<u8>
     store.get_bytes().map_err(|e| format!("cannot serialise the checkpoint: {e}"))
 }
 
-/// Rebuilds an expert from its checkpoint. Experts are unconditioned.
-pub fn load_expert(settings: &Settings, bytes: &[u8], device: &Device) -> Result<ToyMlp, String> {
-    let mut net = net_config(settings, 0).init(&mut ChaCha8Rng::seed_from_u64(0), device);
+/// Rebuilds a net (conditioning width `d_cond`) from its checkpoint.
+pub fn load_net(settings: &Settings, bytes: &[u8], d_cond: usize, device: &Device) -> Result<ToyMlp, String> {
+    let mut net = net_config(settings, d_cond).init(&mut ChaCha8Rng::seed_from_u64(0), device);
     let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec()));
-    let applied = net.load_from(&mut store).map_err(|e| format!("cannot load the expert checkpoint: {e}"))?;
+    let applied = net.load_from(&mut store).map_err(|e| format!("cannot load the checkpoint: {e}"))?;
     if !applied.errors.is_empty() || !applied.missing.is_empty() {
-        return Err(format!("the expert checkpoint does not fit the network: {applied:?}"));
+        return Err(format!("the checkpoint does not fit the network: {applied:?}"));
     }
     Ok(net)
+}
+
+/// Rebuilds an expert from its checkpoint. Experts are unconditioned.
+pub fn load_expert(settings: &Settings, bytes: &[u8], device: &Device) -> Result<ToyMlp, String> {
+    load_net(settings, bytes, 0, device)
+}
+
+/// A trained model as the archive keeps it under the cell's training id: its weights, its
+/// loss curve and how long it trained.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainedModel {
+    #[serde(skip)]
+    pub checkpoint: Vec<u8>,
+    pub curve: Vec<(usize, f64)>,
+    pub train_seconds: f64,
 }
 
 /// The conditioning row for task `k` of `n` (one-hot), or empty when unconditioned.
@@ -136,18 +151,60 @@ fn step_line(step: usize, loss: f64) -> String {
     format!("step {step:>6} loss {loss:.5}")
 }
 
-/// Trains and evaluates `cell`; returns its result and its trained net's checkpoint.
-/// `experts` holds the checkpoints of `cell.deps`, in order.
-pub fn run_cell(cell: &Cell, experts: &[Vec<u8>]) -> Result<(ToyResult, Vec<u8>), String> {
+/// Whether `cell`'s students see the task id, and the conditioning width.
+fn conditioning(cell: &Cell) -> (bool, usize) {
+    let conditioned = !cell.is_expert() && cell.full_settings.choice("condition") == "task_id";
+    (conditioned, if conditioned { cell.tasks.len() } else { 0 })
+}
+
+/// Trains (or, given the model already trained for its training id, reloads) and evaluates
+/// `cell`; returns its result and its trained model. `experts` holds the checkpoints of
+/// `cell.deps`, in order; they are needed only for training.
+pub fn run_cell(
+    cell: &Cell,
+    experts: &[Vec<u8>],
+    trained: Option<&TrainedModel>,
+) -> Result<(ToyResult, TrainedModel), String> {
+    let plain = Device::flex();
+    let (conditioned, d_cond) = conditioning(cell);
+    let mut log = Vec::new();
+    let (model, curve, train_seconds) = match trained {
+        Some(m) => {
+            log.push(format!(
+                "weights reused from training {} (trained in {:.2} s)",
+                cell.train_id, m.train_seconds
+            ));
+            (load_net(&cell.full_settings, &m.checkpoint, d_cond, &plain)?, m.curve.clone(), m.train_seconds)
+        }
+        None => {
+            let started = Instant::now();
+            let t = train_cell(cell, experts, &mut log)?;
+            (t.model, t.curve, started.elapsed().as_secs_f64())
+        }
+    };
+    let started = Instant::now();
+    let mut result = evaluate(cell, &model, conditioned, &cell.full_settings.sampler(), &plain);
+    result.curve = curve.clone();
+    result.train_seconds = train_seconds;
+    result.eval_seconds = started.elapsed().as_secs_f64();
+    log.push(format!("trained in {train_seconds:.2} s, evaluated in {:.2} s", result.eval_seconds));
+    result.log = log;
+    let checkpoint = match trained {
+        Some(m) => m.checkpoint.clone(),
+        None => checkpoint_bytes(&model)?,
+    };
+    Ok((result, TrainedModel { checkpoint, curve, train_seconds }))
+}
+
+/// Trains `cell`'s method; training notes go to `log`.
+fn train_cell(cell: &Cell, experts: &[Vec<u8>], log: &mut Vec<String>) -> Result<Trained<ToyMlp>, String> {
     let s = &cell.full_settings;
     let plain = Device::flex();
     let ad = plain.clone().autodiff();
     let k = cell.tasks.len();
-    let conditioned = !cell.is_expert() && s.choice("condition") == "task_id";
-    let d_cond = if conditioned { k } else { 0 };
+    let (conditioned, d_cond) = conditioning(cell);
     let optim = s.optim();
     let sampler = s.sampler();
-    let mut log = Vec::new();
 
     // Data: task k's examples are the same for its expert and every student of this seed.
     let mut data = TrainSet { d: 1, c: d_cond, ..Default::default() };
@@ -167,7 +224,6 @@ pub fn run_cell(cell: &Cell, experts: &[Vec<u8>]) -> Result<(ToyResult, Vec<u8>)
     let mut init_rng = rng(cell.seed, &format!("init/{}", cell.method.label()));
     let mut train_rng = rng(cell.seed, &format!("train/{}", cell.method.label()));
     let log_every = (optim.steps / 20).max(1);
-    let started = Instant::now();
     let net = net_config(s, d_cond).init(&mut init_rng, &ad);
     let trained: Trained<ToyMlp> = match &cell.method {
         Method::Expert { .. } | Method::Naive => {
@@ -241,15 +297,7 @@ pub fn run_cell(cell: &Cell, experts: &[Vec<u8>]) -> Result<(ToyResult, Vec<u8>)
             Trained { model: t.model.net, curve: t.curve }
         }
     };
-    let train_seconds = started.elapsed().as_secs_f64();
-    let started = Instant::now();
-    let mut result = evaluate(cell, &trained.model, conditioned, &sampler, &plain);
-    result.curve = trained.curve;
-    result.train_seconds = train_seconds;
-    result.eval_seconds = started.elapsed().as_secs_f64();
-    log.push(format!("trained in {train_seconds:.2} s, evaluated in {:.2} s", result.eval_seconds));
-    result.log = log;
-    Ok((result, checkpoint_bytes(&trained.model)?))
+    Ok(trained)
 }
 
 /// Samples `net` and measures the samples against the cell's tasks.
@@ -371,7 +419,8 @@ mod tests {
     #[test]
     fn a_default_profile_expert_reaches_its_target() {
         let p = plan("name: e\nmethods: [expert]\nseeds: [0]\ntasks:\n  - {name: a, mu: -5, sigma: 0.2}\n");
-        let (r, ckpt) = run_cell(&p.cells[0], &[]).unwrap();
+        let (r, m) = run_cell(&p.cells[0], &[], None).unwrap();
+        let ckpt = m.checkpoint;
         assert!((metric(&r, "mean", "a") + 5.0).abs() < 0.05, "{:?}", r.metrics);
         assert!((metric(&r, "std", "a") - 0.2).abs() < 0.05, "{:?}", r.metrics);
         // The checkpoint loads back into the same network.
@@ -392,8 +441,9 @@ mod tests {
             let mut ckpts: std::collections::BTreeMap<String, Vec<u8>> = Default::default();
             for cell in &p.cells {
                 let experts: Vec<Vec<u8>> = cell.deps.iter().map(|d| ckpts[d].clone()).collect();
-                let (r, ckpt) =
-                    run_cell(cell, &experts).unwrap_or_else(|e| panic!("{}: {e}", cell.method.label()));
+                let (r, trained) =
+                    run_cell(cell, &experts, None).unwrap_or_else(|e| panic!("{}: {e}", cell.method.label()));
+                let ckpt = trained.checkpoint;
                 assert_eq!(r.samples.len(), 64, "{}", cell.method.label());
                 assert!(r.samples.iter().all(|x| x.is_finite()));
                 assert!(r.metrics.iter().any(|m| m.name == "w1_pooled"));
@@ -420,13 +470,18 @@ mod tests {
         let p = plan(
             "name: r\nprofile: smoke\nmethods: [naive]\nseeds: [1]\nsettings: {steps: 15, n_data: 32, n_eval: 32, sample_steps: 2, batch_size: 16}\n",
         );
-        let (a, ca) = run_cell(&p.cells[0], &[]).unwrap();
-        let (b, cb) = run_cell(&p.cells[0], &[]).unwrap();
+        let (a, ma) = run_cell(&p.cells[0], &[], None).unwrap();
+        let (b, mb) = run_cell(&p.cells[0], &[], None).unwrap();
+        let (ca, cb) = (&ma.checkpoint, &mb.checkpoint);
         assert_eq!(a.samples, b.samples);
         assert_eq!(a.curve, b.curve);
         // Same weights (the safetensors header's key order may differ between writes).
         assert_eq!(ca.len(), cb.len());
         let field = |r: &ToyResult| r.field.iter().map(|f| f.v).collect::<Vec<_>>();
         assert_eq!(field(&a), field(&b));
+        // Evaluating the stored model again gives the same result without training.
+        let (c, _) = run_cell(&p.cells[0], &[], Some(&ma)).unwrap();
+        assert_eq!(a.samples, c.samples);
+        assert!(c.log[0].starts_with("weights reused"), "{:?}", c.log);
     }
 }

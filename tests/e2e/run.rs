@@ -96,6 +96,26 @@ fn adding_a_lambda_trains_only_the_new_student() {
 }
 
 #[test]
+fn changing_only_evaluation_settings_trains_nothing_but_target_distillation() {
+    let sb = Sandbox::new();
+    sb.write("a.yaml", &tiny_spec("eval", "methods: [naive, target, velocity]\nlambda: [1]\nseeds: [0]\n"));
+    let o = sb.run(&["run", "a.yaml", "--out", "arch", "--no-report"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(trained_count(&stderr(&o)), 5);
+    // More ODE steps and samples at evaluation: new cells, the same trained weights, except
+    // for target distillation, whose training samples its experts with that sampler.
+    let b = tiny_spec("eval", "methods: [naive, target, velocity]\nlambda: [1]\nseeds: [0]\n")
+        .replace("sample_steps: 8", "sample_steps: 16")
+        .replace("n_eval: 300", "n_eval: 500");
+    sb.write("b.yaml", &b);
+    let o = sb.run(&["run", "b.yaml", "--out", "arch", "--no-report"]);
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("5 cells (1 trained, 4 evaluated with reused weights, 0 already finished"), "{err}");
+    assert!(sb.run(&["verify", "arch"]).status.success());
+}
+
+#[test]
 fn a_run_killed_with_sigkill_resumes_to_the_same_archive() {
     let spec = tiny_spec("kill", &format!("{ALL}grid:\n  steps: [150]\n"));
     // The uninterrupted reference.
