@@ -111,9 +111,12 @@ impl Plan {
     }
 }
 
+/// What a cell's id (`purpose: None`) or training id (`Some("train")`) covers.
 #[derive(Serialize)]
 struct HashKey<'a> {
     version: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    purpose: Option<&'static str>,
     suite: Suite,
     #[serde(flatten)]
     method: &'a Method,
@@ -123,21 +126,7 @@ struct HashKey<'a> {
     deps: &'a [String],
 }
 
-/// What a cell's trained weights depend on.
-#[derive(Serialize)]
-struct TrainKey<'a> {
-    version: &'static str,
-    purpose: &'static str,
-    suite: Suite,
-    #[serde(flatten)]
-    method: &'a Method,
-    tasks: &'a [ToyTask],
-    seed: u64,
-    settings: &'a BTreeMap<&'static str, Value>,
-    deps: &'a [String],
-}
-
-fn cell_id<K: Serialize>(key: &K) -> String {
+fn cell_id(key: &HashKey<'_>) -> String {
     let json = serde_json::to_vec(key).expect("hash keys serialise");
     blake3::hash(&json).to_hex()[..16].to_string()
 }
@@ -161,25 +150,21 @@ impl Builder<'_> {
         let settings = v.settings.relevant_to(method.name().as_str());
         let dep_trains: Vec<String> =
             deps.iter().map(|d| self.cells[self.index[d]].train_id.clone()).collect();
-        let train_id = cell_id(&TrainKey {
-            version: LEARN_VERSION,
-            purpose: "train",
-            suite: self.spec.suite,
-            method: &method,
-            tasks: &tasks,
-            seed,
-            settings: &v.settings.training_of(method.name().as_str()),
-            deps: &dep_trains,
-        });
-        let id = cell_id(&HashKey {
-            version: LEARN_VERSION,
-            suite: self.spec.suite,
-            method: &method,
-            tasks: &tasks,
-            seed,
-            settings: &settings,
-            deps: &deps,
-        });
+        let key = |purpose, settings, deps| {
+            cell_id(&HashKey {
+                version: LEARN_VERSION,
+                purpose,
+                suite: self.spec.suite,
+                method: &method,
+                tasks: &tasks,
+                seed,
+                settings,
+                deps,
+            })
+        };
+        let train_settings = v.settings.training_of(method.name().as_str());
+        let train_id = key(Some("train"), &train_settings, &dep_trains);
+        let id = key(None, &settings, &deps);
         if !self.index.contains_key(&id) {
             self.index.insert(id.clone(), self.cells.len());
             self.cells.push(Cell {
