@@ -1,15 +1,20 @@
 //! The command line: raw flags (clap, no I/O), then each command resolves its inputs and
-//! calls the library. Exit codes: 0 ok, 1 some cells failed (or an archive does not verify),
-//! 2 bad input (a spec, a path, a flag).
+//! calls the library with the suites of [`crate::suites::registry`]. Exit codes: 0 ok; 1 some
+//! cells failed or were skipped, an archive does not match its checksums, or the disk failed
+//! while writing (the message names the path); 2 bad input (a spec, a path that is not an
+//! archive, a flag).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use crate::archive::Archive;
-use crate::engine::{self, RunOptions};
-use crate::{compare, plan, report, spec};
+use crate::core::archive::{Archive, ArchiveError};
+use crate::core::engine::{self, RunOptions};
+use crate::core::suite::Registry;
+use crate::core::{compare, plan, report, spec};
+use crate::learn::Compute;
+use crate::suites::panda::files as panda;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -33,14 +38,14 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Train and evaluate every cell of a spec (finished cells are skipped), write the
+    /// Run every cell of a spec (finished cells are skipped) in dependency order, write the
     /// archive, then the report.
     Run {
         spec: PathBuf,
         /// Archive folder [default: results/<spec name>]
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Cells trained at once [default: all cores]
+        /// Cells run at once [default: all cores]
         #[arg(long)]
         jobs: Option<usize>,
         /// Do not write the report after the run.
@@ -56,7 +61,7 @@ pub enum Command {
     },
     /// Compare two archives cell by cell and metric by metric.
     Compare { a: PathBuf, b: PathBuf },
-    /// Check an archive's tables against the checksums in its manifest.
+    /// Check an archive's tables and cell files against their checksums.
     Verify { archive: PathBuf },
     /// The MuJoCo Franka Panda task suite: list, export, check and look at its tasks.
     Tasks {
@@ -145,10 +150,16 @@ impl Failure {
     fn input(message: impl std::fmt::Display) -> Self {
         Self { code: 2, message: message.to_string() }
     }
+    /// An archive error: bad input when the path is not an archive, else a failure (a
+    /// damaged archive, a full disk, a permission).
+    fn archive(e: ArchiveError) -> Self {
+        let code = if matches!(e, ArchiveError::NotAnArchive { .. }) { 2 } else { 1 };
+        Self { code, message: e.to_string() }
+    }
 }
 
 pub fn main_with(cli: Cli) -> ExitCode {
-    match dispatch(cli) {
+    match dispatch(cli, &crate::suites::registry()) {
         Ok(code) => code,
         Err(f) => {
             eprintln!("error: {}", f.message);
@@ -157,18 +168,8 @@ pub fn main_with(cli: Cli) -> ExitCode {
     }
 }
 
-fn load_spec(path: &Path) -> Result<spec::Spec, Failure> {
-    spec::load(path).map_err(Failure::input)
-}
-
-/// The spec at `path` when it is a Panda sweep (`suite: panda`), validated; `None` for the
-/// other suites, which `load_spec` reads.
-fn load_panda(path: &Path) -> Result<Option<crate::panda_sweep::PandaSpec>, Failure> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(None) };
-    if !crate::panda_sweep::is_panda(&text) {
-        return Ok(None);
-    }
-    crate::panda_sweep::parse(&text, path).map(Some).map_err(Failure::input)
+fn load_spec(path: &Path, registry: &Registry) -> Result<spec::Spec, Failure> {
+    spec::load(path, registry).map_err(Failure::input)
 }
 
 fn default_report_dir(archive: &Path) -> PathBuf {
@@ -180,30 +181,17 @@ fn default_report_dir(archive: &Path) -> PathBuf {
     PathBuf::from("reports").join(name)
 }
 
-fn dispatch(cli: Cli) -> Result<ExitCode, Failure> {
+fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
     match cli.command {
         Command::Validate { spec } => {
-            if let Some(ps) = load_panda(&spec)? {
-                println!("{}: ok ({} demo cells)", spec.display(), crate::panda_sweep::plan(&ps).len());
-                return Ok(ExitCode::SUCCESS);
-            }
-            let s = load_spec(&spec)?;
-            let p = plan::plan(&s);
+            let s = load_spec(&spec, registry)?;
+            let p = plan::plan(&s, registry);
             println!("{}: ok ({} cells)", spec.display(), p.cells.len());
             Ok(ExitCode::SUCCESS)
         }
         Command::Plan { spec, json } => {
-            if let Some(ps) = load_panda(&spec)? {
-                let cells = crate::panda_sweep::plan(&ps);
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&cells).expect("plans serialise"));
-                } else {
-                    print!("{}", crate::panda_sweep::render_plan(&ps, &cells));
-                }
-                return Ok(ExitCode::SUCCESS);
-            }
-            let s = load_spec(&spec)?;
-            let p = plan::plan(&s);
+            let s = load_spec(&spec, registry)?;
+            let p = plan::plan(&s, registry);
             if json {
                 println!("{}", serde_json::to_string_pretty(&p).expect("plans serialise"));
             } else {
@@ -215,86 +203,56 @@ fn dispatch(cli: Cli) -> Result<ExitCode, Failure> {
             if jobs == Some(0) {
                 return Err(Failure::input("--jobs must be at least 1"));
             }
-            if let Some(ps) = load_panda(&spec)? {
-                let cells = crate::panda_sweep::plan(&ps);
-                let out = out.unwrap_or_else(|| crate::panda_sweep::default_out(&ps));
-                let jobs = jobs
-                    .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-                let t0 = std::time::Instant::now();
-                let rows = crate::panda_sweep::run(&ps, &cells, &out, jobs)
-                    .map_err(|m| Failure { code: 1, message: m })?;
-                let collected = rows.iter().filter(|r| r.status == "collected").count();
-                if !no_report {
-                    let dir = default_report_dir(&out);
-                    let files = crate::panda_sweep::report(&out, &dir).map_err(Failure::input)?;
-                    eprintln!("report: {} files in {}", files.len(), dir.display());
-                }
-                eprintln!(
-                    "{}: {} demo cells ({collected} collected, {} already there) in {:.1} s",
-                    out.display(),
-                    rows.len(),
-                    rows.len() - collected,
-                    t0.elapsed().as_secs_f64()
-                );
-                return Ok(ExitCode::SUCCESS);
-            }
-            let s = load_spec(&spec)?;
-            let p = plan::plan(&s);
+            let s = load_spec(&spec, registry)?;
+            let p = plan::plan(&s, registry);
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
-            let jobs =
-                jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            let summary =
-                engine::run(&s, &p, &RunOptions { out: out.clone(), jobs }).map_err(Failure::input)?;
+            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let opts = RunOptions { out: out.clone(), jobs, compute: Compute::default() };
+            let summary = engine::run(&s, &p, registry, &opts).map_err(Failure::archive)?;
             eprintln!(
-                "{}: {} cells ({} trained, {} evaluated with reused weights, {} already finished, {} failed) in {:.1} s",
+                "{}: {} cells ({} run, {} evaluated with reused weights, {} already finished, {} failed, {} skipped) in {:.1} s",
                 out.display(),
                 summary.total,
-                summary.trained,
+                summary.ran,
                 summary.reused,
                 summary.cached,
                 summary.failed.len(),
+                summary.skipped.len(),
                 summary.seconds
             );
             if !no_report {
                 let dir = default_report_dir(&out);
-                let files = report::write(&Archive::new(&out), &dir).map_err(Failure::input)?;
+                let files = report::write(&Archive::new(&out), &dir, registry).map_err(Failure::archive)?;
                 eprintln!("report: {} files in {}", files.len(), dir.display());
             }
-            if summary.failed.is_empty() {
+            for (what, id, reason) in &summary.failed {
+                eprintln!("failed: {what} [{id}]: {reason}");
+            }
+            for (what, id, reason) in &summary.skipped {
+                eprintln!("skipped: {what} [{id}]: {reason}");
+            }
+            if summary.failed.is_empty() && summary.skipped.is_empty() {
                 Ok(ExitCode::SUCCESS)
             } else {
-                for (what, id, reason) in &summary.failed {
-                    eprintln!("failed: {what} [{id}]: {reason}");
-                }
                 Ok(ExitCode::from(1))
             }
         }
         Command::Report { archive, out } => {
             let out = out.unwrap_or_else(|| default_report_dir(&archive));
-            if crate::panda_sweep::is_panda_archive(&archive) {
-                for f in crate::panda_sweep::report(&archive, &out).map_err(Failure::input)? {
-                    println!("{}", f.display());
-                }
-                return Ok(ExitCode::SUCCESS);
-            }
-            let files = report::write(&Archive::new(&archive), &out).map_err(Failure::input)?;
+            let files = report::write(&Archive::new(&archive), &out, registry).map_err(Failure::archive)?;
             for f in files {
                 println!("{}", f.display());
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { a, b } => {
-            let text = compare::compare(&Archive::new(&a), &Archive::new(&b)).map_err(Failure::input)?;
+            let text = compare::compare(&Archive::new(&a), &Archive::new(&b)).map_err(Failure::archive)?;
             print!("{text}");
             Ok(ExitCode::SUCCESS)
         }
         Command::Tasks { command } => tasks_command(command),
         Command::Verify { archive } => {
-            let problems = if crate::panda_sweep::is_panda_archive(&archive) {
-                crate::panda_sweep::verify(&archive).map_err(Failure::input)?
-            } else {
-                Archive::new(&archive).verify().map_err(Failure::input)?
-            };
+            let problems = Archive::new(&archive).verify().map_err(Failure::archive)?;
             if problems.is_empty() {
                 println!("{}: ok", archive.display());
                 Ok(ExitCode::SUCCESS)
@@ -310,24 +268,25 @@ fn dispatch(cli: Cli) -> Result<ExitCode, Failure> {
 
 /// The plan as a table for people.
 pub fn render_plan(p: &plan::Plan) -> String {
-    let mut s = format!("spec {}: {} cells\n", p.spec, p.cells.len());
-    s.push_str(&format!(
-        "{:<16}  {:<22} {:<10} {:>4}  {:<10} deps\n",
-        "cell", "method", "tasks", "seed", "variant"
-    ));
+    let mut s = format!("spec {} ({} suite): {} cells\n", p.spec, p.suite, p.cells.len());
+    s.push_str(&format!("{:<16}  {:<26} {:<10} {:>4}  {:<10} deps\n", "cell", "method", "tasks", "seed", "variant"));
     for c in &p.cells {
-        let mut method = c.method.label();
+        let mut method = c.job.label();
         if !c.aliases.is_empty() {
             method.push_str(&format!(" (= {})", c.aliases.join(", ")));
         }
         s.push_str(&format!(
-            "{:<16}  {:<22} {:<10} {:>4}  {:<10} {}\n",
+            "{:<16}  {:<26} {:<10} {:>4}  {:<10} {}\n",
             c.id,
             method,
             c.task_names(),
-            c.seed,
+            c.seed.map(|s| s.to_string()).unwrap_or_else(|| "-".into()),
             if c.variant_label.is_empty() { "-" } else { &c.variant_label },
-            if c.deps.is_empty() { "-".to_string() } else { c.deps.join(",") }
+            if c.dependencies.is_empty() {
+                "-".to_string()
+            } else {
+                c.dependencies.iter().map(|d| d.id.as_str()).collect::<Vec<_>>().join(",")
+            }
         ));
     }
     for n in &p.notes {
@@ -362,7 +321,7 @@ fn cloud_config(&CloudArgs { points, resolution }: &CloudArgs) -> Result<tasks::
 }
 
 fn write_out(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
-    crate::archive::atomic_write(path, bytes).map_err(|e| Failure::input(e.to_string()))
+    crate::core::archive::atomic_write(path, bytes).map_err(Failure::archive)
 }
 
 fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
@@ -392,7 +351,7 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
         }
         TasksCommand::Show { task, seed, out } => {
             let t = find_task(&task)?;
-            let xml = crate::panda::scene_xml(t, seed).map_err(|m| Failure { code: 1, message: m })?;
+            let xml = panda::scene_xml(t, seed).map_err(|m| Failure { code: 1, message: m })?;
             write_out(&out, xml.as_bytes())?;
             eprintln!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
@@ -416,7 +375,7 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
                 if !json {
                     eprint!(
                         "{}",
-                        crate::panda::check_table(std::slice::from_ref(&r))
+                        panda::check_table(std::slice::from_ref(&r))
                             .lines()
                             .nth(1)
                             .map(|l| format!("{l}\n"))
@@ -428,14 +387,14 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&rows).expect("json"));
             } else {
-                print!("{}", crate::panda::check_table(&rows));
+                print!("{}", panda::check_table(&rows));
             }
             Ok(ExitCode::SUCCESS)
         }
         TasksCommand::Snapshot { task, seed, out, cloud } => {
             let t = find_task(&task)?;
             let cfg = cloud_config(&cloud)?;
-            let png = crate::panda::snapshot_png(t, seed, &cfg, (480, 380))
+            let png = panda::snapshot_png(t, seed, &cfg, (480, 380))
                 .map_err(|m| Failure { code: 1, message: m })?;
             write_out(&out, &png)?;
             eprintln!("wrote {}", out.display());
@@ -454,7 +413,7 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
                 .install(|| tasks::suite::demos::collect(t, &cfg, &|| bar.inc(1)))
                 .map_err(|e| Failure { code: 1, message: e.to_string() })?;
             bar.finish_and_clear();
-            crate::panda::write_demos(&out, &set).map_err(|e| Failure { code: 1, message: e.to_string() })?;
+            panda::write_demos(&out, &set).map_err(|e| Failure { code: 1, message: e.to_string() })?;
             let steps: usize = set.episodes.iter().map(|e| e.steps.len()).sum();
             eprintln!(
                 "{}: kept {} demos ({steps} steps), {} failed attempts, {:.1} s -> {}",

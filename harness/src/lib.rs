@@ -1,21 +1,14 @@
 //! flowdistill: a sweep harness for multi-task policies distilled from single-task
 //! conditional-flow-matching experts.
 //!
-//! The way of a sweep: [`spec`] (YAML -> validated `Spec`) -> [`plan`] (cells, a DAG with
-//! content hashes) -> [`engine`] (runs cells in parallel, resumes, isolates failures) ->
-//! [`toy`] (trains and evaluates one cell with [`learn`]) -> [`archive`] (cell folders,
-//! parquet tables, manifest) -> [`report`] (tables and figures from the archive alone).
+//! The way of a sweep: [`core::spec`] (YAML -> validated `Spec`) -> [`core::plan`] (cells, a
+//! DAG with content hashes) -> [`core::engine`] (runs cells in dependency order, resumes,
+//! isolates failures) -> the spec's suite ([`suites`]: trains and evaluates a cell with
+//! [`learn`], or collects its data) -> [`core::archive`] (cell folders, parquet tables,
+//! manifest) -> [`core::report`] (tables and figures from the archive alone). The core
+//! reaches the suites only through [`core::suite::Suite`].
 
-pub mod archive;
 pub mod cli;
-pub mod compare;
-pub mod engine;
+pub mod core;
 pub mod learn;
-pub mod panda;
-pub mod panda_sweep;
-pub mod plan;
-pub mod provenance;
-pub mod report;
-pub mod settings;
-pub mod spec;
-pub mod toy;
+pub mod suites;

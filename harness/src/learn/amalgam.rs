@@ -1,10 +1,11 @@
 //! Knowledge amalgamation (Luo et al. 2019, common feature learning), the paper's baseline,
 //! adapted to velocity fields as `../shared/reference/pointflowmatch.md` describes:
-//! the fully connected variant of the common feature block sits on the last hidden features
-//! of the student and of each frozen expert; the losses are the output distillation (the
-//! student's velocity against its task's expert at the same `(z_t, t, s)`), an MMD between
-//! the student's and each expert's common features (per task batch) and the reconstruction of
-//! each expert's features from its common features.
+//! the fully connected variant of the common feature block sits on features of the student
+//! and of each frozen expert (their last hidden layer, or the condition vector their
+//! encoders make of the observation: [`FeatureSite`]); the losses are the output
+//! distillation (the student's velocity against its task's expert at the same
+//! `(z_t, t, s)`), an MMD between the student's and each expert's common features (per task
+//! batch) and the reconstruction of each expert's features from its common features.
 
 use burn::module::Module;
 use burn::nn::Linear;
@@ -13,7 +14,7 @@ use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
 use rand::Rng;
 
-use super::loss::{distill_loss, l2_normalize_rows, mmd2};
+use super::loss::{DimWeights, distill_loss, l2_normalize_rows, mmd2};
 use super::net::{VelocityNet, seeded_linear};
 use super::train::Batch;
 
@@ -95,22 +96,45 @@ impl AmalgamLoss {
     }
 }
 
+/// Which features the common feature block aligns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FeatureSite {
+    /// The velocity net's last hidden layer (the toy: it has no observation encoder).
+    Hidden,
+    /// The condition vector the encoder makes of the observation (PointFlowMatch: the
+    /// point-cloud feature and the proprioception).
+    Condition,
+}
+
 /// The amalgamation loss on one batch; `experts[k]` is task `k`'s frozen expert (plain
-/// device). Task segments index experts through `local`, the task's position in the set.
+/// device), fed the rows' observation (never the task id). The feature widths the block
+/// was built for are those of `site`.
 pub fn amalgam_loss<N: VelocityNet>(
     student: &AmalgamStudent<N>,
     experts: &[N],
     batch: &Batch,
+    site: FeatureSite,
+    weights: &DimWeights,
 ) -> AmalgamLoss {
-    let (v, feats) = student.net.forward_features(batch.zt.clone(), batch.t.clone(), batch.cond.clone());
+    let cond = batch.condition(&student.net);
+    let (v, hidden) = student.net.velocity_features(batch.zt.clone(), batch.t.clone(), cond.clone());
+    let feats = match site {
+        FeatureSite::Hidden => hidden,
+        FeatureSite::Condition => cond.expect("amalgamation on the condition needs an observation"),
+    };
     let mut teacher_v = Vec::new();
     let mut mmd: Option<Tensor<1>> = None;
     let mut recon: Option<Tensor<1>> = None;
     for &(k, start, len) in &batch.segments {
         let zt = Batch::rows(&batch.zt, start, len);
         let t = Batch::rows(&batch.t, start, len);
-        // Experts are single-task models: they see no task conditioning.
-        let (vk, fk) = experts[k].forward_features(zt, t, None);
+        let e = &experts[k];
+        let econd = e.encode(batch.obs.as_ref().map(|o| Batch::rows(o, start, len)));
+        let (vk, hk) = e.velocity_features(zt, t, econd.clone());
+        let fk = match site {
+            FeatureSite::Hidden => hk,
+            FeatureSite::Condition => econd.expect("experts encode the observation"),
+        };
         teacher_v.push(vk);
         let common_t = student.block.expert_common(k, fk.clone());
         let common_s = student.block.student_common(Batch::rows(&feats, start, len));
@@ -132,7 +156,7 @@ pub fn amalgam_loss<N: VelocityNet>(
     }
     let n = batch.segments.len() as f64;
     AmalgamLoss {
-        output: distill_loss(v, Tensor::cat(teacher_v, 0)),
+        output: distill_loss(v, Tensor::cat(teacher_v, 0), weights),
         mmd: mmd.expect("a batch has at least one task").div_scalar(n),
         recon: recon.expect("a batch has at least one task").div_scalar(n),
     }

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 /// `lambda` as a function of the flow time `t` in `[0, 1]`. Every variant stays in `[0, 1]`
 /// when its parameters do (the spec checks them).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum LambdaSchedule {
     /// `lambda(t) = value` (Eq. 6).
     Constant { value: f64 },

@@ -10,20 +10,40 @@ use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 
-/// A conditional velocity field `v_theta(z_t, t | s)`.
-///
-/// Shapes: `z` is `[B, D]` (the flow variable: an action, flattened), `t` is `[B, 1]`,
-/// `cond` is `[B, C]` or `None` (unconditioned). Returns the velocity `[B, D]` and the
-/// features of the last hidden layer `[B, H]` (where knowledge amalgamation attaches).
-pub trait VelocityNet: Module + Clone + Send + std::fmt::Debug {
-    fn forward_features(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>)
-    -> (Tensor<2>, Tensor<2>);
+/// Why a network could not be built or restored.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    #[error("cannot serialise the checkpoint: {0}")]
+    Save(String),
+    #[error("cannot load the checkpoint: {0}")]
+    Load(String),
+    #[error("the checkpoint does not fit the network: {0}")]
+    Mismatch(String),
+}
 
-    fn forward(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
-        self.forward_features(z, t, cond).0
+/// A conditional velocity field `v_theta(z_t, t | s)`, in two stages: [`encode`]
+/// (observation -> condition vector, once per sample) and [`velocity`] (once per ODE step).
+///
+/// Shapes: the observation is `[B, O]` or `None`; `encode` returns `[B, C_obs]` or `None`.
+/// `z` is `[B, D]` (the flow variable: an action, flattened), `t` is `[B, 1]`, `cond` is
+/// `[B, C]` (the encoded observation, then the task id if the student is given it) or
+/// `None`. [`velocity_features`] returns the velocity `[B, D]` and the features of the last
+/// hidden layer `[B, H]` (where knowledge amalgamation attaches; it may attach to the
+/// condition vector instead).
+///
+/// [`encode`]: Self::encode
+/// [`velocity`]: Self::velocity
+/// [`velocity_features`]: Self::velocity_features
+pub trait VelocityNet: Module + Clone + Send + std::fmt::Debug {
+    fn encode(&self, obs: Option<Tensor<2>>) -> Option<Tensor<2>>;
+
+    fn velocity_features(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> (Tensor<2>, Tensor<2>);
+
+    fn velocity(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
+        self.velocity_features(z, t, cond).0
     }
 
-    /// `H`, the width of the features [`forward_features`](Self::forward_features) returns.
+    /// `H`, the width of the features [`velocity_features`](Self::velocity_features) returns.
     fn feature_dim(&self) -> usize;
 }
 
@@ -57,7 +77,7 @@ pub fn sinusoidal_embedding(t: Tensor<2>, dim: usize, scale: f32) -> Tensor<2> {
 pub struct ToyMlpConfig {
     /// Width of the flow variable `D` (1 for the toy).
     pub d_action: usize,
-    /// Width of the conditioning vector `C` (0: unconditioned).
+    /// Width of the condition vector `C` (observation and task id; 0: unconditioned).
     pub d_cond: usize,
     pub hidden: usize,
     pub layers: usize,
@@ -92,7 +112,12 @@ pub struct ToyMlp {
 }
 
 impl VelocityNet for ToyMlp {
-    fn forward_features(
+    /// The toy's observation (none in the paper's toy) is its own condition vector.
+    fn encode(&self, obs: Option<Tensor<2>>) -> Option<Tensor<2>> {
+        obs
+    }
+
+    fn velocity_features(
         &self,
         z: Tensor<2>,
         t: Tensor<2>,

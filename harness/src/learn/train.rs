@@ -49,42 +49,52 @@ impl OptimConfig {
     }
 }
 
-/// A training set of `n` examples: the task of each, its flow target `z1` (an action,
-/// width `d`) and its conditioning vector (width `c`, or none).
+/// A training set of `n` examples: the task of each (its position in the cell's task set,
+/// which routes it to its expert), its flow target `z1` (an action, width `d`), its
+/// observation (width `o`, none when 0) and the task id a student may be given (width `c`,
+/// one-hot, none when 0).
 #[derive(Debug, Clone, Default)]
 pub struct TrainSet {
     pub d: usize,
+    pub o: usize,
     pub c: usize,
     pub task: Vec<usize>,
     pub action: Vec<f32>,
-    pub cond: Vec<f32>,
+    pub obs: Vec<f32>,
+    pub task_id: Vec<f32>,
 }
 
 impl TrainSet {
+    pub fn new(d: usize, o: usize, c: usize) -> Self {
+        Self { d, o, c, ..Default::default() }
+    }
     pub fn len(&self) -> usize {
         self.task.len()
     }
     pub fn is_empty(&self) -> bool {
         self.task.is_empty()
     }
-    pub fn push(&mut self, task: usize, action: &[f32], cond: &[f32]) {
+    pub fn push(&mut self, task: usize, action: &[f32], obs: &[f32], task_id: &[f32]) {
         debug_assert_eq!(action.len(), self.d);
-        debug_assert_eq!(cond.len(), self.c);
+        debug_assert_eq!(obs.len(), self.o);
+        debug_assert_eq!(task_id.len(), self.c);
         self.task.push(task);
         self.action.extend_from_slice(action);
-        self.cond.extend_from_slice(cond);
+        self.obs.extend_from_slice(obs);
+        self.task_id.extend_from_slice(task_id);
     }
     pub fn extend(&mut self, other: &TrainSet) {
         self.task.extend_from_slice(&other.task);
         self.action.extend_from_slice(&other.action);
-        self.cond.extend_from_slice(&other.cond);
+        self.obs.extend_from_slice(&other.obs);
+        self.task_id.extend_from_slice(&other.task_id);
     }
 }
 
 /// One minibatch, on the plain (non-autodiff) device, rows grouped by task.
 ///
-/// Shapes: `z0`, `z1`, `zt` `[B, D]`; `t` `[B, 1]`; `cond` `[B, C]` or none. `segments`
-/// lists `(task, first row, rows)` for each task present.
+/// Shapes: `z0`, `z1`, `zt` `[B, D]`; `t` `[B, 1]`; `obs` `[B, O]` or none; `task_id`
+/// `[B, K]` or none. `segments` lists `(task, first row, rows)` for each task present.
 #[derive(Debug, Clone)]
 pub struct Batch {
     pub z0: Tensor<2>,
@@ -92,7 +102,8 @@ pub struct Batch {
     pub zt: Tensor<2>,
     pub t: Tensor<2>,
     pub t_values: Vec<f32>,
-    pub cond: Option<Tensor<2>>,
+    pub obs: Option<Tensor<2>>,
+    pub task_id: Option<Tensor<2>>,
     pub segments: Vec<(usize, usize, usize)>,
 }
 
@@ -100,6 +111,11 @@ impl Batch {
     /// Rows `[start, start + len)` of `x`.
     pub fn rows(x: &Tensor<2>, start: usize, len: usize) -> Tensor<2> {
         x.clone().narrow(0, start, len)
+    }
+    /// A student's condition for this batch: its encoding of the observation, then the
+    /// task id if it is given one.
+    pub fn condition<N: super::net::VelocityNet>(&self, net: &N) -> Option<Tensor<2>> {
+        super::condition(net.encode(self.obs.clone()), self.task_id.clone())
     }
 }
 
@@ -118,7 +134,7 @@ impl<'a> Batcher<'a> {
     }
 
     pub fn next(&mut self, rng: &mut ChaCha8Rng, device: &Device) -> Batch {
-        let (d, c, b) = (self.data.d, self.data.c, self.batch_size);
+        let (d, o, c, b) = (self.data.d, self.data.o, self.data.c, self.batch_size);
         let mut idx = Vec::with_capacity(b);
         while idx.len() < b {
             if self.pos >= self.order.len() {
@@ -139,10 +155,12 @@ impl<'a> Batcher<'a> {
             }
         }
         let mut z1 = Vec::with_capacity(b * d);
-        let mut cond = Vec::with_capacity(b * c);
+        let mut obs = Vec::with_capacity(b * o);
+        let mut task_id = Vec::with_capacity(b * c);
         for &i in &idx {
             z1.extend_from_slice(&self.data.action[i * d..(i + 1) * d]);
-            cond.extend_from_slice(&self.data.cond[i * c..(i + 1) * c]);
+            obs.extend_from_slice(&self.data.obs[i * o..(i + 1) * o]);
+            task_id.extend_from_slice(&self.data.task_id[i * c..(i + 1) * c]);
         }
         let z0: Vec<f32> = (0..b * d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
         let t_values: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
@@ -159,7 +177,8 @@ impl<'a> Batcher<'a> {
             zt: mk(zt, d),
             t: mk(t_values.clone(), 1),
             t_values,
-            cond: (c > 0).then(|| mk(cond, c)),
+            obs: (o > 0).then(|| mk(obs, o)),
+            task_id: (c > 0).then(|| mk(task_id, c)),
             segments,
         }
     }
@@ -310,22 +329,45 @@ mod tests {
 
     #[test]
     fn batches_are_grouped_by_task_and_seeded() {
-        let mut data = TrainSet { d: 1, c: 0, ..Default::default() };
+        let mut data = TrainSet::new(1, 1, 0);
         for i in 0..10 {
-            data.push(i % 3, &[i as f32], &[]);
+            data.push(i % 3, &[i as f32], &[i as f32 * 10.0], &[]);
         }
         let dev = Device::flex();
         let draw = |seed| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let mut b = Batcher::new(&data, 7);
             let x = b.next(&mut rng, &dev);
-            (x.segments.clone(), x.z1.into_data().try_to_vec::<f32>().unwrap())
+            let v = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+            (x.segments.clone(), v(x.z1), v(x.obs.unwrap()))
         };
-        let (segs, z1) = draw(5);
+        let (segs, z1, obs) = draw(5);
         assert_eq!(draw(5).1, z1);
         assert_eq!(segs.iter().map(|s| s.2).sum::<usize>(), 7);
         for &(task, start, len) in &segs {
             assert!(z1[start..start + len].iter().all(|&x| x as usize % 3 == task));
         }
+        // Each row's observation travels with its action.
+        assert!(z1.iter().zip(&obs).all(|(a, o)| *o == a * 10.0));
+    }
+
+    /// The batches training draws are Eq. 2: `z_t = (1 - t) z0 + t z1`, row by row, with
+    /// `t` in `[0, 1)` and `z0` drawn fresh.
+    #[test]
+    fn batches_interpolate_by_eq2() {
+        let mut data = TrainSet::new(2, 0, 0);
+        for i in 0..8 {
+            data.push(0, &[i as f32, -(i as f32)], &[], &[]);
+        }
+        let dev = Device::flex();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let b = Batcher::new(&data, 8).next(&mut rng, &dev);
+        let v = |t: &Tensor<2>| t.clone().into_data().try_to_vec::<f32>().unwrap();
+        let want = v(&crate::learn::loss::interpolate(b.z0.clone(), b.z1.clone(), b.t.clone()));
+        for (a, w) in v(&b.zt).iter().zip(&want) {
+            assert!((a - w).abs() < 1e-6, "{a} vs {w}");
+        }
+        assert!(b.t_values.iter().all(|t| (0.0..1.0).contains(t)));
+        assert_ne!(v(&b.zt), v(&b.z1));
     }
 }

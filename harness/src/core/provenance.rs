@@ -28,10 +28,12 @@ pub fn revision() -> String {
     }
 }
 
-pub fn versions() -> BTreeMap<String, String> {
+pub fn versions(suite: &dyn super::suite::Suite) -> BTreeMap<String, String> {
     [
         ("flowdistill", env!("CARGO_PKG_VERSION")),
-        ("learn_version", crate::plan::LEARN_VERSION),
+        ("learn_version", super::plan::LEARN_VERSION),
+        ("suite_version", suite.version()),
+        ("backend", "burn-flex"),
         ("rustc", env!("FLOWDISTILL_RUSTC")),
         ("burn", "0.22.1"),
         ("polars", "0.55"),

@@ -1,5 +1,5 @@
-//! The MuJoCo Panda suite's side of the harness: scene export, point-cloud snapshots, demo
-//! files, and the success table of `tasks check`.
+//! The Panda suite's files and pictures: scene export, point-cloud snapshots, demo files,
+//! and the success table of `tasks check`.
 //!
 //! Demo folder format (read with pandas/pyarrow/polars; documented in `results/README.md`):
 //! - `demos.json`: task, config (n, seed, cloud settings), kept attempts, failed attempts,
@@ -17,7 +17,7 @@ use plotters::prelude::*;
 use polars::prelude::*;
 use serde::Serialize;
 
-use crate::archive::{ArchiveError, atomic_write};
+use crate::core::archive::{ArchiveError, atomic_write};
 use tasks::sim::{CameraRig, CloudConfig};
 use tasks::suite::demos::DemoSet;
 use tasks::suite::{CheckResult, Episode, Task};
@@ -61,7 +61,7 @@ pub fn snapshot_png(
     let (w, h) = size;
     let mut raw = vec![0u8; (w * h * 3) as usize];
     {
-        crate::report::figure::register_font();
+        crate::core::report::register_font();
         let root = BitMapBackend::with_buffer(&mut raw, (w, h)).into_drawing_area();
         draw_cloud(&root, &title, &c.points, cloud)?;
         root.present().map_err(e)?;

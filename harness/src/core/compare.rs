@@ -1,14 +1,15 @@
-//! `compare A B`: both values and their difference, per shared model and metric.
+//! `compare A B`: both values and their difference, per shared model and metric, for
+//! archives of any suite (each verified against its checksums first).
 //!
-//! Models are matched by what they are (method, lambda, task set, variant, seed), not by
-//! cell id, so archives made by different code versions still compare.
+//! Models are matched by what they are (method, lambda, task set, the swept settings'
+//! values, seed), not by cell id, so archives made by different code versions still compare.
 
 use std::collections::BTreeMap;
 
-use crate::archive::{Archive, ArchiveError};
-use crate::report::frame::{self, ModelKey};
+use super::archive::{Archive, ArchiveError};
+use super::report::frame::{self, ModelKey};
 
-type Key = (ModelKey, u64, String, Option<String>);
+type Key = (ModelKey, Option<u64>, String, Option<String>);
 
 fn index(rows: Vec<frame::MetricRow>) -> BTreeMap<Key, f64> {
     rows.into_iter().map(|r| ((r.model, r.seed, r.metric, r.task), r.value)).collect()
@@ -17,10 +18,10 @@ fn index(rows: Vec<frame::MetricRow>) -> BTreeMap<Key, f64> {
 /// The comparison as text: one line per shared (model, seed, metric, task), then counts of
 /// what only one side has.
 pub fn compare(a: &Archive, b: &Archive) -> Result<String, ArchiveError> {
-    a.read_manifest()?;
-    b.read_manifest()?;
-    let ia = index(frame::metrics(a)?);
-    let ib = index(frame::metrics(b)?);
+    let ma = a.open_verified()?;
+    let mb = b.open_verified()?;
+    let ia = index(frame::metrics(a, &ma)?);
+    let ib = index(frame::metrics(b, &mb)?);
     let mut out = format!("A = {}\nB = {}\n", a.root.display(), b.root.display());
     out.push_str(&format!(
         "{:<24} {:<8} {:<10} {:>4}  {:<13} {:<6} {:>12} {:>12} {:>12}\n",
@@ -36,7 +37,7 @@ pub fn compare(a: &Archive, b: &Archive) -> Result<String, ArchiveError> {
             m.label,
             m.task_set,
             if m.variant.is_empty() { "-" } else { &m.variant },
-            seed,
+            seed.map(|s| s.to_string()).unwrap_or_else(|| "-".into()),
             metric,
             task.as_deref().unwrap_or("-"),
             va,

@@ -1,19 +1,37 @@
-//! Tables and figures, regenerated from an archive alone (its manifest and parquet tables).
+//! Tables and figures, regenerated from an archive alone (its manifest and parquet tables),
+//! after checking it against its checksums.
 //!
-//! Outputs (in the report folder): `metrics.md`, `metrics.tex` (booktabs), `metrics.csv`
-//! (long form, aggregated over seeds: mean, 95% t-interval, n), and the toy figure
-//! `toy_figure[-<set>].png` / `.svg` (a panel per model, the first seed).
+//! The core writes `metrics.csv` (the metrics in long form, aggregated over seeds: mean, 95%
+//! t-interval, n) for every suite; the archive's suite adds its own pieces (the toy: its
+//! tables in Markdown and LaTeX and its figure; the Panda: its demo table), built with the
+//! helpers here.
 
-pub mod figure;
 pub mod frame;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Once;
 
+use plotters::style::FontStyle;
 use statrs::distribution::{ContinuousCDF, StudentsT};
 
-use crate::archive::{Archive, ArchiveError, atomic_write};
+use super::archive::{Archive, ArchiveError, atomic_write};
+use super::suite::{Registry, ReportView};
+use super::plan::MethodName;
 use frame::{MetricRow, ModelKey};
+
+/// A report file: its name in the report folder and its bytes.
+pub type ReportFile = (String, Vec<u8>);
+
+static FONT: Once = Once::new();
+const FONT_BYTES: &[u8] = include_bytes!("../../../../assets/fonts/DejaVuSans.ttf");
+
+/// Registers the shipped font (DejaVu Sans) as plotters' `sans-serif`, once per process.
+pub fn register_font() {
+    FONT.call_once(|| {
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT_BYTES);
+    });
+}
 
 /// Mean, 95% half-interval (Student t; none for one value) and count of `xs`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,18 +53,20 @@ pub fn aggregate(xs: &[f64]) -> Agg {
 }
 
 fn method_rank(m: &str) -> usize {
-    ["expert", "naive", "amalgamation", "target", "velocity"].iter().position(|x| *x == m).unwrap_or(9)
+    MethodName::ALL.iter().position(|x| x.as_str() == m).unwrap_or(MethodName::ALL.len())
 }
 
-/// A model's name in tables: `Expert (a)`, `Velocity λ=0.5`.
+/// A model's name in tables: `Expert (a)`, `Velocity λ=0.5`; a data cell by its label.
 pub fn display_name(m: &ModelKey) -> String {
-    match m.method.as_str() {
-        "expert" => format!("Expert ({})", m.label.trim_start_matches("expert[").trim_end_matches(']')),
-        "naive" => "Naive multi-task".into(),
-        "amalgamation" => "Amalgamation".into(),
-        "target" => "Target distillation".into(),
-        "velocity" => format!("Velocity λ={}", m.schedule.as_deref().unwrap_or("?")),
-        other => other.into(),
+    let Some(method) = MethodName::ALL.into_iter().find(|x| x.as_str() == m.method) else {
+        return m.label.clone();
+    };
+    match method {
+        MethodName::Expert => format!("Expert ({})", m.label.trim_start_matches("expert[").trim_end_matches(']')),
+        MethodName::Naive => "Naive multi-task".into(),
+        MethodName::Amalgamation => "Amalgamation".into(),
+        MethodName::Target => "Target distillation".into(),
+        MethodName::Velocity => format!("Velocity λ={}", m.schedule.as_deref().unwrap_or("?")),
     }
 }
 
@@ -123,12 +143,12 @@ impl Summary {
 
 /// How a cell of a table shows an aggregate.
 #[derive(Clone, Copy)]
-enum Style {
+pub enum Style {
     Markdown,
     Latex,
 }
 
-fn fmt_agg(a: Option<Agg>, style: Style) -> String {
+pub fn fmt_agg(a: Option<Agg>, style: Style) -> String {
     match a {
         None => "–".into(),
         Some(a) => match (a.half, style) {
@@ -139,98 +159,14 @@ fn fmt_agg(a: Option<Agg>, style: Style) -> String {
     }
 }
 
-struct TableData {
-    caption: String,
-    header: Vec<String>,
-    rows: Vec<Vec<String>>,
+/// A table of a report: a caption, a header row and rows of cells.
+pub struct TableData {
+    pub caption: String,
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<String>>,
 }
 
-fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
-    let mut out = Vec::new();
-    for (set, variant) in s.groups() {
-        let models = s.group_models(&set, &variant);
-        let tasks: Vec<String> = set.split(',').map(str::to_string).collect();
-        let n_of = |m: &ModelKey| s.get(m, "w1_pooled", None).map(|a| a.n).unwrap_or(0);
-        let where_ =
-            if variant.is_empty() { format!("tasks {set}") } else { format!("tasks {set}, {variant}") };
-        // 1. Pooled metrics.
-        let mut header = vec!["model".to_string(), "n".into(), "W1 pooled".into()];
-        header.extend(tasks.iter().map(|t| format!("W1 {t}")));
-        header.extend(["mass error".to_string(), "between modes".into()]);
-        let rows = models
-            .iter()
-            .map(|m| {
-                let mut r =
-                    vec![display_name(m), n_of(m).to_string(), fmt_agg(s.get(m, "w1_pooled", None), style)];
-                for t in &tasks {
-                    r.push(if m.method == "expert" && m.task_set != *t {
-                        String::new()
-                    } else {
-                        fmt_agg(s.get(m, "w1_task", Some(t)), style)
-                    });
-                }
-                r.push(fmt_agg(s.get(m, "mass_error", None), style));
-                r.push(fmt_agg(s.get(m, "between_frac", None), style));
-                r
-            })
-            .collect();
-        out.push(TableData {
-            caption: format!("Distribution metrics ({where_}); mean ± 95% interval over n seeds. An expert's W1 pooled is to its own task."),
-            header,
-            rows,
-        });
-        // 2. Per mode.
-        let mut rows = Vec::new();
-        for m in &models {
-            for t in &tasks {
-                if s.get(m, "mass", Some(t)).is_none() {
-                    continue;
-                }
-                rows.push(vec![
-                    display_name(m),
-                    t.clone(),
-                    fmt_agg(s.get(m, "mean", Some(t)), style),
-                    fmt_agg(s.get(m, "std", Some(t)), style),
-                    fmt_agg(s.get(m, "mass", Some(t)), style),
-                ]);
-            }
-        }
-        out.push(TableData {
-            caption: format!("Each mode's samples: mean, standard deviation and mass ({where_})."),
-            header: ["model", "task", "mean", "std", "mass"].map(String::from).to_vec(),
-            rows,
-        });
-        // 3. Sensitivity to lambda (lambda = 0 is the naive cell).
-        let mut lam: Vec<(String, &ModelKey)> = Vec::new();
-        for m in &models {
-            match m.method.as_str() {
-                "naive" => lam.push(("0".into(), m)),
-                "velocity" => lam.push((m.schedule.clone().unwrap_or_default(), m)),
-                _ => {}
-            }
-        }
-        if lam.len() > 1 {
-            let mut header = vec!["metric".to_string()];
-            header.extend(lam.iter().map(|(l, _)| format!("λ={l}")));
-            let rows = ["w1_pooled", "mass_error"]
-                .iter()
-                .map(|metric| {
-                    let mut r = vec![metric.replace('_', " ")];
-                    r.extend(lam.iter().map(|(_, m)| fmt_agg(s.get(m, metric, None), style)));
-                    r
-                })
-                .collect();
-            out.push(TableData {
-                caption: format!("Sensitivity to λ ({where_}); λ=0 is the naive model."),
-                header,
-                rows,
-            });
-        }
-    }
-    out
-}
-
-fn markdown(title: &str, tables: &[TableData]) -> String {
+pub fn markdown(title: &str, tables: &[TableData]) -> String {
     let mut s = format!("# {title}\n");
     for t in tables {
         s.push_str(&format!("\n{}\n\n", t.caption));
@@ -253,7 +189,7 @@ fn latex_escape(s: &str) -> String {
         .replace('±', "$\\pm$")
 }
 
-fn latex(tables: &[TableData]) -> String {
+pub fn latex(tables: &[TableData]) -> String {
     let mut s = String::from("% Generated by `flowdistill report`; needs \\usepackage{booktabs}.\n");
     for t in tables {
         s.push_str("\\begin{table}[t]\n\\centering\n");
@@ -273,7 +209,7 @@ fn latex(tables: &[TableData]) -> String {
     s
 }
 
-fn csv_field(s: &str) -> String {
+pub fn csv_field(s: &str) -> String {
     if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
 }
 
@@ -309,23 +245,26 @@ fn csv(s: &Summary) -> String {
     out
 }
 
-/// Writes the whole report for `archive` into `out`; returns the files written.
-pub fn write(archive: &Archive, out: &Path) -> Result<Vec<PathBuf>, ArchiveError> {
-    let manifest = archive.read_manifest()?;
-    let rows = frame::metrics(archive)?;
+/// Writes the whole report for `archive` into `out` after verifying it: `metrics.csv`, then
+/// its suite's pieces. Returns the files written.
+pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<PathBuf>, ArchiveError> {
+    let manifest = archive.open_verified()?;
+    let suite = registry.get(&manifest.suite).ok_or_else(|| ArchiveError::Invalid {
+        path: archive.manifest_path(),
+        message: format!("suite {:?} is not known to this build; expected one of {}", manifest.suite, registry.names().join(", ")),
+    })?;
+    let rows = frame::metrics(archive, &manifest)?;
     let summary = summarize(&rows);
     let mut files = Vec::new();
-    let title = format!("flowdistill report: {}", manifest.spec_name);
     let mut put = |name: &str, bytes: &[u8]| -> Result<(), ArchiveError> {
         let p = out.join(name);
         atomic_write(&p, bytes)?;
         files.push(p);
         Ok(())
     };
-    put("metrics.md", markdown(&title, &tables_for(&summary, Style::Markdown)).as_bytes())?;
-    put("metrics.tex", latex(&tables_for(&summary, Style::Latex)).as_bytes())?;
     put("metrics.csv", csv(&summary).as_bytes())?;
-    for (name, bytes) in figure::toy_figures(archive, &manifest, &summary)? {
+    let view = ReportView { archive, manifest: &manifest, summary: &summary };
+    for (name, bytes) in suite.report(&view)? {
         put(&name, &bytes)?;
     }
     Ok(files)

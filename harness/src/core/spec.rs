@@ -1,6 +1,9 @@
 //! What to run: a sweep spec in YAML, parsed into raw serde structs (`deny_unknown_fields`,
 //! every value with its location), then validated into a resolved [`Spec`].
 //!
+//! One parser for every suite: the common fields (name, suite, profile, tasks / task_sets /
+//! k, methods, lambda, lambda_schedules, seeds, settings, grid, zip) are validated here, the
+//! same way for all; the suite reads its `tasks:` entries and contributes its settings rows.
 //! Every error names `FILE:LINE:COL`, says what is wrong and what was expected. Nothing here
 //! writes anything.
 
@@ -9,10 +12,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use serde_saphyr::{Location, Spanned};
-use tasks::ToyTask;
 
+use super::plan::MethodName;
+use super::settings::{self, Scalar, Settings, Table, Value};
+use super::suite::{Registry, TaskDef, TaskEntry};
 use crate::learn::lambda::LambdaSchedule;
-use crate::settings::{self, Scalar, Settings, Value};
 
 /// A spec that cannot be used, with where and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -24,57 +28,22 @@ pub struct SpecError {
     pub message: String,
 }
 
-/// The method names a spec may list.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MethodName {
-    Expert,
-    Naive,
-    Amalgamation,
-    Target,
-    Velocity,
-}
-
-impl MethodName {
-    pub const ALL: [MethodName; 5] = [
-        MethodName::Expert,
-        MethodName::Naive,
-        MethodName::Amalgamation,
-        MethodName::Target,
-        MethodName::Velocity,
-    ];
-    pub fn as_str(self) -> &'static str {
-        match self {
-            MethodName::Expert => "expert",
-            MethodName::Naive => "naive",
-            MethodName::Amalgamation => "amalgamation",
-            MethodName::Target => "target",
-            MethodName::Velocity => "velocity",
-        }
-    }
-}
-
-/// The task suite a spec runs on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Suite {
-    Toy,
-}
-
 /// A validated spec: everything the planner needs, nothing left to default.
 #[derive(Debug, Clone, Serialize)]
 pub struct Spec {
     pub name: String,
     pub description: Option<String>,
-    pub suite: Suite,
+    pub suite: &'static str,
     pub profile: String,
-    pub tasks: Vec<ToyTask>,
+    pub tasks: Vec<TaskDef>,
     /// Indices into `tasks`.
     pub task_sets: Vec<Vec<usize>>,
     pub methods: Vec<MethodName>,
     /// Constant lambdas first (in spec order), then schedules.
     pub lambdas: Vec<LambdaSchedule>,
     pub seeds: Vec<u64>,
+    /// The settings swept by `grid` and `zip` (each a column of the archive's tables).
+    pub axes: Vec<&'static str>,
     /// One resolved setting assignment per point of the `grid` x `zip` expansion.
     pub variants: Vec<Variant>,
     #[serde(skip)]
@@ -91,19 +60,23 @@ pub struct Variant {
 }
 
 impl Variant {
-    /// `steps=300,lr=0.001`, or empty when no axis is swept.
+    /// `steps=300,lr=0.001`, or empty when no axis is swept (for people; tables keep each
+    /// axis as its own column).
     pub fn label(&self) -> String {
-        self.axes
-            .iter()
-            .map(|(k, v)| match v {
-                Value::Bool(b) => format!("{k}={b}"),
-                Value::Int(i) => format!("{k}={i}"),
-                Value::Float(x) => format!("{k}={x}"),
-                Value::Str(s) => format!("{k}={s}"),
-            })
-            .collect::<Vec<_>>()
-            .join(",")
+        label_of(self.axes.iter().map(|(k, v)| (*k, *v)))
     }
+}
+
+/// `k=v,...` of axis values, in the order given.
+pub fn label_of<'a>(axes: impl Iterator<Item = (&'a str, Value)>) -> String {
+    axes.map(|(k, v)| match v {
+        Value::Bool(b) => format!("{k}={b}"),
+        Value::Int(i) => format!("{k}={i}"),
+        Value::Float(x) => format!("{k}={x}"),
+        Value::Str(s) => format!("{k}={s}"),
+    })
+    .collect::<Vec<_>>()
+    .join(",")
 }
 
 #[derive(Debug, Deserialize)]
@@ -118,17 +91,19 @@ struct RawSpec {
     #[serde(default)]
     profile: Option<Spanned<String>>,
     #[serde(default)]
-    tasks: Option<Spanned<Vec<Spanned<RawToyTask>>>>,
+    tasks: Option<Spanned<Vec<Spanned<TaskEntry>>>>,
     #[serde(default)]
     task_sets: Option<Spanned<Vec<Spanned<Vec<Spanned<String>>>>>>, // [[a, b], ...]
     #[serde(default)]
     k: Option<Spanned<Vec<Spanned<i64>>>>,
-    methods: Spanned<Vec<Spanned<String>>>,
+    #[serde(default)]
+    methods: Option<Spanned<Vec<Spanned<String>>>>,
     #[serde(default)]
     lambda: Option<Spanned<Vec<Spanned<f64>>>>,
     #[serde(default)]
     lambda_schedules: Option<Spanned<Vec<Spanned<LambdaSchedule>>>>,
-    seeds: Spanned<Vec<Spanned<i64>>>,
+    #[serde(default)]
+    seeds: Option<Spanned<Vec<Spanned<i64>>>>,
     #[serde(default)]
     settings: Option<BTreeMap<String, Spanned<Scalar>>>,
     #[serde(default)]
@@ -137,25 +112,18 @@ struct RawSpec {
     zip: Option<BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>>,
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct RawToyTask {
-    name: Spanned<String>,
-    mu: Spanned<f64>,
-    sigma: Spanned<f64>,
-}
-
 /// Names of specs, tasks and axes: `[a-z0-9_-]+`.
 pub fn valid_name(s: &str) -> bool {
     !s.is_empty() && s.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
 }
 
-pub(crate) struct Ctx<'a> {
-    pub(crate) file: &'a Path,
+/// Where errors of one spec file point.
+pub struct Ctx<'a> {
+    pub file: &'a Path,
 }
 
 impl Ctx<'_> {
-    pub(crate) fn at(&self, loc: Location, message: impl Into<String>) -> SpecError {
+    pub fn at(&self, loc: Location, message: impl Into<String>) -> SpecError {
         SpecError {
             file: self.file.to_path_buf(),
             line: loc.line().max(1),
@@ -163,12 +131,12 @@ impl Ctx<'_> {
             message: message.into(),
         }
     }
-    pub(crate) fn top(&self, message: impl Into<String>) -> SpecError {
+    pub fn top(&self, message: impl Into<String>) -> SpecError {
         SpecError { file: self.file.to_path_buf(), line: 1, column: 1, message: message.into() }
     }
 }
 
-pub(crate) fn yaml_options() -> serde_saphyr::Options {
+fn yaml_options() -> serde_saphyr::Options {
     let mut budget = serde_saphyr::Budget::default();
     // A sweep spec is small; these bounds stop alias bombs and runaway documents early.
     budget.max_events = 100_000;
@@ -182,31 +150,43 @@ pub(crate) fn yaml_options() -> serde_saphyr::Options {
     options
 }
 
-/// Reads and validates the spec at `path`.
-pub fn load(path: &Path) -> Result<Spec, SpecError> {
+/// Reads and validates the spec at `path` against the suites of `registry`.
+pub fn load(path: &Path, registry: &Registry) -> Result<Spec, SpecError> {
     let ctx = Ctx { file: path };
     let text = std::fs::read_to_string(path).map_err(|e| ctx.top(format!("cannot read the spec: {e}")))?;
-    parse(&text, path)
+    parse(&text, path, registry)
 }
 
 /// Validates `text` as the spec of `path` (the path is used in messages only).
-pub fn parse(text: &str, path: &Path) -> Result<Spec, SpecError> {
+pub fn parse(text: &str, path: &Path, registry: &Registry) -> Result<Spec, SpecError> {
     let ctx = Ctx { file: path };
     if text.lines().all(|l| l.trim().is_empty() || l.trim_start().starts_with('#')) {
-        return Err(
-            ctx.top("the spec is empty; expected a mapping with at least `name`, `methods` and `seeds`")
-        );
+        return Err(ctx.top("the spec is empty; expected a mapping with at least `name`"));
     }
     let raw: RawSpec = serde_saphyr::from_str_with_options(text, yaml_options()).map_err(|e| {
         let loc = e.location().unwrap_or(Location::UNKNOWN);
         let msg = e.without_snippet().to_string();
         let msg = msg.trim().lines().next().unwrap_or("not a valid spec").to_string();
-        ctx.at(loc, format!("{msg} (expected a spec mapping: name, methods, seeds, ...; see README)"))
+        ctx.at(loc, format!("{msg} (expected a spec mapping: name, suite, methods, seeds, ...; see README)"))
     })?;
-    resolve(raw, text, &ctx)
+    resolve(raw, text, &ctx, registry)
 }
 
-fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
+/// The checks every list axis shares: present lists are not empty.
+fn nonempty<'a, T>(
+    ctx: &Ctx<'_>,
+    list: &'a Option<Spanned<Vec<T>>>,
+    what: &str,
+    expected: &str,
+) -> Result<Option<&'a [T]>, SpecError> {
+    match list {
+        None => Ok(None),
+        Some(l) if l.value.is_empty() => Err(ctx.at(l.referenced, format!("`{what}` is empty; expected {expected}"))),
+        Some(l) => Ok(Some(&l.value)),
+    }
+}
+
+fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Result<Spec, SpecError> {
     // name
     if !valid_name(&raw.name.value) {
         return Err(ctx.at(
@@ -214,82 +194,50 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
             format!("spec name {:?} is not valid; expected letters a-z, digits, `_` or `-`", raw.name.value),
         ));
     }
-    // suite
+    // suite (the toy when none is named)
     let suite = match &raw.suite {
-        None => Suite::Toy,
-        Some(s) if s.value == "toy" => Suite::Toy,
-        Some(s) => {
-            return Err(ctx.at(s.referenced, format!("unknown suite {:?}; expected `toy`", s.value)));
-        }
+        None => registry.get("toy").ok_or_else(|| ctx.top("no `suite` given and no default suite"))?,
+        Some(s) => registry.get(&s.value).ok_or_else(|| {
+            ctx.at(s.referenced, format!("unknown suite {:?}; expected one of {}", s.value, registry.names().join(", ")))
+        })?,
     };
+    let table = Table { learning: !suite.methods().is_empty(), suite: suite.settings() };
     // profile
     let (profile, smoke) = match &raw.profile {
         None => ("default".to_string(), false),
         Some(p) if p.value == "default" => ("default".into(), false),
         Some(p) if p.value == "smoke" => ("smoke".into(), true),
         Some(p) => {
-            return Err(
-                ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value))
-            );
+            return Err(ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value)));
         }
     };
-    // tasks
-    let tasks = match &raw.tasks {
-        None => ToyTask::paper_pair(),
+    // tasks: the suite reads each entry; names are unique.
+    let tasks: Vec<TaskDef> = match nonempty(ctx, &raw.tasks, "tasks", "at least one task")? {
+        None => suite.default_tasks(),
         Some(list) => {
-            if list.value.is_empty() {
-                return Err(ctx.at(list.referenced, "`tasks` is empty; expected at least one task"));
-            }
-            let mut out: Vec<ToyTask> = Vec::new();
-            for t in &list.value {
-                let t = &t.value;
-                if !valid_name(&t.name.value) {
-                    return Err(ctx.at(
-                        t.name.referenced,
-                        format!(
-                            "task name {:?} is not valid; expected letters a-z, digits, `_` or `-`",
-                            t.name.value
-                        ),
-                    ));
+            let mut out: Vec<TaskDef> = Vec::new();
+            for entry in list {
+                let t = suite.task(entry, ctx)?;
+                if out.iter().any(|o| o.name == t.name) {
+                    return Err(ctx.at(entry.referenced, format!("task {:?} is listed twice", t.name)));
                 }
-                if out.iter().any(|o| o.name == t.name.value) {
-                    return Err(
-                        ctx.at(t.name.referenced, format!("task {:?} is defined twice", t.name.value))
-                    );
-                }
-                if !t.mu.value.is_finite() {
-                    return Err(
-                        ctx.at(t.mu.referenced, format!("mu must be a finite number, got {}", t.mu.value))
-                    );
-                }
-                if !(t.sigma.value.is_finite() && t.sigma.value > 0.0) {
-                    return Err(ctx.at(
-                        t.sigma.referenced,
-                        format!("sigma must be a finite number > 0, got {}", t.sigma.value),
-                    ));
-                }
-                out.push(ToyTask::new(t.name.value.clone(), t.mu.value, t.sigma.value));
+                out.push(t);
             }
             out
         }
     };
-    // task sets
+    // task sets: named sets, or the first K tasks, or all of them.
     let task_sets: Vec<Vec<usize>> = match (&raw.task_sets, &raw.k) {
-        (Some(s), Some(_)) => {
-            return Err(ctx.at(s.referenced, "give either `task_sets` or `k`, not both"));
+        (Some(_), Some(k)) => {
+            return Err(ctx.at(k.referenced, "give either `task_sets` or `k`, not both"));
         }
-        (Some(sets), None) => {
-            if sets.value.is_empty() {
-                return Err(
-                    ctx.at(sets.referenced, "`task_sets` is empty; expected at least one list of task names")
-                );
-            }
+        (Some(_), None) => {
+            let sets = nonempty(ctx, &raw.task_sets, "task_sets", "at least one list of task names")?
+                .expect("present");
             let mut out = Vec::new();
-            for set in &sets.value {
+            for set in sets {
                 if set.value.is_empty() {
-                    return Err(
-                        ctx.at(set.referenced, "a task set is empty; expected at least one task name")
-                    );
+                    return Err(ctx.at(set.referenced, "a task set is empty; expected at least one task name"));
                 }
                 let mut ids = Vec::new();
                 for name in &set.value {
@@ -301,10 +249,7 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
                         ));
                     };
                     if ids.contains(&i) {
-                        return Err(ctx.at(
-                            name.referenced,
-                            format!("task {:?} appears twice in this set", name.value),
-                        ));
+                        return Err(ctx.at(name.referenced, format!("task {:?} appears twice in this set", name.value)));
                     }
                     ids.push(i);
                 }
@@ -312,50 +257,59 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
             }
             out
         }
-        (None, Some(ks)) => {
-            if ks.value.is_empty() {
-                return Err(ctx.at(ks.referenced, "`k` is empty; expected at least one task-set size"));
-            }
-            let mut out = Vec::new();
-            for k in &ks.value {
+        (None, Some(_)) => {
+            let ks = nonempty(ctx, &raw.k, "k", "at least one task-set size")?.expect("present");
+            let mut out: Vec<Vec<usize>> = Vec::new();
+            for k in ks {
                 if k.value < 1 || k.value as usize > tasks.len() {
                     return Err(ctx.at(
                         k.referenced,
-                        format!(
-                            "k = {} is out of range; expected 1 to {} (the number of tasks)",
-                            k.value,
-                            tasks.len()
-                        ),
+                        format!("k = {} is out of range; expected 1 to {} (the number of tasks)", k.value, tasks.len()),
                     ));
                 }
-                out.push((0..k.value as usize).collect());
+                let set: Vec<usize> = (0..k.value as usize).collect();
+                if out.contains(&set) {
+                    return Err(ctx.at(k.referenced, format!("k = {} is listed twice", k.value)));
+                }
+                // As the paper: the first K tasks in order (its 8, then 8 more for K = 16).
+                out.push(set);
             }
             out
         }
         (None, None) => vec![(0..tasks.len()).collect()],
     };
-    // methods
-    if raw.methods.value.is_empty() {
-        return Err(ctx.at(
-            raw.methods.referenced,
-            "`methods` is empty; expected at least one of expert, naive, amalgamation, target, velocity",
-        ));
-    }
+    // methods: what the suite trains.
+    let offered: Vec<&str> = suite.methods().iter().map(|m| m.as_str()).collect();
     let mut methods = Vec::new();
-    for m in &raw.methods.value {
-        let Some(name) = MethodName::ALL.into_iter().find(|n| n.as_str() == m.value) else {
+    if let Some(list) = &raw.methods {
+        if list.value.is_empty() {
             return Err(ctx.at(
-                m.referenced,
-                format!(
-                    "unknown method {:?}; expected one of expert, naive, amalgamation, target, velocity",
-                    m.value
-                ),
+                list.referenced,
+                "`methods` is empty; expected at least one of expert, naive, amalgamation, target, velocity",
             ));
-        };
-        if methods.contains(&name) {
-            return Err(ctx.at(m.referenced, format!("method {:?} is listed twice", m.value)));
         }
-        methods.push(name);
+        for m in &list.value {
+            let Some(name) = MethodName::ALL.into_iter().find(|n| n.as_str() == m.value) else {
+                return Err(ctx.at(
+                    m.referenced,
+                    format!("unknown method {:?}; expected one of expert, naive, amalgamation, target, velocity", m.value),
+                ));
+            };
+            if !suite.methods().contains(&name) {
+                let what = if offered.is_empty() {
+                    format!("the {} suite trains no method yet (a spec of it plans its data cells only; leave `methods` out)", suite.name())
+                } else {
+                    format!("the {} suite trains {}", suite.name(), offered.join(", "))
+                };
+                return Err(ctx.at(m.referenced, format!("method {:?} does not run on the {} suite: {what}", m.value, suite.name())));
+            }
+            if methods.contains(&name) {
+                return Err(ctx.at(m.referenced, format!("method {:?} is listed twice", m.value)));
+            }
+            methods.push(name);
+        }
+    } else if !offered.is_empty() {
+        return Err(ctx.top(format!("missing `methods`; expected a list of {}", offered.join(", "))));
     }
     // lambdas
     let mut lambdas = Vec::new();
@@ -407,48 +361,66 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>) -> Result<Spec, SpecError> {
             raw.lambda.as_ref().map(|l| l.referenced).or(raw.lambda_schedules.as_ref().map(|l| l.referenced));
         return Err(ctx.at(loc.unwrap_or(Location::UNKNOWN), "lambda values are given but `velocity` is not among the methods; expected `velocity` in `methods`"));
     }
-    // seeds
-    if raw.seeds.value.is_empty() {
-        return Err(ctx.at(raw.seeds.referenced, "`seeds` is empty; expected at least one seed >= 0"));
-    }
+    // seeds: training seeds, for suites that train.
     let mut seeds = Vec::new();
-    for s in &raw.seeds.value {
-        if s.value < 0 {
-            return Err(ctx.at(s.referenced, format!("seed must be an integer >= 0, got {}", s.value)));
+    match (&raw.seeds, methods.is_empty()) {
+        (Some(list), true) => {
+            return Err(ctx.at(
+                list.referenced,
+                "`seeds` are training seeds and this spec trains no method; expected no `seeds` (data cells have their own seed setting)",
+            ));
         }
-        if seeds.contains(&(s.value as u64)) {
-            return Err(ctx.at(s.referenced, format!("seed {} is listed twice", s.value)));
+        (None, false) => return Err(ctx.top("missing `seeds`; expected a list of seeds >= 0")),
+        (None, true) => {}
+        (Some(list), false) => {
+            if list.value.is_empty() {
+                return Err(ctx.at(list.referenced, "`seeds` is empty; expected at least one seed >= 0"));
+            }
+            for s in &list.value {
+                if s.value < 0 {
+                    return Err(ctx.at(s.referenced, format!("seed must be an integer >= 0, got {}", s.value)));
+                }
+                if seeds.contains(&(s.value as u64)) {
+                    return Err(ctx.at(s.referenced, format!("seed {} is listed twice", s.value)));
+                }
+                seeds.push(s.value as u64);
+            }
         }
-        seeds.push(s.value as u64);
     }
     // settings: profile, then `settings`, then the axes.
-    let mut base = Settings::profile(smoke);
+    let mut base = Settings::profile(table, smoke);
     for (key, v) in raw.settings.iter().flatten() {
-        let def = setting_def(ctx, key, v.referenced)?;
+        let def = setting_def(ctx, table, suite.name(), key, v.referenced)?;
         let value = settings::check(def, &v.value).map_err(|m| ctx.at(v.referenced, m))?;
-        base.0.insert(def.name, value);
+        base.set(def.name, value);
     }
-    let variants = expand_axes(ctx, &base, raw.grid.as_ref(), raw.zip.as_ref())?;
+    let (axes, variants) = expand_axes(ctx, table, suite.name(), &base, raw.grid.as_ref(), raw.zip.as_ref())?;
     Ok(Spec {
         name: raw.name.value,
         description: raw.description,
-        suite,
+        suite: suite.name(),
         profile,
         tasks,
         task_sets,
         methods,
         lambdas,
         seeds,
+        axes,
         variants,
         source: text.to_string(),
         path: ctx.file.to_path_buf(),
     })
 }
 
-fn setting_def(ctx: &Ctx<'_>, key: &str, loc: Location) -> Result<&'static settings::SettingDef, SpecError> {
-    settings::def(key).ok_or_else(|| {
-        let names: Vec<&str> = settings::SETTINGS.iter().map(|d| d.name).collect();
-        ctx.at(loc, format!("unknown setting `{key}`; expected one of {}", names.join(", ")))
+fn setting_def(
+    ctx: &Ctx<'_>,
+    table: Table,
+    suite: &str,
+    key: &str,
+    loc: Location,
+) -> Result<&'static settings::SettingDef, SpecError> {
+    table.def(key).ok_or_else(|| {
+        ctx.at(loc, format!("unknown setting `{key}` for the {suite} suite; expected one of {}", table.names().join(", ")))
     })
 }
 
@@ -457,10 +429,10 @@ type Axes = BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>;
 /// A validated axis: the setting, where its list is, its values.
 type Axis = (&'static str, Location, Vec<Value>);
 
-fn axis_values(ctx: &Ctx<'_>, axes: Option<&Axes>) -> Result<Vec<Axis>, SpecError> {
+fn axis_values(ctx: &Ctx<'_>, table: Table, suite: &str, axes: Option<&Axes>) -> Result<Vec<Axis>, SpecError> {
     let mut out = Vec::new();
     for (key, list) in axes.into_iter().flatten() {
-        let def = setting_def(ctx, key, list.referenced)?;
+        let def = setting_def(ctx, table, suite, key, list.referenced)?;
         if list.value.is_empty() {
             return Err(
                 ctx.at(list.referenced, format!("axis `{key}` is empty; expected at least one value"))
@@ -479,12 +451,15 @@ fn axis_values(ctx: &Ctx<'_>, axes: Option<&Axes>) -> Result<Vec<Axis>, SpecErro
 /// combine as a product.
 fn expand_axes(
     ctx: &Ctx<'_>,
+    table: Table,
+    suite: &str,
     base: &Settings,
     grid: Option<&Axes>,
     zip: Option<&Axes>,
-) -> Result<Vec<Variant>, SpecError> {
-    let grid = axis_values(ctx, grid)?;
-    let zip = axis_values(ctx, zip)?;
+) -> Result<(Vec<&'static str>, Vec<Variant>), SpecError> {
+    let grid = axis_values(ctx, table, suite, grid)?;
+    let zip = axis_values(ctx, table, suite, zip)?;
+    let names: BTreeSet<&'static str> = grid.iter().chain(&zip).map(|a| a.0).collect();
     let mut seen = BTreeSet::new();
     for (name, loc, _) in grid.iter().chain(&zip) {
         if !seen.insert(*name) {
@@ -535,24 +510,29 @@ fn expand_axes(
             })
             .collect();
     }
-    Ok(points
+    let variants = points
         .into_iter()
         .map(|axes| {
             let mut settings = base.clone();
             for (k, v) in &axes {
-                settings.0.insert(k, *v);
+                settings.set(k, *v);
             }
             Variant { settings, axes }
         })
-        .collect())
+        .collect();
+    Ok((names.into_iter().collect(), variants))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::suites::registry;
 
+    fn parse(text: &str) -> Result<Spec, SpecError> {
+        super::parse(text, Path::new("s.yaml"), &registry())
+    }
     fn err(text: &str) -> SpecError {
-        parse(text, Path::new("s.yaml")).expect_err("the spec is rejected")
+        parse(text).expect_err("the spec is rejected")
     }
 
     #[test]
@@ -570,23 +550,26 @@ mod tests {
 
     #[test]
     fn defaults_are_filled_in() {
-        let s = parse("name: x\nmethods: [velocity]\nseeds: [0]\n", Path::new("s.yaml")).unwrap();
-        assert_eq!(s.suite, Suite::Toy);
-        assert_eq!(s.tasks, ToyTask::paper_pair());
+        let s = parse("name: x\nmethods: [velocity]\nseeds: [0]\n").unwrap();
+        assert_eq!(s.suite, "toy");
+        assert_eq!(s.tasks.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(), ["a", "b"]);
+        assert_eq!(s.tasks[0].definition, serde_json::json!({"mu": -5.0, "sigma": 0.2}));
         assert_eq!(s.task_sets, vec![vec![0, 1]]);
         assert_eq!(s.lambdas, vec![LambdaSchedule::Constant { value: 0.5 }]);
         assert_eq!(s.variants.len(), 1);
-        assert_eq!(s.variants[0].settings, Settings::profile(false));
+        assert!(s.axes.is_empty());
+        let table = Table { learning: true, suite: registry().get("toy").unwrap().settings() };
+        assert_eq!(s.variants[0].settings, Settings::profile(table, false));
     }
 
     #[test]
     fn grid_and_zip_expand() {
         let s = parse(
             "name: x\nmethods: [naive]\nseeds: [0]\ngrid:\n  hidden: [32, 64]\n  layers: [2, 3, 4]\nzip:\n  steps: [10, 20]\n  lr: [0.1, 0.2]\n",
-            Path::new("s.yaml"),
         )
         .unwrap();
         assert_eq!(s.variants.len(), 2 * 3 * 2);
+        assert_eq!(s.axes, ["hidden", "layers", "lr", "steps"]);
         let labels: BTreeSet<String> = s.variants.iter().map(Variant::label).collect();
         assert_eq!(labels.len(), 12);
         assert!(labels.contains("hidden=32,layers=4,lr=0.2,steps=20"));
@@ -599,11 +582,21 @@ mod tests {
     fn k_takes_the_first_tasks() {
         let s = parse(
             "name: x\nmethods: [naive]\nseeds: [0]\ntasks:\n  - {name: a, mu: 0, sigma: 1}\n  - {name: b, mu: 1, sigma: 1}\n  - {name: c, mu: 2, sigma: 1}\nk: [1, 3]\n",
-            Path::new("s.yaml"),
         )
         .unwrap();
         assert_eq!(s.task_sets, vec![vec![0], vec![0, 1, 2]]);
         let e = err("name: x\nmethods: [naive]\nseeds: [0]\nk: [3]\n");
         assert!(e.message.contains("expected 1 to 2"), "{e}");
+        let p = parse("name: p\nsuite: panda\nk: [2, 8]\n").unwrap();
+        assert_eq!(p.task_sets[1].len(), 8);
+        assert_eq!(p.tasks[p.task_sets[0][1]].name, "close_door");
+    }
+
+    #[test]
+    fn suites_keep_their_settings_apart() {
+        let e = err("name: x\nsuite: panda\nsettings:\n  lr: 3\n");
+        assert!(e.message.contains("unknown setting `lr` for the panda suite"), "{e}");
+        let e = err("name: x\nmethods: [naive]\nseeds: [0]\nsettings:\n  demos: 3\n");
+        assert!(e.message.contains("unknown setting `demos` for the toy suite"), "{e}");
     }
 }

@@ -1,11 +1,14 @@
-//! Scalar hyper-parameters: their names, types, ranges, profile defaults, and whether an
-//! expert depends on them. One table, [`SETTINGS`], is the single source of truth: the spec
-//! validates against it, the plan hashes through it, the docs list it.
+//! Scalar hyper-parameters: their names, types, ranges, profile defaults, and who depends on
+//! them. One table per spec is the single source of truth: [`LEARNING`] (the rows every
+//! suite that trains models shares) followed by the rows its suite registers
+//! ([`crate::core::suite::Suite::settings`]). The spec validates against it, the plan
+//! hashes through it, README lists every row.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use super::plan::MethodName;
 use crate::learn::sampler::{SamplerConfig, Solver, TimeGrid};
 use crate::learn::train::OptimConfig;
 
@@ -37,6 +40,11 @@ pub enum Kind {
     Count {
         min: i64,
     },
+    /// An integer in `[min, max]`.
+    CountIn {
+        min: i64,
+        max: i64,
+    },
     /// A finite number in `[min, max]` (`max_open`: `max` itself excluded).
     Number {
         min: f64,
@@ -48,18 +56,22 @@ pub enum Kind {
     Choice(&'static [&'static str]),
 }
 
-/// Who depends on a setting: a cell's hash covers the settings its method depends on, so
-/// an expert is not retrained when only a student setting changes.
+/// Who depends on a setting: a cell's hash covers the settings its kind depends on, so an
+/// expert is not retrained when only a student setting changes, and a data cell (demos) is
+/// not collected again when only training changes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Scope {
     /// Training and evaluation of every model, experts included.
     Shared,
-    /// Only the students of these methods (spec names).
-    Students(&'static [&'static str]),
+    /// Only the students of these methods.
+    Students(&'static [MethodName]),
     /// Evaluation of every model, and the training of these methods (target distillation
     /// samples its experts while it trains). A change retrains nobody else: the trained
     /// weights are reused and only evaluated again.
-    Eval { trains: &'static [&'static str] },
+    Eval { trains: &'static [MethodName] },
+    /// The data cells (a task's demos). Models see such a setting through their data
+    /// dependency's id, not directly.
+    Data,
 }
 
 /// One setting.
@@ -83,23 +95,25 @@ pub enum Value {
     Str(&'static str),
 }
 
-const POS: Kind = Kind::Count { min: 1 };
-const NONNEG: Kind = Kind::Count { min: 0 };
-const fn positive(max: f64) -> Kind {
+pub const POS: Kind = Kind::Count { min: 1 };
+pub const NONNEG: Kind = Kind::Count { min: 0 };
+pub const fn positive(max: f64) -> Kind {
     Kind::Number { min: 0.0, max, min_open: true, max_open: false }
 }
-const fn unit_open() -> Kind {
+pub const fn unit_open() -> Kind {
     Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: true }
 }
 
 use Scope::{Eval, Shared, Students};
-const SAMPLER: Scope = Eval { trains: &["target"] };
-const ALL_STUDENTS: Scope = Students(&["naive", "amalgamation", "target", "velocity"]);
+use MethodName::{Amalgamation, Naive, Target, Velocity};
+const SAMPLER: Scope = Eval { trains: &[Target] };
+const ALL_STUDENTS: Scope = Students(&[Naive, Amalgamation, Target, Velocity]);
 use Value::{Bool as B, Float as F, Int as I, Str as S};
 
-/// Every setting a spec may name under `settings:`, `grid:` or `zip:`.
+/// The settings of training and sampling that every suite with methods shares (a spec may
+/// name them under `settings:`, `grid:` or `zip:`).
 #[rustfmt::skip] // a table: one setting a line
-pub const SETTINGS: &[SettingDef] = &[
+pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "steps", kind: POS, scope: Shared, smoke: I(150), default: I(1500), doc: "optimiser steps per model" },
     SettingDef { name: "batch_size", kind: POS, scope: Shared, smoke: I(128), default: I(256), doc: "examples per step" },
     SettingDef { name: "lr", kind: positive(1e4), scope: Shared, smoke: F(3e-3), default: F(3e-3), doc: "AdamW learning rate (the paper's PFP runs: 3e-5)" },
@@ -110,24 +124,35 @@ pub const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "warmup_steps", kind: NONNEG, scope: Shared, smoke: I(10), default: I(100), doc: "linear warm-up steps" },
     SettingDef { name: "cosine", kind: Kind::Flag, scope: Shared, smoke: B(true), default: B(true), doc: "cosine decay of the learning rate after warm-up" },
     SettingDef { name: "ema_decay", kind: unit_open(), scope: Shared, smoke: F(0.0), default: F(0.99), doc: "EMA decay of the weights (0: off)" },
-    SettingDef { name: "hidden", kind: POS, scope: Shared, smoke: I(64), default: I(64), doc: "width of the MLP's hidden layers" },
-    SettingDef { name: "layers", kind: POS, scope: Shared, smoke: I(3), default: I(3), doc: "hidden layers of the MLP" },
-    SettingDef { name: "time_dim", kind: Kind::Count { min: 2 }, scope: Shared, smoke: I(16), default: I(16), doc: "width of the sinusoidal time embedding" },
     SettingDef { name: "time_scale", kind: positive(1e4), scope: Shared, smoke: F(20.0), default: F(20.0), doc: "t is multiplied by this before the embedding (PFP: 20)" },
-    SettingDef { name: "n_data", kind: POS, scope: Shared, smoke: I(500), default: I(2000), doc: "training examples per task" },
-    SettingDef { name: "n_eval", kind: Kind::Count { min: 2 }, scope: Eval { trains: &[] }, smoke: I(1000), default: I(4000), doc: "samples drawn to evaluate a model" },
     SettingDef { name: "solver", kind: Kind::Choice(&["euler", "midpoint", "rk4"]), scope: SAMPLER, smoke: S("euler"), default: S("euler"), doc: "ODE solver" },
     SettingDef { name: "time_grid", kind: Kind::Choice(&["uniform", "exp"]), scope: SAMPLER, smoke: S("exp"), default: S("exp"), doc: "step placement (exp: PFP's dt ~ exp(-4t))" },
     SettingDef { name: "sample_steps", kind: POS, scope: SAMPLER, smoke: I(20), default: I(50), doc: "ODE steps per sample (PFP: 50)" },
     SettingDef { name: "divergence_threshold", kind: positive(f64::MAX), scope: Shared, smoke: F(1e6), default: F(1e6), doc: "a loss above this fails the cell as diverged" },
     SettingDef { name: "condition", kind: Kind::Choice(&["none", "task_id"]), scope: ALL_STUDENTS, smoke: S("none"), default: S("none"), doc: "students' conditioning (paper: none)" },
-    SettingDef { name: "target_samples_per_state", kind: POS, scope: Students(&["target"]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
-    SettingDef { name: "ka_weight", kind: Kind::Number { min: 0.0, max: 1e6, min_open: false, max_open: false }, scope: Students(&["amalgamation"]), smoke: F(10.0), default: F(10.0), doc: "amalgamation: weight of MMD + reconstruction (reference: 10)" },
-    SettingDef { name: "ka_hidden", kind: POS, scope: Students(&["amalgamation"]), smoke: I(32), default: I(32), doc: "amalgamation: width h of the common feature space" },
+    SettingDef { name: "target_samples_per_state", kind: POS, scope: Students(&[Target]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
+    SettingDef { name: "ka_weight", kind: Kind::Number { min: 0.0, max: 1e6, min_open: false, max_open: false }, scope: Students(&[Amalgamation]), smoke: F(10.0), default: F(10.0), doc: "amalgamation: weight of MMD + reconstruction (reference: 10)" },
+    SettingDef { name: "ka_hidden", kind: POS, scope: Students(&[Amalgamation]), smoke: I(32), default: I(32), doc: "amalgamation: width h of the common feature space" },
 ];
 
-pub fn def(name: &str) -> Option<&'static SettingDef> {
-    SETTINGS.iter().find(|d| d.name == name)
+/// The rows of one spec: [`LEARNING`] when its suite trains models, then the suite's own.
+#[derive(Debug, Clone, Copy)]
+pub struct Table {
+    pub learning: bool,
+    pub suite: &'static [SettingDef],
+}
+
+impl Table {
+    pub fn rows(self) -> impl Iterator<Item = &'static SettingDef> {
+        let learning: &'static [SettingDef] = if self.learning { LEARNING } else { &[] };
+        learning.iter().chain(self.suite)
+    }
+    pub fn def(self, name: &str) -> Option<&'static SettingDef> {
+        self.rows().find(|d| d.name == name)
+    }
+    pub fn names(self) -> Vec<&'static str> {
+        self.rows().map(|d| d.name).collect()
+    }
 }
 
 /// Checks `raw` against `def` and converts it.
@@ -142,6 +167,10 @@ pub fn check(def: &SettingDef, raw: &Scalar) -> Result<Value, String> {
         }
         (Kind::Count { min }, other) => {
             Err(format!("`{}` must be an integer >= {min}, got {other}", def.name))
+        }
+        (Kind::CountIn { min, max }, Scalar::Int(i)) if (min..=max).contains(i) => Ok(Value::Int(*i)),
+        (Kind::CountIn { min, max }, other) => {
+            Err(format!("`{}` must be an integer from {min} to {max}, got {other}", def.name))
         }
         (Kind::Number { min, max, min_open, max_open }, Scalar::Int(_) | Scalar::Float(_)) => {
             let x = match raw {
@@ -172,38 +201,75 @@ pub fn check(def: &SettingDef, raw: &Scalar) -> Result<Value, String> {
     }
 }
 
-/// A complete, validated assignment of every setting.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Settings(pub BTreeMap<&'static str, Value>);
+/// A complete, validated assignment of every setting of a spec's table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Settings {
+    values: BTreeMap<&'static str, Value>,
+    scopes: BTreeMap<&'static str, Scope>,
+}
+
+impl Serialize for Settings {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        self.values.serialize(s)
+    }
+}
+
+/// Whom a hash is for: a data cell, or a model of a method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reader {
+    Data,
+    Model(MethodName),
+}
 
 impl Settings {
-    pub fn profile(smoke: bool) -> Self {
-        Settings(SETTINGS.iter().map(|d| (d.name, if smoke { d.smoke } else { d.default })).collect())
+    pub fn profile(table: Table, smoke: bool) -> Self {
+        let mut s = Settings { values: BTreeMap::new(), scopes: BTreeMap::new() };
+        for d in table.rows() {
+            s.values.insert(d.name, if smoke { d.smoke } else { d.default });
+            s.scopes.insert(d.name, d.scope);
+        }
+        s
     }
 
-    /// The settings the result of a `method` cell (a spec name) depends on: its id's.
-    pub fn relevant_to(&self, method: &str) -> BTreeMap<&'static str, Value> {
-        self.select(|scope| match scope {
-            Scope::Shared | Scope::Eval { .. } => true,
-            Scope::Students(methods) => methods.contains(&method),
+    /// Sets a validated value of a setting of this table.
+    pub fn set(&mut self, name: &'static str, value: Value) {
+        debug_assert!(self.scopes.contains_key(name), "{name} is a row of the table");
+        self.values.insert(name, value);
+    }
+
+    pub fn values(&self) -> &BTreeMap<&'static str, Value> {
+        &self.values
+    }
+
+    /// The settings the result of a cell read by `reader` depends on: its id's.
+    pub fn relevant_to(&self, reader: Reader) -> BTreeMap<&'static str, Value> {
+        self.select(|scope| match (reader, scope) {
+            (Reader::Data, Scope::Data) => true,
+            (Reader::Data, _) | (Reader::Model(_), Scope::Data) => false,
+            (Reader::Model(_), Scope::Shared | Scope::Eval { .. }) => true,
+            (Reader::Model(m), Scope::Students(methods)) => methods.contains(&m),
         })
     }
 
-    /// The settings the trained weights of a `method` cell depend on: its training id's.
+    /// The settings the trained weights of a model depend on: its training id's.
     /// (Evaluation-only settings are left out, so their sweeps reuse the weights.)
-    pub fn training_of(&self, method: &str) -> BTreeMap<&'static str, Value> {
-        self.select(|scope| match scope {
-            Scope::Shared => true,
-            Scope::Students(methods) | Scope::Eval { trains: methods } => methods.contains(&method),
+    pub fn training_of(&self, reader: Reader) -> BTreeMap<&'static str, Value> {
+        self.select(|scope| match (reader, scope) {
+            (Reader::Data, Scope::Data) => true,
+            (Reader::Data, _) | (Reader::Model(_), Scope::Data) => false,
+            (Reader::Model(_), Scope::Shared) => true,
+            (Reader::Model(m), Scope::Students(methods) | Scope::Eval { trains: methods }) => {
+                methods.contains(&m)
+            }
         })
     }
 
     fn select(&self, keep: impl Fn(Scope) -> bool) -> BTreeMap<&'static str, Value> {
-        self.0.iter().filter(|(k, _)| def(k).is_some_and(|d| keep(d.scope))).map(|(k, v)| (*k, *v)).collect()
+        self.values.iter().filter(|(k, _)| keep(self.scopes[*k])).map(|(k, v)| (*k, *v)).collect()
     }
 
     fn get(&self, name: &str) -> Value {
-        *self.0.get(name).unwrap_or_else(|| panic!("setting {name} is in SETTINGS"))
+        *self.values.get(name).unwrap_or_else(|| panic!("setting {name} is a row of this spec's table"))
     }
     pub fn count(&self, name: &str) -> usize {
         match self.get(name) {
@@ -267,12 +333,18 @@ impl Settings {
 mod tests {
     use super::*;
 
+    const ALL: Table = Table { learning: true, suite: &[] };
+
+    fn def(name: &str) -> &'static SettingDef {
+        ALL.def(name).unwrap()
+    }
+
     #[test]
     fn profiles_are_complete_and_valid() {
         for smoke in [true, false] {
-            let s = Settings::profile(smoke);
-            for d in SETTINGS {
-                let raw = match s.0[d.name] {
+            let s = Settings::profile(ALL, smoke);
+            for d in LEARNING {
+                let raw = match s.values[d.name] {
                     Value::Bool(b) => Scalar::Bool(b),
                     Value::Int(i) => Scalar::Int(i),
                     Value::Float(x) => Scalar::Float(x),
@@ -285,21 +357,36 @@ mod tests {
     }
 
     #[test]
-    fn readme_documents_every_setting() {
-        let readme = include_str!("../../README.md");
-        for d in SETTINGS {
-            assert!(readme.contains(&format!("`{}`", d.name)), "README's settings table lacks `{}`", d.name);
-        }
+    fn scopes_pick_what_each_reader_depends_on() {
+        const DATA: &[SettingDef] = &[SettingDef {
+            name: "demos",
+            kind: POS,
+            scope: Scope::Data,
+            smoke: I(1),
+            default: I(2),
+            doc: "",
+        }];
+        let s = Settings::profile(Table { learning: true, suite: DATA }, false);
+        let data = s.relevant_to(Reader::Data);
+        assert_eq!(data.keys().copied().collect::<Vec<_>>(), vec!["demos"]);
+        let expert = s.relevant_to(Reader::Model(MethodName::Expert));
+        assert!(!expert.contains_key("demos") && !expert.contains_key("ka_weight"));
+        assert!(expert.contains_key("lr") && expert.contains_key("sample_steps"));
+        let ka = s.relevant_to(Reader::Model(MethodName::Amalgamation));
+        assert!(ka.contains_key("ka_weight"));
+        // Only target distillation trains with the sampler.
+        assert!(!s.training_of(Reader::Model(MethodName::Naive)).contains_key("sample_steps"));
+        assert!(s.training_of(Reader::Model(MethodName::Target)).contains_key("sample_steps"));
     }
 
     #[test]
     fn checks_reject_out_of_range() {
-        assert!(check(def("batch_size").unwrap(), &Scalar::Int(0)).is_err());
-        assert!(check(def("steps").unwrap(), &Scalar::Int(-3)).is_err());
-        assert!(check(def("lr").unwrap(), &Scalar::Float(f64::NAN)).is_err());
-        assert!(check(def("lr").unwrap(), &Scalar::Int(0)).is_err());
-        assert!(check(def("ema_decay").unwrap(), &Scalar::Float(1.0)).is_err());
-        assert!(check(def("solver").unwrap(), &Scalar::Str("heun".into())).is_err());
-        assert_eq!(check(def("lr").unwrap(), &Scalar::Int(1)).unwrap(), Value::Float(1.0));
+        assert!(check(def("batch_size"), &Scalar::Int(0)).is_err());
+        assert!(check(def("steps"), &Scalar::Int(-3)).is_err());
+        assert!(check(def("lr"), &Scalar::Float(f64::NAN)).is_err());
+        assert!(check(def("lr"), &Scalar::Int(0)).is_err());
+        assert!(check(def("ema_decay"), &Scalar::Float(1.0)).is_err());
+        assert!(check(def("solver"), &Scalar::Str("heun".into())).is_err());
+        assert_eq!(check(def("lr"), &Scalar::Int(1)).unwrap(), Value::Float(1.0));
     }
 }

@@ -2,7 +2,7 @@
 
 use polars::prelude::*;
 
-use crate::archive::{Archive, ArchiveError};
+use super::super::archive::{Archive, ArchiveError, Manifest};
 
 fn col<'a>(df: &'a DataFrame, name: &str) -> PolarsResult<&'a Series> {
     Ok(df.column(name)?.as_materialized_series())
@@ -36,22 +36,42 @@ pub struct MetricRow {
     pub cell: String,
     pub model: ModelKey,
     pub lambda: Option<f64>,
-    pub seed: u64,
+    /// The training seed; none for a data cell.
+    pub seed: Option<u64>,
     pub task: Option<String>,
     pub metric: String,
     pub value: f64,
+    pub n: u64,
 }
 
-fn model_keys(df: &DataFrame) -> PolarsResult<Vec<ModelKey>> {
+/// Each row's variant as `k=v,...` of the swept settings' columns (empty when none).
+fn variant_labels(df: &DataFrame, axes: &[String]) -> PolarsResult<Vec<String>> {
+    let mut parts: Vec<Vec<String>> = vec![Vec::new(); df.height()];
+    for a in axes {
+        let c = col(df, a)?;
+        let vals: Vec<String> = match c.dtype() {
+            DataType::Int64 => c.i64()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect(),
+            DataType::Float64 => c.f64()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect(),
+            DataType::Boolean => c.bool()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect(),
+            _ => strs(df, a)?.into_iter().map(Option::unwrap_or_default).collect(),
+        };
+        for (p, v) in parts.iter_mut().zip(vals) {
+            p.push(format!("{a}={v}"));
+        }
+    }
+    Ok(parts.into_iter().map(|p| p.join(",")).collect())
+}
+
+fn model_keys(df: &DataFrame, axes: &[String]) -> PolarsResult<Vec<ModelKey>> {
     let ts = strs(df, "task_set")?;
-    let va = strs(df, "variant")?;
+    let va = variant_labels(df, axes)?;
     let me = strs(df, "method")?;
     let la = strs(df, "label")?;
     let sc = strs(df, "schedule")?;
     Ok((0..df.height())
         .map(|i| ModelKey {
             task_set: ts[i].clone().unwrap_or_default(),
-            variant: va[i].clone().unwrap_or_default(),
+            variant: va[i].clone(),
             method: me[i].clone().unwrap_or_default(),
             label: la[i].clone().unwrap_or_default(),
             schedule: sc[i].clone(),
@@ -64,25 +84,27 @@ fn polars_err(archive: &Archive, table: &str) -> impl FnOnce(PolarsError) -> Arc
     move |source| ArchiveError::Polars { path, source }
 }
 
-pub fn metrics(archive: &Archive) -> Result<Vec<MetricRow>, ArchiveError> {
+pub fn metrics(archive: &Archive, manifest: &Manifest) -> Result<Vec<MetricRow>, ArchiveError> {
     let df = archive.read_table("metrics")?;
     let read = || -> PolarsResult<Vec<MetricRow>> {
-        let keys = model_keys(&df)?;
+        let keys = model_keys(&df, &manifest.axes)?;
         let cell = strs(&df, "cell")?;
         let lambda = floats(&df, "lambda")?;
         let seed = uints(&df, "seed")?;
         let task = strs(&df, "task")?;
         let metric = strs(&df, "metric")?;
         let value = floats(&df, "value")?;
+        let n = uints(&df, "n")?;
         Ok((0..df.height())
             .map(|i| MetricRow {
                 cell: cell[i].clone().unwrap_or_default(),
                 model: keys[i].clone(),
                 lambda: lambda[i],
-                seed: seed[i].unwrap_or_default(),
+                seed: seed[i],
                 task: task[i].clone(),
                 metric: metric[i].clone().unwrap_or_default(),
                 value: value[i].unwrap_or(f64::NAN),
+                n: n[i].unwrap_or_default(),
             })
             .collect())
     };
@@ -98,13 +120,13 @@ pub struct Table {
     pub df: DataFrame,
 }
 
-pub fn table(archive: &Archive, name: &str) -> Result<Table, ArchiveError> {
+pub fn table(archive: &Archive, manifest: &Manifest, name: &str) -> Result<Table, ArchiveError> {
     let df = archive.read_table(name)?;
     let read = || -> PolarsResult<Table> {
         let task = if df.schema().contains("task") { strs(&df, "task")? } else { vec![None; df.height()] };
         Ok(Table {
             cell: strs(&df, "cell")?.into_iter().map(Option::unwrap_or_default).collect(),
-            model: model_keys(&df)?,
+            model: model_keys(&df, &manifest.axes)?,
             seed: uints(&df, "seed")?.into_iter().map(Option::unwrap_or_default).collect(),
             task,
             df: df.clone(),

@@ -4,24 +4,14 @@
 //! strip of final samples underneath. PNG and SVG, with the font shipped in `assets/`.
 
 use std::collections::BTreeMap;
-use std::sync::Once;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::colors::colormaps::ViridisRGB;
 
-use super::frame::{self, ModelKey};
-use super::{Summary, display_name};
-use crate::archive::{Archive, ArchiveError, Manifest};
-
-static FONT: Once = Once::new();
-const FONT_BYTES: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
-
-pub(crate) fn register_font() {
-    FONT.call_once(|| {
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT_BYTES);
-    });
-}
+use crate::core::archive::{Archive, ArchiveError, Manifest};
+use crate::core::report::frame::{self, ModelKey};
+use crate::core::report::{Summary, display_name, register_font};
 
 /// Everything one panel shows.
 #[derive(Debug, Clone, Default)]
@@ -282,7 +272,10 @@ fn targets_by_cell(manifest: &Manifest) -> BTreeMap<String, Vec<(f64, f64)>> {
             .and_then(|t| t.as_array())
             .into_iter()
             .flatten()
-            .filter_map(|t| Some((t.get("mu")?.as_f64()?, t.get("sigma")?.as_f64()?)))
+            .filter_map(|t| {
+                let d = t.get("definition")?;
+                Some((d.get("mu")?.as_f64()?, d.get("sigma")?.as_f64()?))
+            })
             .collect();
         out.insert(id, ts);
     }
@@ -297,15 +290,15 @@ pub fn toy_figures(
     summary: &Summary,
 ) -> Result<Vec<(String, Vec<u8>)>, ArchiveError> {
     let targets = targets_by_cell(manifest);
-    let dens = frame::table(archive, "toy_density")?;
+    let dens = frame::table(archive, manifest, "toy_density")?;
     let d_t = frame::table_floats(archive, &dens, "toy_density", "t")?;
     let d_x = frame::table_floats(archive, &dens, "toy_density", "x")?;
     let d_v = frame::table_floats(archive, &dens, "toy_density", "density")?;
-    let field = frame::table(archive, "toy_field")?;
+    let field = frame::table(archive, manifest, "toy_field")?;
     let f_t = frame::table_floats(archive, &field, "toy_field", "t")?;
     let f_x = frame::table_floats(archive, &field, "toy_field", "x")?;
     let f_v = frame::table_floats(archive, &field, "toy_field", "v")?;
-    let samples = frame::table(archive, "toy_samples")?;
+    let samples = frame::table(archive, manifest, "toy_samples")?;
     let s_kind = frame::table_strs(archive, &samples, "toy_samples", "kind")?;
     let s_traj = frame::table_floats(archive, &samples, "toy_samples", "trajectory")?;
     let s_t = frame::table_floats(archive, &samples, "toy_samples", "t")?;
@@ -369,7 +362,7 @@ pub fn toy_figures(
         if *task != field.task[i] {
             continue;
         }
-        let (ti, xi) = (*row / crate::toy::FIELD_X, *row % crate::toy::FIELD_X);
+        let (ti, xi) = (*row / super::run::FIELD_X, *row % super::run::FIELD_X);
         *row += 1;
         if ti % 2 == 0 && xi % 2 == 0 && f_t[i] < 1.0 {
             p.field.push((f_t[i], f_x[i], f_v[i]));

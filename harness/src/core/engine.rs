@@ -1,0 +1,320 @@
+//! How to run: executes a plan's cells under a thread budget, in dependency order, skips
+//! finished cells, isolates failures, and writes the archive. It sees resolved cells only;
+//! what a cell does is its suite's ([`Suite::run_cell`]).
+//!
+//! Each cell is its own fault domain: a NaN loss, a divergence or a panic fails that cell
+//! (recorded with its reason in its folder and in `cells.parquet`), the cells that depend on
+//! it, at any depth, are skipped with the reason, and every other cell goes on.
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+
+use super::archive::{Archive, ArchiveError};
+use super::plan::{Cell, Plan};
+use super::spec::Spec;
+use super::suite::{CellContext, CellError, Registry, Resolved, Suite};
+use crate::learn::Compute;
+
+/// How to run a plan.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub out: PathBuf,
+    /// Cells run at once; each runs its network (or its episodes) on the same pool, so the
+    /// process never uses more than `jobs` threads for compute.
+    pub jobs: usize,
+    pub compute: Compute,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default)]
+pub struct RunSummary {
+    pub total: usize,
+    pub cached: usize,
+    /// Cells run to the end (trained and evaluated, or data collected).
+    pub ran: usize,
+    /// Cells evaluated with weights an earlier cell had trained (same training id).
+    pub reused: usize,
+    /// `(cell label, cell id, reason)`.
+    pub failed: Vec<(String, String, String)>,
+    /// Cells not run because a dependency failed: `(cell label, cell id, reason)`.
+    pub skipped: Vec<(String, String, String)>,
+    pub seconds: f64,
+}
+
+/// Runs `f`, turning a panic into an error that carries the panic's message.
+pub fn isolate<T>(f: impl FnOnce() -> Result<T, CellError>) -> Result<T, String> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r.map_err(|e| e.to_string()),
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic payload".into());
+            Err(format!("panicked: {msg}"))
+        }
+    }
+}
+
+/// A short human name for a cell: `velocity[0.5] a,b seed 1`, `demos[close_door]`.
+pub fn describe(cell: &Cell) -> String {
+    let mut s = match cell.seed {
+        Some(seed) => format!("{} {} seed {seed}", cell.job.label(), cell.task_names()),
+        None => cell.job.label(),
+    };
+    if !cell.variant_label.is_empty() {
+        s.push_str(&format!(" ({})", cell.variant_label));
+    }
+    s
+}
+
+struct Progress {
+    bar: Option<ProgressBar>,
+    done: Mutex<usize>,
+    total: usize,
+}
+
+impl Progress {
+    fn new(total: usize) -> Self {
+        let bar = std::io::stderr().is_terminal().then(|| {
+            let b = ProgressBar::new(total as u64);
+            b.set_style(
+                ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} cells, ETA {eta} {msg}")
+                    .expect("valid template")
+                    .progress_chars("=> "),
+            );
+            b
+        });
+        Self { bar, done: Mutex::new(0), total }
+    }
+    fn finished(&self, cell: &Cell, outcome: &str, seconds: f64) {
+        let mut done = self.done.lock().expect("progress lock");
+        *done += 1;
+        let line = format!("[{:>3}/{}] {outcome:<7} {} ({seconds:.1} s)", *done, self.total, describe(cell));
+        match &self.bar {
+            Some(b) => {
+                b.inc(1);
+                b.set_message(describe(cell));
+                if outcome != "ok" && outcome != "reused" {
+                    b.println(line);
+                }
+            }
+            None => eprintln!("{line}"),
+        }
+    }
+    fn end(&self) {
+        if let Some(b) = &self.bar {
+            b.finish_and_clear();
+        }
+    }
+}
+
+/// Each cell's depth in the DAG: 0 without dependencies, else one more than its deepest
+/// dependency. Cells of one depth never depend on each other.
+fn levels(plan: &Plan) -> BTreeMap<&str, usize> {
+    let mut depth: BTreeMap<&str, usize> = BTreeMap::new();
+    // Plans are in topological order: every dependency comes before its dependents.
+    for c in &plan.cells {
+        let d = c.deps.iter().filter_map(|d| depth.get(d.as_str())).map(|d| d + 1).max().unwrap_or(0);
+        depth.insert(&c.id, d);
+    }
+    depth
+}
+
+enum Outcome {
+    Ran,
+    Reused,
+    Failed(String),
+    Skipped(String),
+    Disk(ArchiveError),
+}
+
+/// Runs every unfinished cell of `plan` into `opts.out`, level by level of the DAG on a
+/// pool of `opts.jobs` threads, then writes the tables and the manifest. Errors are the
+/// archive's (disk); cell failures are in the summary.
+pub fn run(spec: &Spec, plan: &Plan, registry: &Registry, opts: &RunOptions) -> Result<RunSummary, ArchiveError> {
+    let suite = registry.get(plan.suite).expect("a plan's suite is registered");
+    let started = Instant::now();
+    let archive = Archive::new(&opts.out);
+    let _lock = archive.lock()?;
+    let todo: Vec<&Cell> = plan.cells.iter().filter(|c| !archive.cell(&c.id).is_done()).collect();
+    let mut summary = RunSummary { total: plan.cells.len(), cached: plan.cells.len() - todo.len(), ..Default::default() };
+    if summary.cached > 0 {
+        eprintln!("{} of {} cells already finished in {}; skipping them", summary.cached, summary.total, opts.out.display());
+    }
+    let progress = Progress::new(todo.len());
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.jobs.max(1))
+        .thread_name(|i| format!("cell-{i}"))
+        .build()
+        .map_err(|e| ArchiveError::Invalid { path: opts.out.clone(), message: format!("cannot start threads: {e}") })?;
+    let depth = levels(plan);
+    let max_depth = todo.iter().map(|c| depth[c.id.as_str()]).max().unwrap_or(0);
+    let outcomes: Mutex<BTreeMap<String, Outcome>> = Mutex::new(BTreeMap::new());
+    for level in 0..=max_depth {
+        let wave: Vec<&Cell> = todo.iter().copied().filter(|c| depth[c.id.as_str()] == level).collect();
+        pool.install(|| {
+            wave.par_iter().with_max_len(1).for_each(|cell| {
+                let t0 = Instant::now();
+                let outcome = run_one(&archive, plan, suite, cell, &opts.compute);
+                let label = match &outcome {
+                    Outcome::Ran => "ok",
+                    Outcome::Reused => "reused",
+                    Outcome::Failed(reason) => {
+                        let _ = archive.cell(&cell.id).fail("failed", reason);
+                        "FAILED"
+                    }
+                    Outcome::Skipped(reason) => {
+                        let _ = archive.cell(&cell.id).fail("skipped", reason);
+                        "skipped"
+                    }
+                    Outcome::Disk(_) => "ERROR",
+                };
+                progress.finished(cell, label, t0.elapsed().as_secs_f64());
+                outcomes.lock().expect("lock").insert(cell.id.clone(), outcome);
+            })
+        });
+        let mut o = outcomes.lock().expect("lock");
+        let disk = o.iter().find(|(_, v)| matches!(v, Outcome::Disk(_))).map(|(k, _)| k.clone());
+        if let Some(id) = disk
+            && let Some(Outcome::Disk(e)) = o.remove(&id)
+        {
+            progress.end();
+            return Err(e);
+        }
+    }
+    progress.end();
+    for cell in &todo {
+        match outcomes.lock().expect("lock").remove(&cell.id) {
+            Some(Outcome::Ran) => summary.ran += 1,
+            Some(Outcome::Reused) => summary.reused += 1,
+            Some(Outcome::Failed(r)) => summary.failed.push((describe(cell), cell.id.clone(), r)),
+            Some(Outcome::Skipped(r)) => summary.skipped.push((describe(cell), cell.id.clone(), r)),
+            Some(Outcome::Disk(_)) | None => {}
+        }
+    }
+    archive.write_tables(spec, plan, suite)?;
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// Runs one cell whose dependencies have all been attempted.
+fn run_one(archive: &Archive, plan: &Plan, suite: &dyn Suite, cell: &Cell, compute: &Compute) -> Outcome {
+    let dir = archive.cell(&cell.id);
+    let reuse = match archive.read_model(&cell.train_id) {
+        Ok(m) if !cell.is_data() => m,
+        Ok(_) => None,
+        Err(e) => return Outcome::Disk(e),
+    };
+    let mut deps = Resolved { dirs: Vec::new(), cells: Vec::new() };
+    for dep in &cell.dependencies {
+        let d = archive.cell(&dep.id);
+        let dep_cell = plan.cell(&dep.id).expect("dependencies are in the plan");
+        if !d.is_done() {
+            let why = d.read_failure().map(|f| f.status).unwrap_or_else(|| "failed".into());
+            return Outcome::Skipped(format!(
+                "its dependency {} [{}] {}",
+                dep_cell.job.label(),
+                dep.id,
+                if why == "skipped" { "was skipped" } else { "failed" }
+            ));
+        }
+        deps.dirs.push(d);
+        deps.cells.push(dep_cell);
+    }
+    if let Err(e) = dir.begin(cell) {
+        return Outcome::Disk(e);
+    }
+    let reused = reuse.is_some();
+    let cx = CellContext { cell, dir: &dir, deps, reuse, compute };
+    let out = match isolate(|| suite.run_cell(&cx)) {
+        Ok(out) => out,
+        Err(reason) => return Outcome::Failed(reason),
+    };
+    let curve = out.trained.as_ref().map(|m| m.curve.clone()).unwrap_or_default();
+    if let Some(m) = &out.trained
+        && !reused
+        && let Err(e) = archive.write_model(&cell.train_id, m)
+    {
+        return Outcome::Disk(e);
+    }
+    match dir.finish(&out, curve) {
+        Ok(_) if reused => Outcome::Reused,
+        Ok(_) => Outcome::Ran,
+        Err(e) => Outcome::Disk(e),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::suites::registry;
+
+    fn opts(out: PathBuf) -> RunOptions {
+        RunOptions { out, jobs: 2, compute: Compute::default() }
+    }
+
+    #[test]
+    fn isolate_turns_panics_into_errors() {
+        let r: Result<(), String> = isolate(|| panic!("boom {}", 7));
+        assert_eq!(r.unwrap_err(), "panicked: boom 7");
+        let r: Result<(), String> = isolate(|| panic!("static"));
+        assert_eq!(r.unwrap_err(), "panicked: static");
+        assert_eq!(isolate(|| Ok::<_, CellError>(3)).unwrap(), 3);
+        assert_eq!(isolate(|| Err::<(), _>(CellError::Other("nan".into()))).unwrap_err(), "nan");
+    }
+
+    fn tiny() -> (Spec, Plan) {
+        let text = "name: resume\nprofile: smoke\nmethods: [velocity]\nlambda: [1]\nseeds: [0]\n\
+                    settings: {steps: 30, n_data: 64, n_eval: 100, sample_steps: 4, batch_size: 32}\n";
+        let spec = crate::core::spec::parse(text, std::path::Path::new("r.yaml"), &registry()).unwrap();
+        let plan = crate::core::plan::plan(&spec, &registry());
+        (spec, plan)
+    }
+
+    #[test]
+    fn resume_after_a_simulated_crash_trains_only_the_lost_cell() {
+        let dir = tempfile::tempdir().unwrap();
+        let (spec, plan) = tiny();
+        let opts = opts(dir.path().join("a"));
+        let first = run(&spec, &plan, &registry(), &opts).unwrap();
+        assert_eq!((first.ran, first.cached, first.failed.len()), (3, 0, 0));
+        let archive = Archive::new(&opts.out);
+        // A crash while the student was being written: its result never landed, a
+        // temporary file and a stale lock were left behind.
+        let student = plan.cells.iter().find(|c| !c.deps.is_empty()).unwrap();
+        let dir_s = archive.cell(&student.id);
+        std::fs::remove_file(dir_s.result_path()).unwrap();
+        std::fs::remove_file(opts.out.join("models").join(format!("{}.json", student.train_id))).unwrap();
+        std::fs::write(dir_s.0.join(".tmp-half-written"), b"partial").unwrap();
+        std::fs::write(opts.out.join(".lock"), b"999999999\n").unwrap();
+        let before = std::fs::read(archive.cell(&plan.cells[0].id).checkpoint_path()).unwrap();
+        let second = run(&spec, &plan, &registry(), &opts).unwrap();
+        assert_eq!((second.ran, second.reused, second.cached), (1, 0, 2));
+        assert!(dir_s.is_done());
+        assert!(!dir_s.0.join(".tmp-half-written").exists());
+        // The experts were not trained again.
+        assert_eq!(before, std::fs::read(archive.cell(&plan.cells[0].id).checkpoint_path()).unwrap());
+        assert!(archive.verify().unwrap().is_empty());
+        // A crash after its weights were stored: the cell is only evaluated again.
+        std::fs::remove_file(dir_s.result_path()).unwrap();
+        let third = run(&spec, &plan, &registry(), &opts).unwrap();
+        assert_eq!((third.ran, third.reused, third.cached), (0, 1, 2));
+        assert!(dir_s.is_done());
+    }
+
+    #[test]
+    fn a_live_lock_refuses_a_second_writer() {
+        let dir = tempfile::tempdir().unwrap();
+        let archive = Archive::new(dir.path());
+        let _held = archive.lock().unwrap();
+        assert!(archive.lock().is_err());
+    }
+}

@@ -1,0 +1,526 @@
+//! From a resolved spec to a DAG of cells.
+//!
+//! A cell is one unit of work: a suite's data for one task (the Panda's demos), or one
+//! model to train and evaluate. Its id is a content hash of everything its result depends
+//! on (suite and its version, what it does, its tasks' definitions, seed, the settings its
+//! kind reads (`Scope` in the settings table), its dependencies' ids and [`LEARN_VERSION`]),
+//! so a cell is computed once: a demo set is shared by every model of its task, an expert by
+//! every student of the same seed and settings, and a finished cell is never run again.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::settings::{Reader, Settings, Value};
+use super::spec::Spec;
+use super::suite::{Registry, Suite, TaskDef};
+use crate::learn::lambda::LambdaSchedule;
+
+/// Bumped whenever the learning core (losses, training loop, samplers, networks) would give
+/// other numbers for the same settings: part of every cell's hash.
+pub const LEARN_VERSION: &str = "learn-2";
+
+/// The method names a spec may list.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MethodName {
+    Expert,
+    Naive,
+    Amalgamation,
+    Target,
+    Velocity,
+}
+
+impl MethodName {
+    pub const ALL: [MethodName; 5] = [
+        MethodName::Expert,
+        MethodName::Naive,
+        MethodName::Amalgamation,
+        MethodName::Target,
+        MethodName::Velocity,
+    ];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MethodName::Expert => "expert",
+            MethodName::Naive => "naive",
+            MethodName::Amalgamation => "amalgamation",
+            MethodName::Target => "target",
+            MethodName::Velocity => "velocity",
+        }
+    }
+    /// Whether its students learn from the task experts (lambda = 0 velocity is planned as
+    /// the naive cell, so it never asks).
+    pub fn needs_experts(self) -> bool {
+        match self {
+            MethodName::Expert | MethodName::Amalgamation | MethodName::Target | MethodName::Velocity => true,
+            MethodName::Naive => false,
+        }
+    }
+}
+
+/// What a cell does. One variant per kind of work; `match`es on it are exhaustive.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "method", rename_all = "snake_case")]
+pub enum Job {
+    /// A suite's data for one task (`data` names it: `demos`); no training seed.
+    Data { task: String, data: &'static str },
+    /// A single-task CFM expert (Eq. 4 on one task's data).
+    Expert { task: String },
+    /// Naive multi-task: Eq. 4 on the pooled data (also Eq. 6 with lambda = 0).
+    Naive,
+    /// Knowledge amalgamation (common feature learning) from the experts.
+    Amalgamation,
+    /// Target-distribution distillation (Eq. 7): experts' samples added to the data.
+    Target,
+    /// Velocity-field distillation, Eq. 6 with `lambda` (lambda = 1: Eq. 5 alone).
+    Velocity { lambda: LambdaSchedule },
+}
+
+impl Job {
+    /// The method of a model cell; `None` for a data cell.
+    pub fn method(&self) -> Option<MethodName> {
+        match self {
+            Job::Data { .. } => None,
+            Job::Expert { .. } => Some(MethodName::Expert),
+            Job::Naive => Some(MethodName::Naive),
+            Job::Amalgamation => Some(MethodName::Amalgamation),
+            Job::Target => Some(MethodName::Target),
+            Job::Velocity { .. } => Some(MethodName::Velocity),
+        }
+    }
+    /// The `method` column: a method's name, or the data's (`demos`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Job::Data { data, .. } => data,
+            other => other.method().map(MethodName::as_str).unwrap_or_default(),
+        }
+    }
+    pub fn lambda(&self) -> Option<&LambdaSchedule> {
+        match self {
+            Job::Velocity { lambda } => Some(lambda),
+            _ => None,
+        }
+    }
+    /// `expert[a]`, `naive`, `velocity[0.5]`, `demos[close_door]`.
+    pub fn label(&self) -> String {
+        match self {
+            Job::Data { task, data } => format!("{data}[{task}]"),
+            Job::Expert { task } => format!("expert[{task}]"),
+            Job::Velocity { lambda } => format!("velocity[{}]", lambda.label()),
+            other => other.name().to_string(),
+        }
+    }
+    fn reader(&self) -> Reader {
+        self.method().map(Reader::Model).unwrap_or(Reader::Data)
+    }
+}
+
+/// What a dependency is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DepKind {
+    /// A task's data cell (demos).
+    Data,
+    /// A trained task expert.
+    Expert,
+}
+
+/// One dependency of a cell, by kind.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dep {
+    pub kind: DepKind,
+    pub id: String,
+    pub task: String,
+}
+
+/// One node of the plan.
+#[derive(Debug, Clone, Serialize)]
+pub struct Cell {
+    pub id: String,
+    pub suite: &'static str,
+    #[serde(flatten)]
+    pub job: Job,
+    /// The tasks the cell is about: a data cell's or an expert's one task, or the task set.
+    pub tasks: Vec<TaskDef>,
+    /// The training seed; none for a data cell.
+    pub seed: Option<u64>,
+    /// Index into the spec's variants, the settings its axes set, and a label of them.
+    pub variant: usize,
+    pub axes: BTreeMap<&'static str, Value>,
+    pub variant_label: String,
+    /// The settings the cell's kind depends on (what the id covers).
+    pub settings: BTreeMap<&'static str, Value>,
+    /// Ids of the cells this one needs, in order (as `dependencies`).
+    pub deps: Vec<String>,
+    /// The same dependencies with their kinds.
+    pub dependencies: Vec<Dep>,
+    /// Hash of what the trained weights depend on (the id less the evaluation-only
+    /// settings, with the dependencies' training ids for their ids): cells that differ only
+    /// in how they are evaluated share one trained model.
+    pub train_id: String,
+    /// Other names this cell answers to (e.g. `velocity[0]`, which is `naive`).
+    pub aliases: Vec<String>,
+    #[serde(skip)]
+    pub full_settings: Settings,
+}
+
+impl Cell {
+    pub fn task_names(&self) -> String {
+        self.tasks.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(",")
+    }
+    pub fn is_expert(&self) -> bool {
+        matches!(self.job, Job::Expert { .. })
+    }
+    pub fn is_data(&self) -> bool {
+        self.job.method().is_none()
+    }
+}
+
+/// The expanded sweep: cells in dependency order (every cell after its deps).
+#[derive(Debug, Clone, Serialize)]
+pub struct Plan {
+    pub spec: String,
+    pub suite: &'static str,
+    pub learn_version: &'static str,
+    pub suite_version: &'static str,
+    pub cells: Vec<Cell>,
+    pub notes: Vec<String>,
+}
+
+impl Plan {
+    pub fn cell(&self, id: &str) -> Option<&Cell> {
+        self.cells.iter().find(|c| c.id == id)
+    }
+}
+
+/// What a cell's id (`purpose: None`) or training id (`Some("train")`) covers.
+#[derive(Serialize)]
+struct HashKey<'a> {
+    version: &'static str,
+    suite_version: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    purpose: Option<&'static str>,
+    suite: &'static str,
+    #[serde(flatten)]
+    job: &'a Job,
+    tasks: &'a [TaskDef],
+    seed: Option<u64>,
+    settings: &'a BTreeMap<&'static str, Value>,
+    deps: &'a [String],
+}
+
+fn cell_id(key: &HashKey<'_>) -> String {
+    let json = serde_json::to_vec(key).expect("hash keys serialise");
+    blake3::hash(&json).to_hex()[..16].to_string()
+}
+
+struct Builder<'s> {
+    spec: &'s Spec,
+    suite: &'static dyn Suite,
+    cells: Vec<Cell>,
+    index: BTreeMap<String, usize>,
+}
+
+impl Builder<'_> {
+    fn add(&mut self, job: Job, tasks: Vec<TaskDef>, seed: Option<u64>, variant: usize, deps: Vec<Dep>) -> String {
+        let v = &self.spec.variants[variant];
+        let settings = v.settings.relevant_to(job.reader());
+        let train_settings = v.settings.training_of(job.reader());
+        let dep_ids: Vec<String> = deps.iter().map(|d| d.id.clone()).collect();
+        let dep_trains: Vec<String> =
+            deps.iter().map(|d| self.cells[self.index[&d.id]].train_id.clone()).collect();
+        let key = |purpose, settings, deps| {
+            cell_id(&HashKey {
+                version: LEARN_VERSION,
+                suite_version: self.suite.version(),
+                purpose,
+                suite: self.suite.name(),
+                job: &job,
+                tasks: &tasks,
+                seed,
+                settings,
+                deps,
+            })
+        };
+        let train_id = key(Some("train"), &train_settings, &dep_trains);
+        let id = key(None, &settings, &dep_ids);
+        if !self.index.contains_key(&id) {
+            self.index.insert(id.clone(), self.cells.len());
+            self.cells.push(Cell {
+                id: id.clone(),
+                suite: self.suite.name(),
+                job,
+                tasks,
+                seed,
+                variant,
+                axes: v.axes.clone(),
+                variant_label: v.label(),
+                settings,
+                deps: dep_ids,
+                dependencies: deps,
+                train_id,
+                aliases: Vec::new(),
+                full_settings: v.settings.clone(),
+            });
+        }
+        id
+    }
+
+    fn alias(&mut self, id: &str, alias: String) {
+        let c = &mut self.cells[self.index[id]];
+        if !c.aliases.contains(&alias) {
+            c.aliases.push(alias);
+        }
+    }
+}
+
+/// Expands `spec` into its cells. The spec was validated against `registry`, so its suite
+/// is there.
+pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
+    let suite = registry.get(spec.suite).expect("a validated spec names a registered suite");
+    let mut b = Builder { spec, suite, cells: Vec::new(), index: BTreeMap::new() };
+    let mut notes = Vec::new();
+    let needs_experts = spec.methods.iter().any(|m| {
+        m.needs_experts() && (*m != MethodName::Velocity || spec.lambdas.iter().any(|l| l.constant() != Some(0.0)))
+    });
+    let data = suite.data();
+    // Data cells have no training seed; a spec with no methods plans only them.
+    let seeds: Vec<Option<u64>> =
+        if spec.methods.is_empty() { vec![None] } else { spec.seeds.iter().copied().map(Some).collect() };
+    for variant in 0..spec.variants.len() {
+        for &seed in &seeds {
+            for set in &spec.task_sets {
+                let tasks: Vec<TaskDef> = set.iter().map(|&i| spec.tasks[i].clone()).collect();
+                let data_deps: Vec<Dep> = match data {
+                    None => Vec::new(),
+                    Some(d) => tasks
+                        .iter()
+                        .map(|t| {
+                            let job = Job::Data { task: t.name.clone(), data: d.name };
+                            let id = b.add(job, vec![t.clone()], None, variant, vec![]);
+                            Dep { kind: DepKind::Data, id, task: t.name.clone() }
+                        })
+                        .collect(),
+                };
+                if spec.methods.is_empty() {
+                    continue;
+                }
+                let experts: Vec<Dep> = if needs_experts {
+                    tasks
+                        .iter()
+                        .enumerate()
+                        .map(|(i, t)| {
+                            let job = Job::Expert { task: t.name.clone() };
+                            let deps = data_deps.get(i).cloned().into_iter().collect();
+                            let id = b.add(job, vec![t.clone()], seed, variant, deps);
+                            Dep { kind: DepKind::Expert, id, task: t.name.clone() }
+                        })
+                        .collect()
+                } else {
+                    Vec::new()
+                };
+                let with_experts: Vec<Dep> = data_deps.iter().chain(&experts).cloned().collect();
+                for &m in &spec.methods {
+                    match m {
+                        MethodName::Expert => {}
+                        MethodName::Naive => {
+                            b.add(Job::Naive, tasks.clone(), seed, variant, data_deps.clone());
+                        }
+                        MethodName::Amalgamation => {
+                            b.add(Job::Amalgamation, tasks.clone(), seed, variant, with_experts.clone());
+                        }
+                        MethodName::Target => {
+                            b.add(Job::Target, tasks.clone(), seed, variant, with_experts.clone());
+                        }
+                        MethodName::Velocity => {
+                            for lambda in &spec.lambdas {
+                                if lambda.constant() == Some(0.0) {
+                                    let id = b.add(Job::Naive, tasks.clone(), seed, variant, data_deps.clone());
+                                    b.alias(&id, "velocity[0]".into());
+                                } else {
+                                    let job = Job::Velocity { lambda: *lambda };
+                                    b.add(job, tasks.clone(), seed, variant, with_experts.clone());
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    if spec.methods.contains(&MethodName::Velocity) && spec.lambdas.iter().any(|l| l.constant() == Some(0.0)) {
+        notes.push("velocity with lambda = 0 is Eq. 4 on the pooled data, i.e. `naive`: it is trained once, as the naive cell".into());
+    }
+    if needs_experts && !spec.methods.contains(&MethodName::Expert) {
+        notes.push("experts are trained because distillation needs them; their metrics are reported too".into());
+    }
+    // Every cell was added after the cells it depends on: the order is topological.
+    Plan {
+        spec: spec.name.clone(),
+        suite: suite.name(),
+        learn_version: LEARN_VERSION,
+        suite_version: suite.version(),
+        cells: b.cells,
+        notes,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::spec;
+    use crate::suites::registry;
+    use std::path::Path;
+
+    fn parse(text: &str) -> Spec {
+        spec::parse(text, Path::new("t.yaml"), &registry()).unwrap_or_else(|e| panic!("{e}"))
+    }
+    fn plan_of(text: &str) -> Plan {
+        plan(&parse(text), &registry())
+    }
+
+    const SNAPSHOT_SPEC: &str = "\
+name: snap
+profile: smoke
+tasks:
+  - {name: a, mu: -5, sigma: 0.2}
+  - {name: b, mu: 5, sigma: 0.2}
+  - {name: c, mu: 0, sigma: 0.5}
+k: [2, 3]
+methods: [expert, naive, amalgamation, target, velocity]
+lambda: [0, 0.5]
+lambda_schedules:
+  - {kind: linear, start: 1, end: 0}
+seeds: [0, 1]
+zip:
+  steps: [100, 200]
+  lr: [0.001, 0.002]
+";
+
+    #[test]
+    fn plan_expansion_snapshot() {
+        let p = plan_of(SNAPSHOT_SPEC);
+        let rows: Vec<String> = p
+            .cells
+            .iter()
+            .map(|c| {
+                format!(
+                    "{} {:<24} tasks={:<6} seed={} variant={:<18} deps={} aliases={}",
+                    c.id,
+                    c.job.label(),
+                    c.task_names(),
+                    c.seed.map(|s| s.to_string()).unwrap_or_default(),
+                    c.variant_label,
+                    c.deps.join("+"),
+                    c.aliases.join("+")
+                )
+            })
+            .collect();
+        insta::assert_snapshot!(format!("{}\n{}", rows.join("\n"), p.notes.join("\n")));
+    }
+
+    #[test]
+    fn experts_are_shared_between_task_sets_and_students() {
+        let p = plan_of(SNAPSHOT_SPEC);
+        let experts: Vec<&Cell> = p.cells.iter().filter(|c| c.is_expert()).collect();
+        // 3 tasks x 2 seeds x 2 variants, even though task a and b are in both task sets.
+        assert_eq!(experts.len(), 12);
+        let students: Vec<&Cell> = p.cells.iter().filter(|c| !c.is_expert()).collect();
+        // per (set, seed, variant): naive, amalgamation, target, velocity[0.5], velocity[linear]
+        assert_eq!(students.len(), 2 * 2 * 2 * 5);
+        for s in &students {
+            for d in &s.dependencies {
+                assert_eq!(d.kind, DepKind::Expert, "the toy has no data cells");
+                let e = p.cell(&d.id).expect("deps are in the plan");
+                assert!(e.is_expert());
+                assert_eq!((e.seed, e.variant), (s.seed, s.variant));
+                assert!(s.tasks.contains(&e.tasks[0]));
+                assert_eq!(e.tasks[0].name, d.task);
+            }
+            let pos = |id: &str| p.cells.iter().position(|c| c.id == id).unwrap();
+            assert!(s.deps.iter().all(|d| pos(d) < pos(&s.id)), "deps come first");
+        }
+        // The K = 2 and K = 3 students of one seed and variant use the same experts of a, b.
+        let find = |k: usize| {
+            students
+                .iter()
+                .find(|c| c.tasks.len() == k && c.seed == Some(0) && c.variant == 0 && c.job == Job::Target)
+                .unwrap()
+        };
+        assert_eq!(find(2).deps[..], find(3).deps[..2]);
+    }
+
+    #[test]
+    fn ids_cover_exactly_what_a_method_depends_on() {
+        let base = "name: h\nmethods: [expert, naive, amalgamation]\nseeds: [0]\n";
+        let ids = |extra: &str| -> Vec<(String, String)> {
+            plan_of(&format!("{base}{extra}")).cells.iter().map(|c| (c.job.label(), c.id.clone())).collect()
+        };
+        let a = ids("");
+        let ka = ids("settings: {ka_weight: 3.0}\n");
+        let lr = ids("settings: {lr: 0.01}\n");
+        let get = |v: &[(String, String)], m: &str| v.iter().find(|x| x.0 == m).unwrap().1.clone();
+        // A student-only setting retrains only the student that reads it.
+        assert_eq!(get(&a, "expert[a]"), get(&ka, "expert[a]"));
+        assert_eq!(get(&a, "naive"), get(&ka, "naive"));
+        assert_ne!(get(&a, "amalgamation"), get(&ka, "amalgamation"));
+        // A shared setting changes everything.
+        assert_ne!(get(&a, "expert[a]"), get(&lr, "expert[a]"));
+        assert_ne!(get(&a, "naive"), get(&lr, "naive"));
+        // The spec's name and its other cells do not.
+        let renamed: Vec<(String, String)> = plan_of(&base.replace("name: h", "name: other"))
+            .cells
+            .iter()
+            .map(|c| (c.job.label(), c.id.clone()))
+            .collect();
+        assert_eq!(a, renamed);
+    }
+
+    #[test]
+    fn evaluation_settings_change_ids_but_not_training_ids() {
+        let base = "name: t\nmethods: [expert, naive, target, velocity]\nseeds: [0]\n";
+        let cells = |extra: &str| -> Vec<Cell> { plan_of(&format!("{base}{extra}")).cells };
+        let (a, b) = (cells(""), cells("settings: {sample_steps: 8, n_eval: 100}\n"));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.job, y.job);
+            assert_ne!(x.id, y.id, "{}: results differ", x.job.label());
+            // Target distillation samples its experts while it trains; nobody else does.
+            assert_eq!(x.train_id == y.train_id, x.job != Job::Target, "{}", x.job.label());
+        }
+        let c = cells("settings: {n_eval: 100}\n");
+        assert!(a.iter().zip(&c).all(|(x, y)| x.train_id == y.train_id));
+        let d = cells("settings: {lr: 0.01}\n");
+        assert!(a.iter().zip(&d).all(|(x, y)| x.train_id != y.train_id));
+    }
+
+    #[test]
+    fn lambda_zero_is_the_naive_cell() {
+        let p = plan_of("name: z\nmethods: [naive, velocity]\nlambda: [0, 1]\nseeds: [0]\n");
+        let naive: Vec<&Cell> = p.cells.iter().filter(|c| c.job == Job::Naive).collect();
+        assert_eq!(naive.len(), 1);
+        assert_eq!(naive[0].aliases, vec!["velocity[0]".to_string()]);
+        assert!(p.notes.iter().any(|n| n.contains("lambda = 0")));
+        // With lambda = 0 only, no expert is needed.
+        let p = plan_of("name: z\nmethods: [velocity]\nlambda: [0]\nseeds: [0]\n");
+        assert_eq!(p.cells.len(), 1);
+    }
+
+    #[test]
+    fn panda_plans_one_data_cell_per_task_across_sets() {
+        let p = plan_of("name: p\nsuite: panda\nk: [2, 4]\n");
+        assert_eq!(p.cells.len(), 4, "the K = 2 tasks are in both sets and collected once");
+        assert!(p.cells.iter().all(|c| c.is_data() && c.seed.is_none() && c.deps.is_empty()));
+        assert_eq!(p.cells[0].job.label(), "demos[unplug_charger]");
+        let ids = |text: &str| plan_of(text).cells.iter().map(|c| c.id.clone()).collect::<Vec<_>>();
+        let a = ids("name: p\nsuite: panda\ntasks: [close_door]\n");
+        assert_eq!(a, ids("name: other\nsuite: panda\ntask_sets: [[close_door]]\n"));
+        for other in [
+            "name: p\nsuite: panda\ntasks: [close_door]\nsettings: {demos: 10}\n",
+            "name: p\nsuite: panda\ntasks: [close_door]\nsettings: {demo_seed: 1}\n",
+            "name: p\nsuite: panda\ntasks: [close_door]\nprofile: smoke\n",
+        ] {
+            assert_ne!(a, ids(other), "{other}");
+        }
+    }
+}

@@ -1,0 +1,199 @@
+//! The seam between the core and the task suites.
+//!
+//! A suite (the toy, the Panda) is one module folder under `suites/` that implements
+//! [`Suite`] and is listed once in `suites::registry()`. The core (spec, plan, engine,
+//! archive, report, compare, verify) reaches suites only through this trait and a
+//! [`Registry`]; it never names one (a test in `core/mod.rs` keeps it so).
+
+use std::collections::BTreeMap;
+use std::fmt;
+
+use serde::de::{self, Deserializer, MapAccess, Visitor};
+use serde::{Deserialize, Serialize};
+use serde_saphyr::Spanned;
+
+use super::archive::{ArchiveError, CellDir, Columns, Manifest, TrainedModel};
+use super::plan::{Cell, MethodName};
+use super::report::{ReportFile, Summary};
+use super::settings::{Scalar, SettingDef};
+use super::spec::{Ctx, SpecError};
+use crate::learn::Compute;
+
+/// A task as the core sees it: a name, and the definition its cells' ids hash (the toy's
+/// `mu` and `sigma`, a Panda scene's digest).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TaskDef {
+    pub name: String,
+    pub definition: serde_json::Value,
+}
+
+/// One entry of a spec's `tasks:` list, before its suite reads it: a bare name
+/// (`close_door`) or a mapping of scalars (`{name: a, mu: -5, sigma: 0.2}`), every key and
+/// value with its location.
+#[derive(Debug, Clone)]
+pub enum TaskEntry {
+    Name(String),
+    Fields(Vec<(Spanned<String>, Spanned<Scalar>)>),
+}
+
+impl<'de> Deserialize<'de> for TaskEntry {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = TaskEntry;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a task name or a mapping that defines a task")
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<TaskEntry, E> {
+                Ok(TaskEntry::Name(v.to_string()))
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<TaskEntry, A::Error> {
+                let mut fields = Vec::new();
+                while let Some(k) = map.next_key::<Spanned<String>>()? {
+                    fields.push((k, map.next_value::<Spanned<Scalar>>()?));
+                }
+                Ok(TaskEntry::Fields(fields))
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// A data cell a suite asks for on behalf of a task's models (the Panda's demos): the core
+/// plans one per task and settings, and makes every model of the task depend on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DataKind {
+    /// What the data is called in labels and tables (`demos`).
+    pub name: &'static str,
+}
+
+/// What a cell's dependencies resolved to, in the order of `cell.dependencies`.
+pub struct Resolved<'a> {
+    /// The finished cell folder of each dependency.
+    pub dirs: Vec<CellDir>,
+    /// The plan's cells for them.
+    pub cells: Vec<&'a Cell>,
+}
+
+impl Resolved<'_> {
+    /// Checkpoints of the model dependencies (the experts), in order.
+    pub fn checkpoints(&self) -> Result<Vec<Vec<u8>>, ArchiveError> {
+        self.cells
+            .iter()
+            .zip(&self.dirs)
+            .filter(|(c, _)| c.job.method().is_some())
+            .map(|(_, d)| d.read_checkpoint())
+            .collect()
+    }
+    /// Folders of the data dependencies, in order.
+    pub fn data_dirs(&self) -> Vec<&CellDir> {
+        self.cells.iter().zip(&self.dirs).filter(|(c, _)| c.job.method().is_none()).map(|(_, d)| d).collect()
+    }
+}
+
+/// Everything a suite needs to run one cell.
+pub struct CellContext<'a> {
+    pub cell: &'a Cell,
+    /// The cell's own folder: a suite may write files there (atomically, through
+    /// [`CellDir::put`]); every file written is checksummed in the cell's result.
+    pub dir: &'a CellDir,
+    pub deps: Resolved<'a>,
+    /// The weights an earlier cell trained for this cell's training id: evaluate them
+    /// instead of training.
+    pub reuse: Option<TrainedModel>,
+    pub compute: &'a Compute,
+}
+
+/// A metric of a cell: `value` measured on `n` samples or episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metric {
+    pub task: Option<String>,
+    pub metric: String,
+    pub value: f64,
+    pub n: u64,
+}
+
+/// What a cell returns; the engine writes it.
+#[derive(Debug, Default)]
+pub struct CellOutput {
+    pub metrics: Vec<Metric>,
+    /// Rows for the suite's own tables ([`Suite::tables`]), by table name.
+    pub tables: BTreeMap<String, Columns>,
+    /// The trained model (model cells), kept under the cell's training id.
+    pub trained: Option<TrainedModel>,
+    pub train_seconds: f64,
+    pub eval_seconds: f64,
+    pub log: Vec<String>,
+}
+
+/// Why a cell failed.
+#[derive(Debug, thiserror::Error)]
+pub enum CellError {
+    #[error(transparent)]
+    Train(#[from] crate::learn::train::TrainError),
+    #[error(transparent)]
+    Net(#[from] crate::learn::NetError),
+    #[error(transparent)]
+    Archive(#[from] ArchiveError),
+    #[error("{0}")]
+    Other(String),
+}
+
+/// A task suite. Implementations live in `suites/<name>/` and are listed once in
+/// `suites::registry()`.
+pub trait Suite: Send + Sync {
+    /// The name a spec selects it by (`suite: NAME`) and every table row carries.
+    fn name(&self) -> &'static str;
+    /// Bumped whenever this suite's cells would give other numbers for the same settings:
+    /// part of every cell id of the suite.
+    fn version(&self) -> &'static str;
+    /// The suite's own settings rows (documented in README, hashed like every other).
+    fn settings(&self) -> &'static [SettingDef];
+    /// The methods it trains; empty when it has only data cells so far.
+    fn methods(&self) -> &'static [MethodName];
+    /// Its tasks when a spec lists none.
+    fn default_tasks(&self) -> Vec<TaskDef>;
+    /// Reads one entry of `tasks:`; errors point at the entry.
+    fn task(&self, entry: &Spanned<TaskEntry>, ctx: &Ctx<'_>) -> Result<TaskDef, SpecError>;
+    /// The data cell the models of a task need, if any.
+    fn data(&self) -> Option<DataKind>;
+    /// Runs one cell (a data cell or a model), given its resolved dependencies.
+    fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError>;
+    /// The names of the suite's own tables (each row also gets the common key columns).
+    fn tables(&self) -> &'static [&'static str];
+    /// The suite's pieces of a report, from the archive's tables alone.
+    fn report(&self, view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError>;
+}
+
+/// What a suite's report reads: the manifest, the metrics summary and the tables.
+pub struct ReportView<'a> {
+    pub archive: &'a super::archive::Archive,
+    pub manifest: &'a Manifest,
+    pub summary: &'a Summary,
+}
+
+/// The suites a binary (or a test) knows.
+#[derive(Clone)]
+pub struct Registry {
+    suites: Vec<&'static dyn Suite>,
+}
+
+impl Registry {
+    pub fn new(suites: Vec<&'static dyn Suite>) -> Self {
+        Self { suites }
+    }
+    /// This registry and one more suite.
+    pub fn with(mut self, suite: &'static dyn Suite) -> Self {
+        self.suites.push(suite);
+        self
+    }
+    pub fn get(&self, name: &str) -> Option<&'static dyn Suite> {
+        self.suites.iter().copied().find(|s| s.name() == name)
+    }
+    pub fn names(&self) -> Vec<&'static str> {
+        self.suites.iter().map(|s| s.name()).collect()
+    }
+    pub fn all(&self) -> &[&'static dyn Suite] {
+        &self.suites
+    }
+}

@@ -1,0 +1,45 @@
+//! The task suites. Each is one folder here with a type that implements
+//! [`crate::core::suite::Suite`]; [`registry`] lists them, one line each. Adding a suite is
+//! a folder and a line (the recipe is in README; `tests/e2e/fake_suite/` does it in a test).
+
+pub mod panda;
+pub mod toy;
+
+use crate::core::suite::Registry;
+
+/// Every suite this build knows, the default (`toy`) first.
+pub fn registry() -> Registry {
+    Registry::new(vec![
+        &toy::TOY,
+        &panda::PANDA,
+    ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn readme_documents_every_setting_of_every_suite() {
+        let readme = include_str!("../../../README.md");
+        let registry = registry();
+        let rows = crate::core::settings::LEARNING.iter().chain(registry.all().iter().flat_map(|s| s.settings()));
+        for d in rows {
+            assert!(readme.contains(&format!("`{}`", d.name)), "README's settings table lacks `{}`", d.name);
+        }
+    }
+
+    #[test]
+    fn no_setting_name_collides_with_a_key_column_or_another_row() {
+        for s in registry().all() {
+            let mut names: Vec<&str> = crate::core::settings::LEARNING.iter().chain(s.settings()).map(|d| d.name).collect();
+            for n in &names {
+                assert!(!crate::core::archive::KEY_COLUMNS.contains(n), "{}: `{n}` is a key column", s.name());
+            }
+            let len = names.len();
+            names.sort();
+            names.dedup();
+            assert_eq!(names.len(), len, "{}: a setting is defined twice", s.name());
+        }
+    }
+}
