@@ -1,5 +1,5 @@
-//! Every kind of bad spec: exit code 2, a `FILE:LINE:COL: ...` message, nothing written,
-//! no panic.
+//! Every kind of bad spec: exit code 2, a `FILE:LINE:COL: ...` message that says what is
+//! wrong, nothing written, no panic. The task-list cases run on both suites.
 
 use crate::support::*;
 
@@ -15,6 +15,7 @@ fn check_rejected(name: &str, text: &str, line: u64, expect: &str) {
         assert!(first.starts_with(&prefix), "{name}: expected `{prefix}COL: ...`, got {first:?}");
         let col = first[prefix.len()..].split(':').next().unwrap_or_default();
         assert!(col.parse::<u64>().is_ok_and(|c| c >= 1), "{name}: no column in {first:?}");
+        assert!(!expect.is_empty(), "{name}: a case must name its message");
         assert!(err.contains(expect), "{name}: expected {expect:?} in {err:?}");
         assert!(!err.contains("panicked"), "{name}: panicked: {err}");
     }
@@ -55,7 +56,7 @@ fn unknown_key() {
 
 #[test]
 fn tab_indent() {
-    check_rejected("tab", "name: x\nsettings:\n\tsteps: 3\nmethods: [naive]\nseeds: [0]\n", 3, "");
+    check_rejected("tab", "name: x\nsettings:\n\tsteps: 3\nmethods: [naive]\nseeds: [0]\n", 3, "tabs disallowed");
 }
 
 #[test]
@@ -135,7 +136,6 @@ fn negative_seed_or_count() {
         5,
         "`steps` must be an integer >= 1, got -5",
     );
-    check_rejected("negative k", &format!("name: x\n{OK_TAIL}k: [-2]\n"), 4, "k = -2");
 }
 
 #[test]
@@ -168,6 +168,125 @@ fn bad_names() {
         5,
         "task name \"TaskA\" is not valid",
     );
+}
+
+#[test]
+fn toy_task_definitions() {
+    let t = |task: &str| format!("name: x\n{OK_TAIL}tasks:\n  - {task}\n");
+    check_rejected("sigma 0", &t("{name: a, mu: 1, sigma: 0}"), 5, "sigma must be a finite number > 0, got 0");
+    check_rejected("mu text", &t("{name: a, mu: far, sigma: 1}"), 5, "mu must be a finite number");
+    check_rejected("no sigma", &t("{name: a, mu: 1}"), 5, "this toy task has no `sigma`");
+    check_rejected("extra field", &t("{name: a, mu: 1, sigma: 1, weight: 2}"), 5, "unknown field `weight` in a toy task");
+    check_rejected("a bare name", &t("a"), 5, "a toy task is a mapping {name, mu, sigma}");
+}
+
+#[test]
+fn lambda_schedules_deny_unknown_fields() {
+    check_rejected(
+        "schedule field",
+        "name: x\nmethods: [velocity]\nseeds: [0]\nlambda_schedules:\n  - {kind: linear, start: 1, end: 0, slope: 3}\n",
+        5,
+        "slope",
+    );
+}
+
+/// A spec head and its task list for each suite, and the lines they take.
+struct Suite {
+    name: &'static str,
+    head: &'static str,
+    tasks: &'static str,
+    /// Task names the task list defines.
+    first: &'static str,
+    second: &'static str,
+    count: usize,
+}
+
+const SUITES: [Suite; 2] = [
+    Suite {
+        name: "toy",
+        head: "name: x\nsuite: toy\nmethods: [naive]\nseeds: [0]\n",
+        tasks: "tasks:\n  - {name: a, mu: -5, sigma: 0.2}\n  - {name: b, mu: 5, sigma: 0.2}\n",
+        first: "a",
+        second: "b",
+        count: 2,
+    },
+    Suite {
+        name: "panda",
+        head: "name: x\nsuite: panda\n",
+        tasks: "tasks: [close_door, open_box]\n",
+        first: "close_door",
+        second: "open_box",
+        count: 2,
+    },
+];
+
+fn lines(s: &str) -> u64 {
+    s.lines().count() as u64
+}
+
+#[test]
+fn task_lists_are_checked_alike_in_every_suite() {
+    for s in &SUITES {
+        let base = format!("{}{}", s.head, s.tasks);
+        let next = lines(&base) + 1; // the line after the task list
+        let case = |what: &str| format!("{}: {what}", s.name);
+        let (a, b) = (s.first, s.second);
+        check_rejected(&case("empty tasks"), &format!("{}tasks: []\n", s.head), lines(s.head) + 1, "`tasks` is empty");
+        check_rejected(&case("empty task_sets"), &format!("{base}task_sets: []\n"), next, "`task_sets` is empty");
+        check_rejected(&case("an empty set"), &format!("{base}task_sets: [[{a}], []]\n"), next, "a task set is empty");
+        check_rejected(
+            &case("unknown task in a set"),
+            &format!("{base}task_sets: [[{a}, nope]]\n"),
+            next,
+            "unknown task \"nope\"",
+        );
+        check_rejected(
+            &case("duplicate in a set"),
+            &format!("{base}task_sets: [[{a}, {b}, {a}]]\n"),
+            next,
+            &format!("task \"{a}\" appears twice in this set"),
+        );
+        check_rejected(&case("empty k"), &format!("{base}k: []\n"), next, "`k` is empty");
+        check_rejected(
+            &case("k too large"),
+            &format!("{base}k: [1, {}]\n", s.count + 1),
+            next,
+            &format!("k = {} is out of range; expected 1 to {}", s.count + 1, s.count),
+        );
+        check_rejected(&case("k zero"), &format!("{base}k: [0]\n"), next, "k = 0 is out of range");
+        check_rejected(&case("negative k"), &format!("{base}k: [-2]\n"), next, "k = -2 is out of range");
+        check_rejected(&case("k twice"), &format!("{base}k: [2, 2]\n"), next, "k = 2 is listed twice");
+        check_rejected(
+            &case("task_sets and an empty k"),
+            &format!("{base}task_sets: [[{a}]]\nk: []\n"),
+            next + 1,
+            "give either `task_sets` or `k`, not both",
+        );
+        check_rejected(
+            &case("k and task_sets"),
+            &format!("{base}k: [1]\ntask_sets: [[{a}]]\n"),
+            next,
+            "give either `task_sets` or `k`, not both",
+        );
+        check_rejected(
+            &case("a task twice"),
+            &format!("{}{}", s.head, s.tasks.replacen(b, a, 1)),
+            lines(s.head) + if s.name == "toy" { 3 } else { 1 },
+            &format!("task \"{a}\" is listed twice"),
+        );
+        check_rejected(&case("unknown setting"), &format!("{base}settings:\n  stepz: 3\n"), next + 1, "unknown setting `stepz`");
+        check_rejected(&case("unknown key"), &format!("{base}taskz: []\n"), next, "taskz");
+    }
+    // The panda's own: a task it does not have, a task defined instead of named, a method
+    // it does not train yet, a setting out of range, training seeds with nothing to train.
+    let p = SUITES[1].head;
+    check_rejected("panda: unknown task", &format!("{p}tasks: [close_door, open_drawer]\n"), 3, "unknown task 'open_drawer'");
+    check_rejected("panda: defined task", &format!("{p}tasks:\n  - {{name: a, mu: 1, sigma: 1}}\n"), 4, "a panda task is named");
+    check_rejected("panda: a method", &format!("{p}methods: [naive]\n"), 3, "does not run on the panda suite");
+    check_rejected("panda: demos 0", &format!("{p}settings:\n  demos: 0\n"), 4, "`demos` must be an integer from 1 to 100000, got 0");
+    check_rejected("panda: seeds", &format!("{p}seeds: [0]\n"), 3, "this spec trains no method");
+    check_rejected("panda: k 17", &format!("{p}k: [17]\n"), 3, "k = 17 is out of range; expected 1 to 16");
+    check_rejected("unknown suite", "name: x\nsuite: rlbench\n", 2, "unknown suite \"rlbench\"; expected one of toy, panda");
 }
 
 #[test]

@@ -1,7 +1,10 @@
 //! End-to-end tests: they drive the `flowdistill` binary as a user would, each in a fresh
-//! temporary directory. Split by subject; shared helpers in `support`.
+//! temporary directory, and the library where a test needs a suite of its own (the fake
+//! suite of `fake_suite/`). Split by subject; shared helpers in `support`.
 
 mod bad_input;
+mod dag;
+mod fake_suite;
 mod panda;
 mod run;
 mod support;

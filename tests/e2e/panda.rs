@@ -97,19 +97,24 @@ fn tasks_snapshot_writes_a_png() {
 
 const SMOKE: &str = "name: demos_smoke\nsuite: panda\nprofile: smoke\ntask_sets:\n  - [close_door]\nsettings:\n  demos: 2\n  cloud_points: 64\n  camera_resolution: 24\n";
 
+/// The one demo cell folder of an archive.
+fn demo_cell(root: &std::path::Path) -> std::path::PathBuf {
+    std::fs::read_dir(root.join("cells")).unwrap().next().unwrap().unwrap().path()
+}
+
 #[test]
 fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
     let sb = Sandbox::new();
     sb.write("spec.yaml", SMOKE);
     let a = sb.run(&["run", "spec.yaml", "--out", "a"]);
     assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
-    assert!(stderr(&a).contains("1 collected"));
+    assert!(stderr(&a).contains("1 cells (1 run, 0 evaluated with reused weights, 0 already finished"), "{}", stderr(&a));
     let again = sb.run(&["run", "spec.yaml", "--out", "a"]);
-    assert!(stderr(&again).contains("already there"), "{}", stderr(&again));
+    assert!(stderr(&again).contains("1 of 1 cells already finished"), "{}", stderr(&again));
     let b = sb.run(&["run", "spec.yaml", "--out", "b", "--jobs", "1"]);
     assert_eq!(b.status.code(), Some(0), "{}", stderr(&b));
     let cell = |root: &str| {
-        let d = std::fs::read_dir(sb.path(root).join("demos")).unwrap().next().unwrap().unwrap().path();
+        let d = demo_cell(&sb.path(root));
         (
             d.file_name().unwrap().to_owned(),
             std::fs::read(d.join("steps.parquet")).unwrap(),
@@ -117,38 +122,29 @@ fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
         )
     };
     assert_eq!(cell("a"), cell("b"), "same spec, same cell id and the same bytes");
+    // One archive format: the manifest, cells.parquet and the suite's table.
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(sb.path("a/manifest.json")).unwrap()).unwrap();
-    assert_eq!(manifest["suite"], "panda");
-    assert_eq!(manifest["rows"][0]["kept"], 2);
+    assert_eq!((manifest["suite"].as_str(), manifest["format"].as_u64()), (Some("panda"), Some(2)));
+    assert_eq!(manifest["plan"]["cells"][0]["method"], "demos");
+    assert!(manifest["plan"]["cells"][0]["seed"].is_null(), "demo cells have no training seed");
+    let archive = harness::core::archive::Archive::new(sb.path("a"));
+    let demos = archive.read_table("panda_demos").unwrap();
+    let kept = harness::core::report::frame::uints(&demos, "kept").unwrap();
+    assert_eq!(kept, vec![Some(2)]);
+    let cells = archive.read_table("cells").unwrap();
+    let status = harness::core::report::frame::strs(&cells, "status").unwrap();
+    assert_eq!(status, vec![Some("ok".to_string())]);
     let md = std::fs::read_to_string(sb.path("reports/a/demos.md")).expect("the run writes its report");
-    assert!(md.contains("| close_door | 2 |"), "{md}");
+    assert!(md.contains("| close_door | 2 | 0 |"), "{md}");
     let ok = sb.run(&["verify", "a"]);
     assert_eq!(ok.status.code(), Some(0), "{}", stdout(&ok));
-    // A changed demo file is caught.
-    let d = std::fs::read_dir(sb.path("a/demos")).unwrap().next().unwrap().unwrap().path();
-    std::fs::write(d.join("steps.parquet"), b"not parquet").unwrap();
+    // A changed demo file is caught, and the report refuses the archive.
+    std::fs::write(demo_cell(&sb.path("a")).join("steps.parquet"), b"not parquet").unwrap();
     let bad = sb.run(&["verify", "a"]);
     assert_eq!(bad.status.code(), Some(1));
     assert!(stdout(&bad).contains("steps.parquet"), "{}", stdout(&bad));
-}
-
-#[test]
-fn panda_specs_are_checked_with_locations() {
-    let sb = Sandbox::new();
-    for (text, line, expect) in [
-        ("name: p\nsuite: panda\ntasks: [close_door, open_drawer]\n", 3, "unknown task 'open_drawer'"),
-        ("name: p\nsuite: panda\nmethods: [naive]\n", 3, "does not run on the panda suite yet"),
-        ("name: p\nsuite: panda\nsettings:\n  demos: 0\n", 4, "`demos` must be"),
-        ("name: p\nsuite: panda\nk: [17]\n", 3, "out of range"),
-        ("name: p\nsuite: panda\nsettings:\n  lr: 3\n", 4, "unknown panda setting"),
-    ] {
-        sb.write("bad.yaml", text);
-        let o = sb.run(&["run", "bad.yaml", "--out", "out"]);
-        let err = stderr(&o);
-        assert_eq!(o.status.code(), Some(2), "{text}: {err}");
-        assert!(err.starts_with(&format!("error: bad.yaml:{line}:")), "{text}: {err}");
-        assert!(err.contains(expect), "{text}: {err}");
-        assert!(!sb.path("out").exists());
-    }
+    let r = sb.run(&["report", "a", "--out", "r"]);
+    assert_eq!(r.status.code(), Some(1), "{}", stderr(&r));
+    assert!(stderr(&r).contains("steps.parquet"), "{}", stderr(&r));
 }

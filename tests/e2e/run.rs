@@ -8,9 +8,31 @@ const ALL: &str =
     "methods: [expert, naive, amalgamation, target, velocity]\nlambda: [0, 0.5, 1]\nseeds: [0]\n";
 
 fn trained_count(err: &str) -> usize {
-    // "...: 7 cells (7 trained, 0 already finished, 0 failed) in 0.8 s"
-    let i = err.find(" trained,").expect("a summary line");
+    // "...: 7 cells (7 run, 0 evaluated with reused weights, 0 already finished, ...) in 0.8 s"
+    let i = err.find(" run,").expect("a summary line");
     err[..i].rsplit('(').next().unwrap().trim().parse().unwrap()
+}
+
+/// Reads a parquet table of an archive.
+fn table(dir: &std::path::Path, name: &str) -> polars::prelude::DataFrame {
+    harness::core::archive::Archive::new(dir).read_table(name).unwrap()
+}
+
+fn col_strs(df: &polars::prelude::DataFrame, name: &str) -> Vec<Option<String>> {
+    harness::core::report::frame::strs(df, name).unwrap()
+}
+
+fn col_floats(df: &polars::prelude::DataFrame, name: &str) -> Vec<Option<f64>> {
+    harness::core::report::frame::floats(df, name).unwrap()
+}
+
+/// `(label, metric, task) -> value` of an archive's seed-0 metrics.
+fn metric_values(dir: &std::path::Path) -> std::collections::BTreeMap<(String, String, String), f64> {
+    let df = table(dir, "metrics");
+    let (l, m, t, v) = (col_strs(&df, "label"), col_strs(&df, "metric"), col_strs(&df, "task"), col_floats(&df, "value"));
+    (0..df.height())
+        .map(|i| ((l[i].clone().unwrap(), m[i].clone().unwrap(), t[i].clone().unwrap_or_default()), v[i].unwrap()))
+        .collect()
 }
 
 #[test]
@@ -46,6 +68,19 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
     ] {
         assert!(md.contains(name), "{name} missing from\n{md}");
     }
+    // The report's numbers are the archive's: the naive model's pooled W1 in the table is
+    // the value in metrics.parquet (one seed, so no interval), to three decimals.
+    let values = metric_values(&sb.path("arch"));
+    let w1 = values[&("naive".to_string(), "w1_pooled".to_string(), String::new())];
+    let naive_row = md.lines().find(|l| l.starts_with("| Naive multi-task | 1 |")).expect("a naive row");
+    assert!(naive_row.contains(&format!("| {w1:.3} |")), "{naive_row} lacks {w1:.3}");
+    let csv = std::fs::read_to_string(sb.path("reports/arch/metrics.csv")).unwrap();
+    let line = csv.lines().find(|l| l.contains(",naive,naive,,w1_pooled,,")).expect("a csv line for naive w1");
+    assert!(line.ends_with(&format!(",1,{w1},,")), "{line}");
+    // Every metric of every model is there once, with its sample count.
+    assert_eq!(values.len(), table(&sb.path("arch"), "metrics").height());
+    let n = harness::core::report::frame::uints(&table(&sb.path("arch"), "metrics"), "n").unwrap();
+    assert!(n.iter().all(|&x| x == Some(300)), "n_eval is each metric's n");
     let tex = std::fs::read_to_string(sb.path("reports/arch/metrics.tex")).unwrap();
     assert!(tex.contains("\\toprule") && tex.contains("\\bottomrule"));
     let png = std::fs::read(sb.path("reports/arch/toy_figure.png")).unwrap();
@@ -64,21 +99,77 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
     assert!(stderr(&o).contains("7 of 7 cells already finished"));
     assert_eq!(before, std::fs::read(sb.path("arch/metrics.parquet")).unwrap());
 
-    // An archive compared with itself differs nowhere.
-    let c = sb.run(&["compare", "arch", "arch"]);
-    assert!(c.status.success(), "{}", stderr(&c));
-    let text = stdout(&c);
-    assert!(text.contains("0 only in A, 0 only in B"), "{text}");
-    assert!(
-        text.lines().filter(|l| l.contains("w1_pooled")).all(|l| l.trim_end().ends_with("+0.00000")),
-        "{text}"
-    );
-
-    // Tampering is caught.
-    std::fs::write(sb.path("arch/metrics.parquet"), b"not parquet").unwrap();
+    // Tampering is caught by verify, and report and compare refuse the archive (exit 1,
+    // naming the file); a single flipped byte is enough.
+    let path = sb.path("arch/metrics.parquet");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x01;
+    std::fs::write(&path, &bytes).unwrap();
     let v = sb.run(&["verify", "arch"]);
     assert_eq!(v.status.code(), Some(1));
-    assert!(stdout(&v).contains("does not match"), "{}", stdout(&v));
+    assert!(stdout(&v).contains("metrics.parquet: blake3") && stdout(&v).contains("does not match"), "{}", stdout(&v));
+    for cmd in [vec!["report", "arch", "--out", "r2"], vec!["compare", "arch", "arch"]] {
+        let o = sb.run(&cmd);
+        assert_eq!(o.status.code(), Some(1), "{cmd:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains("metrics.parquet") && stderr(&o).contains("checksums"), "{cmd:?}: {}", stderr(&o));
+    }
+    assert!(!sb.path("r2").exists(), "a report of a damaged archive was written");
+    // A changed checkpoint is caught too (every file of a cell is checksummed).
+    bytes[mid] ^= 0x01;
+    std::fs::write(&path, &bytes).unwrap();
+    assert!(sb.run(&["verify", "arch"]).status.success());
+    let ckpt = files_under(&sb.path("arch/cells")).into_iter().find(|p| p.ends_with("model.safetensors")).unwrap();
+    std::fs::write(&ckpt, b"weights").unwrap();
+    let v = sb.run(&["verify", "arch"]);
+    assert_eq!(v.status.code(), Some(1));
+    assert!(stdout(&v).contains("model.safetensors"), "{}", stdout(&v));
+}
+
+#[test]
+fn compare_reports_the_known_difference_between_two_archives() {
+    let sb = Sandbox::new();
+    // B is A plus a velocity student (and the experts it needs), with A's naive model
+    // trained the same way, plus a seed A lacks.
+    sb.write("a.yaml", &tiny_spec("cmp", "methods: [naive]\nseeds: [0]\n"));
+    sb.write("b.yaml", &tiny_spec("cmp", "methods: [naive, velocity]\nlambda: [1]\nseeds: [0, 1]\n"));
+    for (spec, out) in [("a.yaml", "a"), ("b.yaml", "b")] {
+        let o = sb.run(&["run", spec, "--out", out, "--no-report"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    let (va, vb) = (metric_values(&sb.path("a")), metric_values(&sb.path("b")));
+    let rows = |dir: &str| table(&sb.path(dir), "metrics").height();
+    let c = sb.run(&["compare", "a", "b"]);
+    assert!(c.status.success(), "{}", stderr(&c));
+    let text = stdout(&c);
+    // Shared: A's naive seed 0, every metric; only in B: the rest of B.
+    let shared = rows("a");
+    assert!(text.contains(&format!("{shared} shared values; 0 only in A, {} only in B", rows("b") - shared)), "{text}");
+    for line in text.lines().filter(|l| l.starts_with("naive ")) {
+        assert!(line.trim_end().ends_with("+0.00000") || line.trim_end().ends_with("-0.00000"), "{line}");
+    }
+    // The other way round, with a model trained differently: B - A is the difference.
+    sb.write("c.yaml", &tiny_spec("cmp", "methods: [naive]\nseeds: [0]\n").replace("steps: 40", "steps: 60"));
+    assert!(sb.run(&["run", "c.yaml", "--out", "c", "--no-report"]).status.success());
+    let vc = metric_values(&sb.path("c"));
+    let text = stdout(&sb.run(&["compare", "a", "c"]));
+    let key = ("naive".to_string(), "w1_pooled".to_string(), String::new());
+    let line = text.lines().find(|l| l.starts_with("naive ") && l.contains("w1_pooled")).expect("a w1 line");
+    let nums: Vec<f64> = line.split_whitespace().rev().take(3).map(|x| x.parse().unwrap()).collect();
+    assert!((nums[2] - va[&key]).abs() < 1e-5 && (nums[1] - vc[&key]).abs() < 1e-5, "{line}");
+    assert!((nums[0] - (vc[&key] - va[&key])).abs() < 1e-5, "{line}");
+    assert_ne!(va[&key], vc[&key], "more steps changed nothing");
+    let _ = vb;
+}
+
+#[test]
+fn a_disk_failure_while_running_exits_1_with_the_path() {
+    let sb = Sandbox::new();
+    sb.write("spec.yaml", &tiny_spec("io", "methods: [naive]\nseeds: [0]\n"));
+    sb.write("file", "not a folder");
+    let o = sb.run(&["run", "spec.yaml", "--out", "file/arch"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).starts_with("error: ") && stderr(&o).contains("file/arch"), "{}", stderr(&o));
 }
 
 #[test]
@@ -111,7 +202,7 @@ fn changing_only_evaluation_settings_trains_nothing_but_target_distillation() {
     let o = sb.run(&["run", "b.yaml", "--out", "arch", "--no-report"]);
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
-    assert!(err.contains("5 cells (1 trained, 4 evaluated with reused weights, 0 already finished"), "{err}");
+    assert!(err.contains("5 cells (1 run, 4 evaluated with reused weights, 0 already finished"), "{err}");
     assert!(sb.run(&["verify", "arch"]).status.success());
 }
 
@@ -149,13 +240,11 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_archive() {
     let trained = trained_count(&stderr(&o));
     assert!((1..7).contains(&trained), "resumed run trained {trained} cells");
     assert!(sb.run(&["verify", "arch"]).status.success());
-    // Same cells, same numbers.
+    // Same cells, same numbers, bit for bit.
+    assert_eq!(metric_values(&clean.path("arch")), metric_values(&sb.path("arch")));
     let c = sb.run(&["compare", clean.path("arch").to_str().unwrap(), "arch"]);
     let text = stdout(&c);
     assert!(text.contains("0 only in A, 0 only in B"), "{text}");
-    for line in text.lines().filter(|l| l.contains("w1_pooled") || l.contains(" mean ")) {
-        assert!(line.trim_end().ends_with("+0.00000") || line.trim_end().ends_with("-0.00000"), "{line}");
-    }
     // No temporary file survived.
     assert!(
         files_under(&sb.path("arch")).iter().all(|p| !p
@@ -185,7 +274,22 @@ fn a_diverging_cell_fails_alone_and_the_run_says_which() {
     let manifest = std::fs::read_to_string(sb.path("arch/manifest.json")).unwrap();
     let m: serde_json::Value = serde_json::from_str(&manifest).unwrap();
     assert_eq!(m["failed"].as_array().unwrap().len(), 1);
+    assert_eq!(m["format"], 2);
     assert!(sb.run(&["verify", "arch"]).status.success());
+    // The swept settings are typed columns of every table; the failure is in cells.parquet.
+    let cells = table(&sb.path("arch"), "cells");
+    let lr = col_floats(&cells, "lr");
+    let status = col_strs(&cells, "status");
+    let reason = col_strs(&cells, "reason");
+    let i = lr.iter().position(|x| *x == Some(1000.0)).unwrap();
+    assert_eq!(status[i].as_deref(), Some("failed"));
+    assert!(reason[i].as_deref().unwrap().contains("divergence threshold"), "{:?}", reason[i]);
+    let j = lr.iter().position(|x| *x == Some(0.003)).unwrap();
+    assert_eq!((status[j].as_deref(), reason[j].as_deref()), (Some("ok"), None));
+    let metrics = table(&sb.path("arch"), "metrics");
+    for c in ["method", "lambda", "schedule", "seed", "task_set", "task", "metric", "value", "n", "lr", "divergence_threshold"] {
+        assert!(metrics.schema().contains(c), "metrics.parquet lacks `{c}`");
+    }
 }
 
 #[test]
@@ -198,6 +302,16 @@ fn plan_prints_cells_and_json() {
     assert!(text.contains("7 cells") && text.contains("naive (= velocity[0])"), "{text}");
     let o = sb.run(&["plan", "spec.yaml", "--json"]);
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(v["cells"].as_array().unwrap().len(), 7);
+    let cells = v["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 7);
+    for c in cells {
+        assert!(c["id"].is_string() && c["suite"] == "toy" && c["method"].is_string(), "{c}");
+        assert!(c["deps"].is_array() && c["dependencies"].is_array(), "{c}");
+    }
+    let velocity = cells.iter().find(|c| c["method"] == "velocity").unwrap();
+    assert_eq!(velocity["deps"].as_array().unwrap().len(), 2);
+    assert_eq!(velocity["dependencies"][0]["kind"], "expert");
+    assert_eq!(velocity["dependencies"][0]["task"], "a");
+    assert_eq!(velocity["lambda"]["value"], 0.5);
     assert!(!sb.path("results").exists(), "plan wrote something");
 }

@@ -58,9 +58,10 @@ impl MethodName {
     }
 }
 
-/// What a cell does. One variant per kind of work; `match`es on it are exhaustive.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-#[serde(tag = "method", rename_all = "snake_case")]
+/// What a cell does. One variant per kind of work; `match`es on it are exhaustive. It
+/// serialises as `{"kind": "data" | "model", "method": NAME, ...its fields}`, `NAME` being
+/// the method or, for a data cell, the data's name (`demos`).
+#[derive(Debug, Clone, PartialEq)]
 pub enum Job {
     /// A suite's data for one task (`data` names it: `demos`); no training seed.
     Data { task: String, data: &'static str },
@@ -74,6 +75,21 @@ pub enum Job {
     Target,
     /// Velocity-field distillation, Eq. 6 with `lambda` (lambda = 1: Eq. 5 alone).
     Velocity { lambda: LambdaSchedule },
+}
+
+impl Serialize for Job {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut m = s.serialize_map(None)?;
+        m.serialize_entry("kind", if self.method().is_some() { "model" } else { "data" })?;
+        m.serialize_entry("method", self.name())?;
+        match self {
+            Job::Data { task, .. } | Job::Expert { task } => m.serialize_entry("task", task)?,
+            Job::Velocity { lambda } => m.serialize_entry("lambda", lambda)?,
+            Job::Naive | Job::Amalgamation | Job::Target => {}
+        }
+        m.end()
+    }
 }
 
 impl Job {
