@@ -9,12 +9,12 @@ use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use harness::learn::loss::cfm_loss;
+use harness::core::settings::{Settings, Table};
+use harness::learn::loss::{DimWeights, cfm_loss};
 use harness::learn::net::{ToyMlp, ToyMlpConfig, VelocityNet};
 use harness::learn::sample_flow;
 use harness::learn::sampler::{SamplerConfig, Solver, TimeGrid, integrate};
 use harness::learn::train::{Batch, Batcher, TrainSet, train};
-use harness::settings::Settings;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -24,11 +24,11 @@ fn net(device: &Device) -> ToyMlp {
 }
 
 fn data() -> TrainSet {
-    let mut d = TrainSet { d: 1, c: 0, ..Default::default() };
+    let mut d = TrainSet::new(1, 0, 0);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for (k, t) in tasks::ToyTask::paper_pair().iter().enumerate() {
         for x in t.sample(2000, &mut rng) {
-            d.push(k, &[x], &[]);
+            d.push(k, &[x], &[], &[]);
         }
     }
     d
@@ -38,7 +38,7 @@ fn training(c: &mut Criterion) {
     let plain = Device::flex();
     let ad = plain.clone().autodiff();
     let data = data();
-    let optim = Settings::profile(false).optim();
+    let optim = Settings::profile(Table { learning: true, suite: &[] }, false).optim();
     let steps = 50;
     let mut g = c.benchmark_group("toy_train");
     g.throughput(Throughput::Elements(steps as u64));
@@ -50,8 +50,8 @@ fn training(c: &mut Criterion) {
         b.iter(|| {
             for _ in 0..steps {
                 let batch = batcher.next(&mut rng, &plain);
-                let v = model.forward(batch.zt, batch.t, None);
-                black_box(cfm_loss(v, batch.z0, batch.z1).into_scalar::<f32>());
+                let v = model.velocity(batch.zt, batch.t, None);
+                black_box(cfm_loss(v, batch.z0, batch.z1, &DimWeights::Uniform).into_scalar::<f32>());
             }
         })
     });
@@ -67,7 +67,12 @@ fn training(c: &mut Criterion) {
                 &plain,
                 steps,
                 |m: &ToyMlp, b: &Batch| {
-                    cfm_loss(m.forward(b.zt.clone(), b.t.clone(), None), b.z0.clone(), b.z1.clone())
+                    cfm_loss(
+                        m.velocity(b.zt.clone(), b.t.clone(), None),
+                        b.z0.clone(),
+                        b.z1.clone(),
+                        &DimWeights::Uniform,
+                    )
                 },
                 |_, _| {},
             )
@@ -102,20 +107,26 @@ fn sampling(c: &mut Criterion) {
     g.bench_function("mlp_forward_4000", |b| {
         let z = Tensor::<2>::from_data(TensorData::new(x0.clone(), [4000, 1]), &plain);
         let t = Tensor::<2>::full([4000, 1], 0.5, &plain);
-        b.iter(|| black_box(model.forward(z.clone(), t.clone(), None).into_data()))
+        b.iter(|| black_box(model.velocity(z.clone(), t.clone(), None).into_data()))
     });
     g.finish();
 }
 
 fn whole_cell(c: &mut Criterion) {
-    let spec = harness::spec::parse("name: bench\nmethods: [expert]\nseeds: [0]\n", Path::new("bench.yaml"))
-        .unwrap();
-    let plan = harness::plan::plan(&spec);
+    let registry = harness::suites::registry();
+    let spec = harness::core::spec::parse(
+        "name: bench\nmethods: [expert]\nseeds: [0]\n",
+        Path::new("bench.yaml"),
+        &registry,
+    )
+    .unwrap();
+    let plan = harness::core::plan::plan(&spec, &registry);
     let cell = plan.cells[0].clone();
+    let compute = harness::learn::Compute::default();
     let mut g = c.benchmark_group("toy_cell");
     g.sample_size(10);
     g.bench_function("expert_default_profile", |b| {
-        b.iter(|| black_box(harness::toy::run_cell(&cell, &[], None).unwrap()))
+        b.iter(|| black_box(harness::suites::toy::run::evaluate_cell(&cell, &[], None, &compute).unwrap()))
     });
     g.finish();
 }

@@ -206,7 +206,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let s = load_spec(&spec, registry)?;
             let p = plan::plan(&s, registry);
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
-            let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let jobs =
+                jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
             let opts = RunOptions { out: out.clone(), jobs, compute: Compute::default() };
             let summary = engine::run(&s, &p, registry, &opts).map_err(Failure::archive)?;
             eprintln!(
@@ -269,7 +270,10 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
 /// The plan as a table for people.
 pub fn render_plan(p: &plan::Plan) -> String {
     let mut s = format!("spec {} ({} suite): {} cells\n", p.spec, p.suite, p.cells.len());
-    s.push_str(&format!("{:<16}  {:<26} {:<10} {:>4}  {:<10} deps\n", "cell", "method", "tasks", "seed", "variant"));
+    s.push_str(&format!(
+        "{:<16}  {:<26} {:<10} {:>4}  {:<10} deps\n",
+        "cell", "method", "tasks", "seed", "variant"
+    ));
     for c in &p.cells {
         let mut method = c.job.label();
         if !c.aliases.is_empty() {

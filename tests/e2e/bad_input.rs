@@ -56,7 +56,12 @@ fn unknown_key() {
 
 #[test]
 fn tab_indent() {
-    check_rejected("tab", "name: x\nsettings:\n\tsteps: 3\nmethods: [naive]\nseeds: [0]\n", 3, "tabs disallowed");
+    check_rejected(
+        "tab",
+        "name: x\nsettings:\n\tsteps: 3\nmethods: [naive]\nseeds: [0]\n",
+        3,
+        "tabs disallowed",
+    );
 }
 
 #[test]
@@ -173,10 +178,20 @@ fn bad_names() {
 #[test]
 fn toy_task_definitions() {
     let t = |task: &str| format!("name: x\n{OK_TAIL}tasks:\n  - {task}\n");
-    check_rejected("sigma 0", &t("{name: a, mu: 1, sigma: 0}"), 5, "sigma must be a finite number > 0, got 0");
+    check_rejected(
+        "sigma 0",
+        &t("{name: a, mu: 1, sigma: 0}"),
+        5,
+        "sigma must be a finite number > 0, got 0",
+    );
     check_rejected("mu text", &t("{name: a, mu: far, sigma: 1}"), 5, "mu must be a finite number");
     check_rejected("no sigma", &t("{name: a, mu: 1}"), 5, "this toy task has no `sigma`");
-    check_rejected("extra field", &t("{name: a, mu: 1, sigma: 1, weight: 2}"), 5, "unknown field `weight` in a toy task");
+    check_rejected(
+        "extra field",
+        &t("{name: a, mu: 1, sigma: 1, weight: 2}"),
+        5,
+        "unknown field `weight` in a toy task",
+    );
     check_rejected("a bare name", &t("a"), 5, "a toy task is a mapping {name, mu, sigma}");
 }
 
@@ -231,9 +246,24 @@ fn task_lists_are_checked_alike_in_every_suite() {
         let next = lines(&base) + 1; // the line after the task list
         let case = |what: &str| format!("{}: {what}", s.name);
         let (a, b) = (s.first, s.second);
-        check_rejected(&case("empty tasks"), &format!("{}tasks: []\n", s.head), lines(s.head) + 1, "`tasks` is empty");
-        check_rejected(&case("empty task_sets"), &format!("{base}task_sets: []\n"), next, "`task_sets` is empty");
-        check_rejected(&case("an empty set"), &format!("{base}task_sets: [[{a}], []]\n"), next, "a task set is empty");
+        check_rejected(
+            &case("empty tasks"),
+            &format!("{}tasks: []\n", s.head),
+            lines(s.head) + 1,
+            "`tasks` is empty",
+        );
+        check_rejected(
+            &case("empty task_sets"),
+            &format!("{base}task_sets: []\n"),
+            next,
+            "`task_sets` is empty",
+        );
+        check_rejected(
+            &case("an empty set"),
+            &format!("{base}task_sets: [[{a}], []]\n"),
+            next,
+            "a task set is empty",
+        );
         check_rejected(
             &case("unknown task in a set"),
             &format!("{base}task_sets: [[{a}, nope]]\n"),
@@ -274,19 +304,49 @@ fn task_lists_are_checked_alike_in_every_suite() {
             lines(s.head) + if s.name == "toy" { 3 } else { 1 },
             &format!("task \"{a}\" is listed twice"),
         );
-        check_rejected(&case("unknown setting"), &format!("{base}settings:\n  stepz: 3\n"), next + 1, "unknown setting `stepz`");
+        check_rejected(
+            &case("unknown setting"),
+            &format!("{base}settings:\n  stepz: 3\n"),
+            next + 1,
+            "unknown setting `stepz`",
+        );
         check_rejected(&case("unknown key"), &format!("{base}taskz: []\n"), next, "taskz");
     }
     // The panda's own: a task it does not have, a task defined instead of named, a method
     // it does not train yet, a setting out of range, training seeds with nothing to train.
     let p = SUITES[1].head;
-    check_rejected("panda: unknown task", &format!("{p}tasks: [close_door, open_drawer]\n"), 3, "unknown task 'open_drawer'");
-    check_rejected("panda: defined task", &format!("{p}tasks:\n  - {{name: a, mu: 1, sigma: 1}}\n"), 4, "a panda task is named");
-    check_rejected("panda: a method", &format!("{p}methods: [naive]\n"), 3, "does not run on the panda suite");
-    check_rejected("panda: demos 0", &format!("{p}settings:\n  demos: 0\n"), 4, "`demos` must be an integer from 1 to 100000, got 0");
+    check_rejected(
+        "panda: unknown task",
+        &format!("{p}tasks: [close_door, open_drawer]\n"),
+        3,
+        "unknown task 'open_drawer'",
+    );
+    check_rejected(
+        "panda: defined task",
+        &format!("{p}tasks:\n  - {{name: a, mu: 1, sigma: 1}}\n"),
+        4,
+        "a panda task is named",
+    );
+    check_rejected(
+        "panda: a method",
+        &format!("{p}methods: [naive]\n"),
+        3,
+        "does not run on the panda suite",
+    );
+    check_rejected(
+        "panda: demos 0",
+        &format!("{p}settings:\n  demos: 0\n"),
+        4,
+        "`demos` must be an integer from 1 to 100000, got 0",
+    );
     check_rejected("panda: seeds", &format!("{p}seeds: [0]\n"), 3, "this spec trains no method");
     check_rejected("panda: k 17", &format!("{p}k: [17]\n"), 3, "k = 17 is out of range; expected 1 to 16");
-    check_rejected("unknown suite", "name: x\nsuite: rlbench\n", 2, "unknown suite \"rlbench\"; expected one of toy, panda");
+    check_rejected(
+        "unknown suite",
+        "name: x\nsuite: rlbench\n",
+        2,
+        "unknown suite \"rlbench\"; expected one of toy, panda",
+    );
 }
 
 #[test]

@@ -133,11 +133,16 @@ fn a_three_level_dag_runs_in_order_resumes_after_sigkill_and_skips_dependents_of
     let (label, status, reason) =
         (strs(&cells, "label").unwrap(), strs(&cells, "status").unwrap(), strs(&cells, "reason").unwrap());
     let set = strs(&cells, "task_set").unwrap();
-    let row = |l: &str, s: &str| (0..cells.height()).find(|&i| label[i].as_deref() == Some(l) && set[i].as_deref() == Some(s)).unwrap();
+    let row = |l: &str, s: &str| {
+        (0..cells.height()).find(|&i| label[i].as_deref() == Some(l) && set[i].as_deref() == Some(s)).unwrap()
+    };
     let i = row("velocity[0.5]", "alpha,broken");
     assert_eq!(status[i].as_deref(), Some("skipped"));
     let broken = p.cells.iter().find(|c| c.job.label() == "expert[broken]").unwrap();
-    assert_eq!(reason[i].as_deref(), Some(format!("its dependency expert[broken] [{}] failed", broken.id).as_str()));
+    assert_eq!(
+        reason[i].as_deref(),
+        Some(format!("its dependency expert[broken] [{}] failed", broken.id).as_str())
+    );
     assert_eq!(status[row("expert[broken]", "broken")].as_deref(), Some("failed"));
     assert_eq!(status[row("naive", "alpha,broken")].as_deref(), Some("ok"));
     let manifest = archive.read_manifest().unwrap();
@@ -157,8 +162,10 @@ fn a_three_level_dag_runs_in_order_resumes_after_sigkill_and_skips_dependents_of
     }
     assert!(checked >= 10, "only {checked} dependency edges checked");
     // Students read what their dependencies left: 2 experts and 2 demo sets.
-    let (experts, demos) = (metric_by_cell(&archive, "experts_read"), metric_by_cell(&archive, "demo_sets_read"));
-    let v = p.cells.iter().find(|c| c.job.label() == "velocity[0.5]" && c.task_names() == "alpha,beta").unwrap();
+    let (experts, demos) =
+        (metric_by_cell(&archive, "experts_read"), metric_by_cell(&archive, "demo_sets_read"));
+    let v =
+        p.cells.iter().find(|c| c.job.label() == "velocity[0.5]" && c.task_names() == "alpha,beta").unwrap();
     assert_eq!((experts[&v.id], demos[&v.id]), (2.0, 2.0));
 
     // The suite's table and report come through the same code as the toy's.

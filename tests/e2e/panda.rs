@@ -108,7 +108,11 @@ fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
     sb.write("spec.yaml", SMOKE);
     let a = sb.run(&["run", "spec.yaml", "--out", "a"]);
     assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
-    assert!(stderr(&a).contains("1 cells (1 run, 0 evaluated with reused weights, 0 already finished"), "{}", stderr(&a));
+    assert!(
+        stderr(&a).contains("1 cells (1 run, 0 evaluated with reused weights, 0 already finished"),
+        "{}",
+        stderr(&a)
+    );
     let again = sb.run(&["run", "spec.yaml", "--out", "a"]);
     assert!(stderr(&again).contains("1 of 1 cells already finished"), "{}", stderr(&again));
     let b = sb.run(&["run", "spec.yaml", "--out", "b", "--jobs", "1"]);

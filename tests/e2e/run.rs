@@ -29,9 +29,12 @@ fn col_floats(df: &polars::prelude::DataFrame, name: &str) -> Vec<Option<f64>> {
 /// `(label, metric, task) -> value` of an archive's seed-0 metrics.
 fn metric_values(dir: &std::path::Path) -> std::collections::BTreeMap<(String, String, String), f64> {
     let df = table(dir, "metrics");
-    let (l, m, t, v) = (col_strs(&df, "label"), col_strs(&df, "metric"), col_strs(&df, "task"), col_floats(&df, "value"));
+    let (l, m, t, v) =
+        (col_strs(&df, "label"), col_strs(&df, "metric"), col_strs(&df, "task"), col_floats(&df, "value"));
     (0..df.height())
-        .map(|i| ((l[i].clone().unwrap(), m[i].clone().unwrap(), t[i].clone().unwrap_or_default()), v[i].unwrap()))
+        .map(|i| {
+            ((l[i].clone().unwrap(), m[i].clone().unwrap(), t[i].clone().unwrap_or_default()), v[i].unwrap())
+        })
         .collect()
 }
 
@@ -75,7 +78,8 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
     let naive_row = md.lines().find(|l| l.starts_with("| Naive multi-task | 1 |")).expect("a naive row");
     assert!(naive_row.contains(&format!("| {w1:.3} |")), "{naive_row} lacks {w1:.3}");
     let csv = std::fs::read_to_string(sb.path("reports/arch/metrics.csv")).unwrap();
-    let line = csv.lines().find(|l| l.contains(",naive,naive,,w1_pooled,,")).expect("a csv line for naive w1");
+    let line =
+        csv.lines().find(|l| l.contains(",naive,naive,,w1_pooled,,")).expect("a csv line for naive w1");
     assert!(line.ends_with(&format!(",1,{w1},,")), "{line}");
     // Every metric of every model is there once, with its sample count.
     assert_eq!(values.len(), table(&sb.path("arch"), "metrics").height());
@@ -108,18 +112,27 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
     std::fs::write(&path, &bytes).unwrap();
     let v = sb.run(&["verify", "arch"]);
     assert_eq!(v.status.code(), Some(1));
-    assert!(stdout(&v).contains("metrics.parquet: blake3") && stdout(&v).contains("does not match"), "{}", stdout(&v));
+    assert!(
+        stdout(&v).contains("metrics.parquet: blake3") && stdout(&v).contains("does not match"),
+        "{}",
+        stdout(&v)
+    );
     for cmd in [vec!["report", "arch", "--out", "r2"], vec!["compare", "arch", "arch"]] {
         let o = sb.run(&cmd);
         assert_eq!(o.status.code(), Some(1), "{cmd:?}: {}", stderr(&o));
-        assert!(stderr(&o).contains("metrics.parquet") && stderr(&o).contains("checksums"), "{cmd:?}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("metrics.parquet") && stderr(&o).contains("checksums"),
+            "{cmd:?}: {}",
+            stderr(&o)
+        );
     }
     assert!(!sb.path("r2").exists(), "a report of a damaged archive was written");
     // A changed checkpoint is caught too (every file of a cell is checksummed).
     bytes[mid] ^= 0x01;
     std::fs::write(&path, &bytes).unwrap();
     assert!(sb.run(&["verify", "arch"]).status.success());
-    let ckpt = files_under(&sb.path("arch/cells")).into_iter().find(|p| p.ends_with("model.safetensors")).unwrap();
+    let ckpt =
+        files_under(&sb.path("arch/cells")).into_iter().find(|p| p.ends_with("model.safetensors")).unwrap();
     std::fs::write(&ckpt, b"weights").unwrap();
     let v = sb.run(&["verify", "arch"]);
     assert_eq!(v.status.code(), Some(1));
@@ -144,7 +157,10 @@ fn compare_reports_the_known_difference_between_two_archives() {
     let text = stdout(&c);
     // Shared: A's naive seed 0, every metric; only in B: the rest of B.
     let shared = rows("a");
-    assert!(text.contains(&format!("{shared} shared values; 0 only in A, {} only in B", rows("b") - shared)), "{text}");
+    assert!(
+        text.contains(&format!("{shared} shared values; 0 only in A, {} only in B", rows("b") - shared)),
+        "{text}"
+    );
     for line in text.lines().filter(|l| l.starts_with("naive ")) {
         assert!(line.trim_end().ends_with("+0.00000") || line.trim_end().ends_with("-0.00000"), "{line}");
     }
@@ -287,7 +303,19 @@ fn a_diverging_cell_fails_alone_and_the_run_says_which() {
     let j = lr.iter().position(|x| *x == Some(0.003)).unwrap();
     assert_eq!((status[j].as_deref(), reason[j].as_deref()), (Some("ok"), None));
     let metrics = table(&sb.path("arch"), "metrics");
-    for c in ["method", "lambda", "schedule", "seed", "task_set", "task", "metric", "value", "n", "lr", "divergence_threshold"] {
+    for c in [
+        "method",
+        "lambda",
+        "schedule",
+        "seed",
+        "task_set",
+        "task",
+        "metric",
+        "value",
+        "n",
+        "lr",
+        "divergence_threshold",
+    ] {
         assert!(metrics.schema().contains(c), "metrics.parquet lacks `{c}`");
     }
 }

@@ -66,7 +66,8 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ArchiveError> 
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ArchiveError> {
     let bytes = fs::read(path).map_err(io(path))?;
-    serde_json::from_slice(&bytes).map_err(|e| ArchiveError::Invalid { path: path.to_path_buf(), message: e.to_string() })
+    serde_json::from_slice(&bytes)
+        .map_err(|e| ArchiveError::Invalid { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// The blake3 of a file's bytes, as hex.
@@ -358,14 +359,18 @@ impl Archive {
         if !p.is_file() {
             return Err(ArchiveError::NotAnArchive {
                 path: self.root.clone(),
-                message: "not an archive (no manifest.json); expected the output folder of `flowdistill run`".into(),
+                message: "not an archive (no manifest.json); expected the output folder of `flowdistill run`"
+                    .into(),
             });
         }
         let m: Manifest = read_json(&p)?;
         if m.format != FORMAT {
             return Err(ArchiveError::Invalid {
                 path: p,
-                message: format!("archive format {} is not this version's {FORMAT}; rerun its spec", m.format),
+                message: format!(
+                    "archive format {} is not this version's {FORMAT}; rerun its spec",
+                    m.format
+                ),
             });
         }
         Ok(m)
@@ -378,7 +383,12 @@ impl Archive {
     }
 
     /// Builds the tables from the cell folders of `plan` and writes them and the manifest.
-    pub fn write_tables(&self, spec: &Spec, plan: &Plan, suite: &dyn Suite) -> Result<Manifest, ArchiveError> {
+    pub fn write_tables(
+        &self,
+        spec: &Spec,
+        plan: &Plan,
+        suite: &dyn Suite,
+    ) -> Result<Manifest, ArchiveError> {
         let s = |n: &str| (n.to_string(), ColumnData::Str(vec![]));
         let f = |n: &str| (n.to_string(), ColumnData::F64(vec![]));
         let u = |n: &str| (n.to_string(), ColumnData::U64(vec![]));
@@ -404,40 +414,55 @@ impl Archive {
             let (status, reason, result) = if dir.is_done() {
                 ("ok".to_string(), None, Some(dir.read_result()?))
             } else {
-                let f = dir.read_failure().unwrap_or(Failure { status: "failed".into(), reason: "not run".into() });
+                let f = dir
+                    .read_failure()
+                    .unwrap_or(Failure { status: "failed".into(), reason: "not run".into() });
                 if f.status == "skipped" { &mut skipped } else { &mut failed }.push(cell.id.clone());
                 (f.status, Some(f.reason), None)
             };
             let r = result.as_ref();
-            cells.push(
-                cell,
-                &Columns::default()
-                    .with("kind", ColumnData::Str(vec![Some(if cell.is_data() { "data" } else { "model" }.into())]))
-                    .with("k", ColumnData::U64(vec![Some(cell.tasks.len() as u64)]))
-                    .with("status", ColumnData::Str(vec![Some(status)]))
-                    .with("reason", ColumnData::Str(vec![reason]))
-                    .with("train_seconds", ColumnData::F64(vec![r.map(|r| r.train_seconds)]))
-                    .with("eval_seconds", ColumnData::F64(vec![r.map(|r| r.eval_seconds)]))
-                    .with("final_loss", ColumnData::F64(vec![r.and_then(|r| r.curve.last().map(|c| c.1))]))
-                    .with("deps", ColumnData::Str(vec![Some(cell.deps.join(","))]))
-                    .with("aliases", ColumnData::Str(vec![Some(cell.aliases.join(","))]))
-                    .with("train_id", ColumnData::Str(vec![Some(cell.train_id.clone())])),
-            )
-            .map_err(|m| self.invalid("cells", m))?;
+            cells
+                .push(
+                    cell,
+                    &Columns::default()
+                        .with(
+                            "kind",
+                            ColumnData::Str(vec![Some(if cell.is_data() { "data" } else { "model" }.into())]),
+                        )
+                        .with("k", ColumnData::U64(vec![Some(cell.tasks.len() as u64)]))
+                        .with("status", ColumnData::Str(vec![Some(status)]))
+                        .with("reason", ColumnData::Str(vec![reason]))
+                        .with("train_seconds", ColumnData::F64(vec![r.map(|r| r.train_seconds)]))
+                        .with("eval_seconds", ColumnData::F64(vec![r.map(|r| r.eval_seconds)]))
+                        .with(
+                            "final_loss",
+                            ColumnData::F64(vec![r.and_then(|r| r.curve.last().map(|c| c.1))]),
+                        )
+                        .with("deps", ColumnData::Str(vec![Some(cell.deps.join(","))]))
+                        .with("aliases", ColumnData::Str(vec![Some(cell.aliases.join(","))]))
+                        .with("train_id", ColumnData::Str(vec![Some(cell.train_id.clone())])),
+                )
+                .map_err(|m| self.invalid("cells", m))?;
             let Some(r) = r else { continue };
             metrics
                 .push(
                     cell,
                     &Columns::default()
                         .with("task", ColumnData::Str(r.metrics.iter().map(|m| m.task.clone()).collect()))
-                        .with("metric", ColumnData::Str(r.metrics.iter().map(|m| Some(m.metric.clone())).collect()))
+                        .with(
+                            "metric",
+                            ColumnData::Str(r.metrics.iter().map(|m| Some(m.metric.clone())).collect()),
+                        )
                         .with("value", ColumnData::F64(r.metrics.iter().map(|m| Some(m.value)).collect()))
                         .with("n", ColumnData::U64(r.metrics.iter().map(|m| Some(m.n)).collect())),
                 )
                 .map_err(|m| self.invalid("metrics", m))?;
             for (name, cols) in &r.tables {
                 let Some(b) = extra.get_mut(name) else {
-                    return Err(self.invalid(name, format!("cell {} wrote a table its suite does not register", cell.id)));
+                    return Err(self.invalid(
+                        name,
+                        format!("cell {} wrote a table its suite does not register", cell.id),
+                    ));
                 };
                 b.push(cell, cols).map_err(|m| self.invalid(name, m))?;
             }
@@ -449,7 +474,8 @@ impl Archive {
                 continue; // a suite table no finished cell filled
             }
             let path = self.table_path(&name);
-            let mut df = builder.frame().map_err(|source| ArchiveError::Polars { path: path.clone(), source })?;
+            let mut df =
+                builder.frame().map_err(|source| ArchiveError::Polars { path: path.clone(), source })?;
             let mut buf = Cursor::new(Vec::new());
             ParquetWriter::new(&mut buf)
                 .finish(&mut df)
@@ -458,7 +484,11 @@ impl Archive {
             atomic_write(&path, &bytes)?;
             tables.insert(
                 name.clone(),
-                TableEntry { file: format!("{name}.parquet"), rows: df.height(), blake3: blake3::hash(&bytes).to_hex().to_string() },
+                TableEntry {
+                    file: format!("{name}.parquet"),
+                    rows: df.height(),
+                    blake3: blake3::hash(&bytes).to_hex().to_string(),
+                },
             );
         }
         let manifest = Manifest {
@@ -505,7 +535,8 @@ impl Archive {
             Ok(bytes) => {
                 let h = blake3::hash(&bytes).to_hex().to_string();
                 if h != want {
-                    problems.push(format!("{}: blake3 {h} does not match the record's {want}", path.display()));
+                    problems
+                        .push(format!("{}: blake3 {h} does not match the record's {want}", path.display()));
                 }
             }
         };
@@ -519,7 +550,10 @@ impl Archive {
             }
             let dir = self.cell(id);
             match dir.read_result() {
-                Err(_) => problems.push(format!("{}: listed as finished but missing or unreadable", dir.result_path().display())),
+                Err(_) => problems.push(format!(
+                    "{}: listed as finished but missing or unreadable",
+                    dir.result_path().display()
+                )),
                 Ok(r) => {
                     for (name, want) in &r.files {
                         check(&mut problems, dir.path(name), want);
@@ -558,7 +592,8 @@ impl Drop for ArchiveLock {
 }
 
 /// The columns that say which cell a row is about, in front of every table's own.
-pub const KEY_COLUMNS: [&str; 9] = ["cell", "suite", "method", "label", "task_set", "lambda", "schedule", "seed", "variant"];
+pub const KEY_COLUMNS: [&str; 9] =
+    ["cell", "suite", "method", "label", "task_set", "lambda", "schedule", "seed", "variant"];
 
 /// A table under construction: the key columns, one column per swept setting, then the
 /// table's own columns as its cells give them.
@@ -648,9 +683,13 @@ impl TableBuilder {
             match (col, v) {
                 (AxisColumn::Int(c), Some(Value::Int(i))) => c.extend(std::iter::repeat_n(Some(*i), n)),
                 (AxisColumn::Float(c), Some(Value::Float(x))) => c.extend(std::iter::repeat_n(Some(*x), n)),
-                (AxisColumn::Float(c), Some(Value::Int(i))) => c.extend(std::iter::repeat_n(Some(*i as f64), n)),
+                (AxisColumn::Float(c), Some(Value::Int(i))) => {
+                    c.extend(std::iter::repeat_n(Some(*i as f64), n))
+                }
                 (AxisColumn::Bool(c), Some(Value::Bool(b))) => c.extend(std::iter::repeat_n(Some(*b), n)),
-                (AxisColumn::Str(c), Some(Value::Str(s))) => c.extend(std::iter::repeat_n(Some(s.to_string()), n)),
+                (AxisColumn::Str(c), Some(Value::Str(s))) => {
+                    c.extend(std::iter::repeat_n(Some(s.to_string()), n))
+                }
                 (col, _) => col.extend_null(n),
             }
         }

@@ -86,9 +86,11 @@ impl Progress {
         let bar = std::io::stderr().is_terminal().then(|| {
             let b = ProgressBar::new(total as u64);
             b.set_style(
-                ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} cells, ETA {eta} {msg}")
-                    .expect("valid template")
-                    .progress_chars("=> "),
+                ProgressStyle::with_template(
+                    "{elapsed_precise} [{bar:30}] {pos}/{len} cells, ETA {eta} {msg}",
+                )
+                .expect("valid template")
+                .progress_chars("=> "),
             );
             b
         });
@@ -139,22 +141,36 @@ enum Outcome {
 /// Runs every unfinished cell of `plan` into `opts.out`, level by level of the DAG on a
 /// pool of `opts.jobs` threads, then writes the tables and the manifest. Errors are the
 /// archive's (disk); cell failures are in the summary.
-pub fn run(spec: &Spec, plan: &Plan, registry: &Registry, opts: &RunOptions) -> Result<RunSummary, ArchiveError> {
+pub fn run(
+    spec: &Spec,
+    plan: &Plan,
+    registry: &Registry,
+    opts: &RunOptions,
+) -> Result<RunSummary, ArchiveError> {
     let suite = registry.get(plan.suite).expect("a plan's suite is registered");
     let started = Instant::now();
     let archive = Archive::new(&opts.out);
     let _lock = archive.lock()?;
     let todo: Vec<&Cell> = plan.cells.iter().filter(|c| !archive.cell(&c.id).is_done()).collect();
-    let mut summary = RunSummary { total: plan.cells.len(), cached: plan.cells.len() - todo.len(), ..Default::default() };
+    let mut summary =
+        RunSummary { total: plan.cells.len(), cached: plan.cells.len() - todo.len(), ..Default::default() };
     if summary.cached > 0 {
-        eprintln!("{} of {} cells already finished in {}; skipping them", summary.cached, summary.total, opts.out.display());
+        eprintln!(
+            "{} of {} cells already finished in {}; skipping them",
+            summary.cached,
+            summary.total,
+            opts.out.display()
+        );
     }
     let progress = Progress::new(todo.len());
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(opts.jobs.max(1))
         .thread_name(|i| format!("cell-{i}"))
         .build()
-        .map_err(|e| ArchiveError::Invalid { path: opts.out.clone(), message: format!("cannot start threads: {e}") })?;
+        .map_err(|e| ArchiveError::Invalid {
+            path: opts.out.clone(),
+            message: format!("cannot start threads: {e}"),
+        })?;
     let depth = levels(plan);
     let max_depth = todo.iter().map(|c| depth[c.id.as_str()]).max().unwrap_or(0);
     let outcomes: Mutex<BTreeMap<String, Outcome>> = Mutex::new(BTreeMap::new());

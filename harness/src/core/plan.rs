@@ -238,7 +238,14 @@ struct Builder<'s> {
 }
 
 impl Builder<'_> {
-    fn add(&mut self, job: Job, tasks: Vec<TaskDef>, seed: Option<u64>, variant: usize, deps: Vec<Dep>) -> String {
+    fn add(
+        &mut self,
+        job: Job,
+        tasks: Vec<TaskDef>,
+        seed: Option<u64>,
+        variant: usize,
+        deps: Vec<Dep>,
+    ) -> String {
         let v = &self.spec.variants[variant];
         let settings = v.settings.relevant_to(job.reader());
         let train_settings = v.settings.training_of(job.reader());
@@ -297,7 +304,8 @@ pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
     let mut b = Builder { spec, suite, cells: Vec::new(), index: BTreeMap::new() };
     let mut notes = Vec::new();
     let needs_experts = spec.methods.iter().any(|m| {
-        m.needs_experts() && (*m != MethodName::Velocity || spec.lambdas.iter().any(|l| l.constant() != Some(0.0)))
+        m.needs_experts()
+            && (*m != MethodName::Velocity || spec.lambdas.iter().any(|l| l.constant() != Some(0.0)))
     });
     let data = suite.data();
     // Data cells have no training seed; a spec with no methods plans only them.
@@ -351,7 +359,8 @@ pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
                         MethodName::Velocity => {
                             for lambda in &spec.lambdas {
                                 if lambda.constant() == Some(0.0) {
-                                    let id = b.add(Job::Naive, tasks.clone(), seed, variant, data_deps.clone());
+                                    let id =
+                                        b.add(Job::Naive, tasks.clone(), seed, variant, data_deps.clone());
                                     b.alias(&id, "velocity[0]".into());
                                 } else {
                                     let job = Job::Velocity { lambda: *lambda };
@@ -364,11 +373,14 @@ pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
             }
         }
     }
-    if spec.methods.contains(&MethodName::Velocity) && spec.lambdas.iter().any(|l| l.constant() == Some(0.0)) {
+    if spec.methods.contains(&MethodName::Velocity) && spec.lambdas.iter().any(|l| l.constant() == Some(0.0))
+    {
         notes.push("velocity with lambda = 0 is Eq. 4 on the pooled data, i.e. `naive`: it is trained once, as the naive cell".into());
     }
     if needs_experts && !spec.methods.contains(&MethodName::Expert) {
-        notes.push("experts are trained because distillation needs them; their metrics are reported too".into());
+        notes.push(
+            "experts are trained because distillation needs them; their metrics are reported too".into(),
+        );
     }
     // Every cell was added after the cells it depends on: the order is topological.
     Plan {

@@ -104,8 +104,8 @@ pub const fn unit_open() -> Kind {
     Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: true }
 }
 
-use Scope::{Eval, Shared, Students};
 use MethodName::{Amalgamation, Naive, Target, Velocity};
+use Scope::{Eval, Shared, Students};
 const SAMPLER: Scope = Eval { trains: &[Target] };
 const ALL_STUDENTS: Scope = Students(&[Naive, Amalgamation, Target, Velocity]);
 use Value::{Bool as B, Float as F, Int as I, Str as S};

@@ -181,7 +181,9 @@ fn nonempty<'a, T>(
 ) -> Result<Option<&'a [T]>, SpecError> {
     match list {
         None => Ok(None),
-        Some(l) if l.value.is_empty() => Err(ctx.at(l.referenced, format!("`{what}` is empty; expected {expected}"))),
+        Some(l) if l.value.is_empty() => {
+            Err(ctx.at(l.referenced, format!("`{what}` is empty; expected {expected}")))
+        }
         Some(l) => Ok(Some(&l.value)),
     }
 }
@@ -198,7 +200,10 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
     let suite = match &raw.suite {
         None => registry.get("toy").ok_or_else(|| ctx.top("no `suite` given and no default suite"))?,
         Some(s) => registry.get(&s.value).ok_or_else(|| {
-            ctx.at(s.referenced, format!("unknown suite {:?}; expected one of {}", s.value, registry.names().join(", ")))
+            ctx.at(
+                s.referenced,
+                format!("unknown suite {:?}; expected one of {}", s.value, registry.names().join(", ")),
+            )
         })?,
     };
     let table = Table { learning: !suite.methods().is_empty(), suite: suite.settings() };
@@ -208,7 +213,9 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
         Some(p) if p.value == "default" => ("default".into(), false),
         Some(p) if p.value == "smoke" => ("smoke".into(), true),
         Some(p) => {
-            return Err(ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value)));
+            return Err(
+                ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value))
+            );
         }
     };
     // tasks: the suite reads each entry; names are unique.
@@ -237,7 +244,9 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
             let mut out = Vec::new();
             for set in sets {
                 if set.value.is_empty() {
-                    return Err(ctx.at(set.referenced, "a task set is empty; expected at least one task name"));
+                    return Err(
+                        ctx.at(set.referenced, "a task set is empty; expected at least one task name")
+                    );
                 }
                 let mut ids = Vec::new();
                 for name in &set.value {
@@ -249,7 +258,10 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
                         ));
                     };
                     if ids.contains(&i) {
-                        return Err(ctx.at(name.referenced, format!("task {:?} appears twice in this set", name.value)));
+                        return Err(ctx.at(
+                            name.referenced,
+                            format!("task {:?} appears twice in this set", name.value),
+                        ));
                     }
                     ids.push(i);
                 }
@@ -264,7 +276,11 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
                 if k.value < 1 || k.value as usize > tasks.len() {
                     return Err(ctx.at(
                         k.referenced,
-                        format!("k = {} is out of range; expected 1 to {} (the number of tasks)", k.value, tasks.len()),
+                        format!(
+                            "k = {} is out of range; expected 1 to {} (the number of tasks)",
+                            k.value,
+                            tasks.len()
+                        ),
                     ));
                 }
                 let set: Vec<usize> = (0..k.value as usize).collect();
@@ -292,16 +308,25 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
             let Some(name) = MethodName::ALL.into_iter().find(|n| n.as_str() == m.value) else {
                 return Err(ctx.at(
                     m.referenced,
-                    format!("unknown method {:?}; expected one of expert, naive, amalgamation, target, velocity", m.value),
+                    format!(
+                        "unknown method {:?}; expected one of expert, naive, amalgamation, target, velocity",
+                        m.value
+                    ),
                 ));
             };
             if !suite.methods().contains(&name) {
                 let what = if offered.is_empty() {
-                    format!("the {} suite trains no method yet (a spec of it plans its data cells only; leave `methods` out)", suite.name())
+                    format!(
+                        "the {} suite trains no method yet (a spec of it plans its data cells only; leave `methods` out)",
+                        suite.name()
+                    )
                 } else {
                     format!("the {} suite trains {}", suite.name(), offered.join(", "))
                 };
-                return Err(ctx.at(m.referenced, format!("method {:?} does not run on the {} suite: {what}", m.value, suite.name())));
+                return Err(ctx.at(
+                    m.referenced,
+                    format!("method {:?} does not run on the {} suite: {what}", m.value, suite.name()),
+                ));
             }
             if methods.contains(&name) {
                 return Err(ctx.at(m.referenced, format!("method {:?} is listed twice", m.value)));
@@ -378,7 +403,9 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
             }
             for s in &list.value {
                 if s.value < 0 {
-                    return Err(ctx.at(s.referenced, format!("seed must be an integer >= 0, got {}", s.value)));
+                    return Err(
+                        ctx.at(s.referenced, format!("seed must be an integer >= 0, got {}", s.value))
+                    );
                 }
                 if seeds.contains(&(s.value as u64)) {
                     return Err(ctx.at(s.referenced, format!("seed {} is listed twice", s.value)));
@@ -420,7 +447,13 @@ fn setting_def(
     loc: Location,
 ) -> Result<&'static settings::SettingDef, SpecError> {
     table.def(key).ok_or_else(|| {
-        ctx.at(loc, format!("unknown setting `{key}` for the {suite} suite; expected one of {}", table.names().join(", ")))
+        ctx.at(
+            loc,
+            format!(
+                "unknown setting `{key}` for the {suite} suite; expected one of {}",
+                table.names().join(", ")
+            ),
+        )
     })
 }
 
@@ -429,7 +462,12 @@ type Axes = BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>;
 /// A validated axis: the setting, where its list is, its values.
 type Axis = (&'static str, Location, Vec<Value>);
 
-fn axis_values(ctx: &Ctx<'_>, table: Table, suite: &str, axes: Option<&Axes>) -> Result<Vec<Axis>, SpecError> {
+fn axis_values(
+    ctx: &Ctx<'_>,
+    table: Table,
+    suite: &str,
+    axes: Option<&Axes>,
+) -> Result<Vec<Axis>, SpecError> {
     let mut out = Vec::new();
     for (key, list) in axes.into_iter().flatten() {
         let def = setting_def(ctx, table, suite, key, list.referenced)?;

@@ -37,7 +37,12 @@ pub enum NetError {
 pub trait VelocityNet: Module + Clone + Send + std::fmt::Debug {
     fn encode(&self, obs: Option<Tensor<2>>) -> Option<Tensor<2>>;
 
-    fn velocity_features(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> (Tensor<2>, Tensor<2>);
+    fn velocity_features(
+        &self,
+        z: Tensor<2>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+    ) -> (Tensor<2>, Tensor<2>);
 
     fn velocity(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> Tensor<2> {
         self.velocity_features(z, t, cond).0

@@ -9,10 +9,7 @@ use crate::core::suite::Registry;
 
 /// Every suite this build knows, the default (`toy`) first.
 pub fn registry() -> Registry {
-    Registry::new(vec![
-        &toy::TOY,
-        &panda::PANDA,
-    ])
+    Registry::new(vec![&toy::TOY, &panda::PANDA])
 }
 
 #[cfg(test)]
@@ -23,7 +20,8 @@ mod tests {
     fn readme_documents_every_setting_of_every_suite() {
         let readme = include_str!("../../../README.md");
         let registry = registry();
-        let rows = crate::core::settings::LEARNING.iter().chain(registry.all().iter().flat_map(|s| s.settings()));
+        let rows =
+            crate::core::settings::LEARNING.iter().chain(registry.all().iter().flat_map(|s| s.settings()));
         for d in rows {
             assert!(readme.contains(&format!("`{}`", d.name)), "README's settings table lacks `{}`", d.name);
         }
@@ -32,9 +30,14 @@ mod tests {
     #[test]
     fn no_setting_name_collides_with_a_key_column_or_another_row() {
         for s in registry().all() {
-            let mut names: Vec<&str> = crate::core::settings::LEARNING.iter().chain(s.settings()).map(|d| d.name).collect();
+            let mut names: Vec<&str> =
+                crate::core::settings::LEARNING.iter().chain(s.settings()).map(|d| d.name).collect();
             for n in &names {
-                assert!(!crate::core::archive::KEY_COLUMNS.contains(n), "{}: `{n}` is a key column", s.name());
+                assert!(
+                    !crate::core::archive::KEY_COLUMNS.contains(n),
+                    "{}: `{n}` is a key column",
+                    s.name()
+                );
             }
             let len = names.len();
             names.sort();

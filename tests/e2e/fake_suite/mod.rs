@@ -28,8 +28,22 @@ pub fn registry() -> Registry {
 const TASKS: [&str; 3] = ["alpha", "beta", "broken"];
 
 const SETTINGS: &[SettingDef] = &[
-    SettingDef { name: "demo_bytes", kind: Kind::Count { min: 1 }, scope: Scope::Data, smoke: Value::Int(8), default: Value::Int(16), doc: "fake: size of a demo file" },
-    SettingDef { name: "delay_ms", kind: Kind::Count { min: 0 }, scope: Scope::Shared, smoke: Value::Int(0), default: Value::Int(0), doc: "fake: how long each model cell takes" },
+    SettingDef {
+        name: "demo_bytes",
+        kind: Kind::Count { min: 1 },
+        scope: Scope::Data,
+        smoke: Value::Int(8),
+        default: Value::Int(16),
+        doc: "fake: size of a demo file",
+    },
+    SettingDef {
+        name: "delay_ms",
+        kind: Kind::Count { min: 0 },
+        scope: Scope::Shared,
+        smoke: Value::Int(0),
+        default: Value::Int(0),
+        doc: "fake: how long each model cell takes",
+    },
 ];
 
 fn now_ns() -> f64 {
@@ -87,7 +101,8 @@ impl Suite for Fake {
                 std::thread::sleep(delay);
                 let data = cx.deps.data_dirs();
                 assert_eq!(data.len(), 1, "an expert depends on its task's demos");
-                let demos = std::fs::read(data[0].path("demos.bin")).map_err(|e| CellError::Other(e.to_string()))?;
+                let demos =
+                    std::fs::read(data[0].path("demos.bin")).map_err(|e| CellError::Other(e.to_string()))?;
                 if task == "broken" {
                     return Err(CellError::Other("this expert always fails".into()));
                 }
@@ -99,11 +114,18 @@ impl Suite for Fake {
                 let experts = cx.deps.checkpoints()?;
                 for e in &experts {
                     let text = String::from_utf8_lossy(e);
-                    assert!(text.starts_with("expert of "), "a student reads its experts' checkpoints: {text}");
+                    assert!(
+                        text.starts_with("expert of "),
+                        "a student reads its experts' checkpoints: {text}"
+                    );
                 }
                 out.metrics.push(metric("experts_read", experts.len() as f64));
                 out.metrics.push(metric("demo_sets_read", cx.deps.data_dirs().len() as f64));
-                out.trained = Some(TrainedModel { checkpoint: b"student".to_vec(), curve: vec![(0, 1.0)], train_seconds: 0.0 });
+                out.trained = Some(TrainedModel {
+                    checkpoint: b"student".to_vec(),
+                    curve: vec![(0, 1.0)],
+                    train_seconds: 0.0,
+                });
             }
         }
         out.metrics.push(metric("started_ns", started));

@@ -50,9 +50,15 @@ fn variant_labels(df: &DataFrame, axes: &[String]) -> PolarsResult<Vec<String>> 
     for a in axes {
         let c = col(df, a)?;
         let vals: Vec<String> = match c.dtype() {
-            DataType::Int64 => c.i64()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect(),
-            DataType::Float64 => c.f64()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect(),
-            DataType::Boolean => c.bool()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect(),
+            DataType::Int64 => {
+                c.i64()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect()
+            }
+            DataType::Float64 => {
+                c.f64()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect()
+            }
+            DataType::Boolean => {
+                c.bool()?.iter().map(|v| v.map(|v| v.to_string()).unwrap_or_default()).collect()
+            }
             _ => strs(df, a)?.into_iter().map(Option::unwrap_or_default).collect(),
         };
         for (p, v) in parts.iter_mut().zip(vals) {

@@ -16,8 +16,8 @@ use plotters::style::FontStyle;
 use statrs::distribution::{ContinuousCDF, StudentsT};
 
 use super::archive::{Archive, ArchiveError, atomic_write};
-use super::suite::{Registry, ReportView};
 use super::plan::MethodName;
+use super::suite::{Registry, ReportView};
 use frame::{MetricRow, ModelKey};
 
 /// A report file: its name in the report folder and its bytes.
@@ -62,7 +62,9 @@ pub fn display_name(m: &ModelKey) -> String {
         return m.label.clone();
     };
     match method {
-        MethodName::Expert => format!("Expert ({})", m.label.trim_start_matches("expert[").trim_end_matches(']')),
+        MethodName::Expert => {
+            format!("Expert ({})", m.label.trim_start_matches("expert[").trim_end_matches(']'))
+        }
         MethodName::Naive => "Naive multi-task".into(),
         MethodName::Amalgamation => "Amalgamation".into(),
         MethodName::Target => "Target distillation".into(),
@@ -251,7 +253,11 @@ pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<P
     let manifest = archive.open_verified()?;
     let suite = registry.get(&manifest.suite).ok_or_else(|| ArchiveError::Invalid {
         path: archive.manifest_path(),
-        message: format!("suite {:?} is not known to this build; expected one of {}", manifest.suite, registry.names().join(", ")),
+        message: format!(
+            "suite {:?} is not known to this build; expected one of {}",
+            manifest.suite,
+            registry.names().join(", ")
+        ),
     })?;
     let rows = frame::metrics(archive, &manifest)?;
     let summary = summarize(&rows);

@@ -19,7 +19,9 @@ use crate::core::report::frame::{floats, strs, uints};
 use crate::core::report::{ReportFile, csv_field};
 use crate::core::settings::{Kind, Scope, SettingDef, Settings, Value};
 use crate::core::spec::{Ctx, SpecError};
-use crate::core::suite::{CellContext, CellError, CellOutput, DataKind, ReportView, Suite, TaskDef, TaskEntry};
+use crate::core::suite::{
+    CellContext, CellError, CellOutput, DataKind, ReportView, Suite, TaskDef, TaskEntry,
+};
 
 /// The Panda suite.
 pub struct Panda;
@@ -42,7 +44,11 @@ pub fn demo_config(s: &Settings) -> DemoConfig {
     DemoConfig {
         n: s.count("demos"),
         seed: s.count("demo_seed") as u64,
-        cloud: CloudConfig { points: s.count("cloud_points"), resolution: s.count("camera_resolution"), ..Default::default() },
+        cloud: CloudConfig {
+            points: s.count("cloud_points"),
+            resolution: s.count("camera_resolution"),
+            ..Default::default()
+        },
     }
 }
 
@@ -55,7 +61,10 @@ fn definition(t: &'static dyn Task) -> TaskDef {
     h.update(xml.as_bytes());
     h.update(t.success_condition().as_bytes());
     h.update(&t.max_steps().to_le_bytes());
-    TaskDef { name: t.name().to_string(), definition: serde_json::json!({ "scene": h.finalize().to_hex().to_string() }) }
+    TaskDef {
+        name: t.name().to_string(),
+        definition: serde_json::json!({ "scene": h.finalize().to_hex().to_string() }),
+    }
 }
 
 impl Suite for Panda {
@@ -93,7 +102,8 @@ impl Suite for Panda {
         let t = suite::find(task).map_err(CellError::Other)?;
         let config = demo_config(&cx.cell.full_settings);
         let t0 = std::time::Instant::now();
-        let set = tasks::suite::demos::collect(t, &config, &|| {}).map_err(|e| CellError::Other(e.to_string()))?;
+        let set =
+            tasks::suite::demos::collect(t, &config, &|| {}).map_err(|e| CellError::Other(e.to_string()))?;
         files::write_demos(&cx.dir.0, &set)?;
         let seconds = t0.elapsed().as_secs_f64();
         let steps: usize = set.episodes.iter().map(|e| e.steps.len()).sum();
@@ -110,7 +120,10 @@ impl Suite for Panda {
         Ok(CellOutput {
             tables: [("panda_demos".to_string(), row)].into_iter().collect(),
             train_seconds: seconds,
-            log: vec![format!("{task}: kept {kept} demos ({steps} steps), {} failed attempts, {seconds:.1} s", set.failed.len())],
+            log: vec![format!(
+                "{task}: kept {kept} demos ({steps} steps), {} failed attempts, {seconds:.1} s",
+                set.failed.len()
+            )],
             ..Default::default()
         })
     }

@@ -15,7 +15,9 @@ use crate::core::plan::MethodName;
 use crate::core::report::ReportFile;
 use crate::core::settings::{Kind, POS, Scalar, Scope, SettingDef, Value};
 use crate::core::spec::{Ctx, SpecError, valid_name};
-use crate::core::suite::{CellContext, CellError, CellOutput, DataKind, ReportView, Suite, TaskDef, TaskEntry};
+use crate::core::suite::{
+    CellContext, CellError, CellOutput, DataKind, ReportView, Suite, TaskDef, TaskEntry,
+};
 
 /// The toy suite.
 pub struct Toy;
@@ -74,7 +76,10 @@ impl Suite for Toy {
     }
     fn task(&self, entry: &Spanned<TaskEntry>, ctx: &Ctx<'_>) -> Result<TaskDef, SpecError> {
         let TaskEntry::Fields(fields) = &entry.value else {
-            return Err(ctx.at(entry.referenced, "a toy task is a mapping {name, mu, sigma}; expected e.g. {name: a, mu: -5, sigma: 0.2}"));
+            return Err(ctx.at(
+                entry.referenced,
+                "a toy task is a mapping {name, mu, sigma}; expected e.g. {name: a, mu: -5, sigma: 0.2}",
+            ));
         };
         let (mut name, mut mu, mut sigma) = (None, None, None);
         for (k, v) in fields {
@@ -83,18 +88,29 @@ impl Suite for Toy {
                 "mu" => mu = Some(v),
                 "sigma" => sigma = Some(v),
                 other => {
-                    return Err(ctx.at(k.referenced, format!("unknown field `{other}` in a toy task; expected name, mu, sigma")));
+                    return Err(ctx.at(
+                        k.referenced,
+                        format!("unknown field `{other}` in a toy task; expected name, mu, sigma"),
+                    ));
                 }
             }
         }
-        let missing = |what: &str| ctx.at(entry.referenced, format!("this toy task has no `{what}`; expected name, mu and sigma"));
+        let missing = |what: &str| {
+            ctx.at(entry.referenced, format!("this toy task has no `{what}`; expected name, mu and sigma"))
+        };
         let name = name.ok_or_else(|| missing("name"))?;
         let (mu_v, sigma_v) = (mu.ok_or_else(|| missing("mu"))?, sigma.ok_or_else(|| missing("sigma"))?);
         let Scalar::Str(n) = &name.value else {
-            return Err(ctx.at(name.referenced, format!("task name {} is not valid; expected letters a-z, digits, `_` or `-`", name.value)));
+            return Err(ctx.at(
+                name.referenced,
+                format!("task name {} is not valid; expected letters a-z, digits, `_` or `-`", name.value),
+            ));
         };
         if !valid_name(n) {
-            return Err(ctx.at(name.referenced, format!("task name {n:?} is not valid; expected letters a-z, digits, `_` or `-`")));
+            return Err(ctx.at(
+                name.referenced,
+                format!("task name {n:?} is not valid; expected letters a-z, digits, `_` or `-`"),
+            ));
         }
         let mu = number(mu_v).filter(|x| x.is_finite());
         let Some(mu) = mu else {
@@ -102,7 +118,10 @@ impl Suite for Toy {
         };
         let sigma = number(sigma_v).filter(|x| x.is_finite() && *x > 0.0);
         let Some(sigma) = sigma else {
-            return Err(ctx.at(sigma_v.referenced, format!("sigma must be a finite number > 0, got {}", sigma_v.value)));
+            return Err(ctx.at(
+                sigma_v.referenced,
+                format!("sigma must be a finite number > 0, got {}", sigma_v.value),
+            ));
         };
         Ok(task_def(&ToyTask::new(n.clone(), mu, sigma)))
     }

@@ -101,4 +101,3 @@ fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
     }
     out
 }
-

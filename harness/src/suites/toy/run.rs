@@ -111,7 +111,12 @@ pub fn checkpoint_bytes<M: Module + ModuleSnapshot>(model: &M) -> Result<Vec<u8>
 }
 
 /// Rebuilds a net (condition width `d_cond`) from its checkpoint.
-pub fn load_net(settings: &Settings, bytes: &[u8], d_cond: usize, device: &Device) -> Result<ToyMlp, NetError> {
+pub fn load_net(
+    settings: &Settings,
+    bytes: &[u8],
+    d_cond: usize,
+    device: &Device,
+) -> Result<ToyMlp, NetError> {
     let mut net = net_config(settings, d_cond).init(&mut ChaCha8Rng::seed_from_u64(0), device);
     let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec()));
     let applied = net.load_from(&mut store).map_err(|e| NetError::Load(e.to_string()))?;
@@ -144,7 +149,13 @@ fn cfm_objective(m: &ToyMlp, b: &Batch) -> Tensor<1> {
 
 /// Eq. 6 on a batch, what velocity distillation minimises: `(1 - lambda(t))` times the CFM
 /// error plus `lambda(t)` times the error to each row's expert.
-pub fn velocity_objective(m: &ToyMlp, teachers: &[ToyMlp], b: &Batch, lambda: &LambdaSchedule, plain: &Device) -> Tensor<1> {
+pub fn velocity_objective(
+    m: &ToyMlp,
+    teachers: &[ToyMlp],
+    b: &Batch,
+    lambda: &LambdaSchedule,
+    plain: &Device,
+) -> Tensor<1> {
     let vt = teacher_velocity(teachers, b);
     let lam: Vec<f32> = b.t_values.iter().map(|&t| lambda.at(t as f64) as f32).collect();
     let lam = Tensor::<2>::from_data(TensorData::new(lam, [b.t_values.len(), 1]), plain);
@@ -182,7 +193,7 @@ pub fn run_cell(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let train_seconds = trained.train_seconds;
     Ok(CellOutput {
         metrics,
-        tables: tables(&result),
+        tables: tables(&result.eval),
         trained: Some(trained),
         train_seconds,
         eval_seconds: result.eval_seconds,
@@ -203,7 +214,8 @@ fn tables(r: &ToyResult) -> BTreeMap<String, Columns> {
             .with("x", f(r.field.iter().map(|p| p.x).collect()))
             .with("v", f(r.field.iter().map(|p| p.v).collect())),
     );
-    let (mut kind, mut traj, mut t, mut x, mut task) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut kind, mut traj, mut t, mut x, mut task) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for (xv, tk) in r.samples.iter().zip(&r.sample_task) {
         kind.push(Some("final".to_string()));
         traj.push(None);
@@ -255,7 +267,10 @@ pub fn evaluate_cell(
     let mut log = Vec::new();
     let (model, curve, train_seconds) = match trained {
         Some(m) => {
-            log.push(format!("weights reused from training {} (trained in {:.2} s)", cell.train_id, m.train_seconds));
+            log.push(format!(
+                "weights reused from training {} (trained in {:.2} s)",
+                cell.train_id, m.train_seconds
+            ));
             (load_net(&cell.full_settings, &m.checkpoint, d_cond, plain)?, m.curve.clone(), m.train_seconds)
         }
         None => {
@@ -272,7 +287,11 @@ pub fn evaluate_cell(
         Some(m) => m.checkpoint.clone(),
         None => checkpoint_bytes(&model)?,
     };
-    Ok((EvalResult { eval: result, eval_seconds, curve: curve.clone() }, TrainedModel { checkpoint, curve, train_seconds }, log))
+    Ok((
+        EvalResult { eval: result, eval_seconds, curve: curve.clone() },
+        TrainedModel { checkpoint, curve, train_seconds },
+        log,
+    ))
 }
 
 /// A toy evaluation and what it cost.
@@ -291,7 +310,12 @@ impl std::ops::Deref for EvalResult {
 }
 
 /// Trains `cell`'s method; training notes go to `log`.
-fn train_cell(cell: &Cell, experts: &[Vec<u8>], log: &mut Vec<String>, compute: &Compute) -> Result<Trained<ToyMlp>, CellError> {
+fn train_cell(
+    cell: &Cell,
+    experts: &[Vec<u8>],
+    log: &mut Vec<String>,
+    compute: &Compute,
+) -> Result<Trained<ToyMlp>, CellError> {
     let s = &cell.full_settings;
     let plain = compute.plain();
     let ad = compute.autodiff();
@@ -313,7 +337,11 @@ fn train_cell(cell: &Cell, experts: &[Vec<u8>], log: &mut Vec<String>, compute: 
     }
     let teachers: Vec<ToyMlp> = experts.iter().map(|b| load_expert(s, b, plain)).collect::<Result<_, _>>()?;
     if teachers.len() != cell.deps.len() {
-        return Err(CellError::Other(format!("expected {} expert checkpoints, got {}", cell.deps.len(), teachers.len())));
+        return Err(CellError::Other(format!(
+            "expected {} expert checkpoints, got {}",
+            cell.deps.len(),
+            teachers.len()
+        )));
     }
 
     let mut init_rng = rng(seed, &format!("init/{}", cell.job.label()));
@@ -512,7 +540,8 @@ mod tests {
     }
 
     fn run(cell: &Cell, experts: &[Vec<u8>]) -> (EvalResult, TrainedModel, Vec<String>) {
-        evaluate_cell(cell, experts, None, &Compute::default()).unwrap_or_else(|e| panic!("{}: {e}", cell.job.label()))
+        evaluate_cell(cell, experts, None, &Compute::default())
+            .unwrap_or_else(|e| panic!("{}: {e}", cell.job.label()))
     }
 
     /// Every parameter of a net, flattened in visiting order.
@@ -531,7 +560,8 @@ mod tests {
     /// The bar: an expert's samples have its target's mean and spread within 0.05.
     #[test]
     fn a_default_profile_expert_reaches_its_target() {
-        let p = plan_of("name: e\nmethods: [expert]\nseeds: [0]\ntasks:\n  - {name: a, mu: -5, sigma: 0.2}\n");
+        let p =
+            plan_of("name: e\nmethods: [expert]\nseeds: [0]\ntasks:\n  - {name: a, mu: -5, sigma: 0.2}\n");
         let (r, m, _) = run(&p.cells[0], &[]);
         assert!((metric(&r, "mean", "a") + 5.0).abs() < 0.05, "{:?}", r.metrics);
         assert!((metric(&r, "std", "a") - 0.2).abs() < 0.05, "{:?}", r.metrics);
@@ -565,12 +595,19 @@ mod tests {
                 if conditioned {
                     // Half the samples were asked for task a (mu -5), half for b (mu 5).
                     let mean = |task: &str| {
-                        let xs: Vec<f64> = r.samples.iter().zip(&r.sample_task).filter(|(_, t)| t.as_deref() == Some(task)).map(|(x, _)| *x as f64).collect();
+                        let xs: Vec<f64> = r
+                            .samples
+                            .iter()
+                            .zip(&r.sample_task)
+                            .filter(|(_, t)| t.as_deref() == Some(task))
+                            .map(|(x, _)| *x as f64)
+                            .collect();
                         xs.iter().sum::<f64>() / xs.len() as f64
                     };
                     assert!(mean("a") < mean("b"), "{name}: the task id does not steer the samples");
                 }
-                let field_tasks: std::collections::BTreeSet<Option<String>> = r.field.iter().map(|f| f.task.clone()).collect();
+                let field_tasks: std::collections::BTreeSet<Option<String>> =
+                    r.field.iter().map(|f| f.task.clone()).collect();
                 assert_eq!(field_tasks.len(), if conditioned { 2 } else { 1 }, "{name}");
                 ckpts.insert(cell.id.clone(), trained.checkpoint);
             }
@@ -583,7 +620,9 @@ mod tests {
     /// weights of the two terms fails here.
     #[test]
     fn velocity_objective_weighs_distillation_by_lambda() {
-        let p = plan_of("name: v\nprofile: smoke\nmethods: [velocity]\nlambda: [1]\nseeds: [0]\nsettings: {n_data: 32}\n");
+        let p = plan_of(
+            "name: v\nprofile: smoke\nmethods: [velocity]\nlambda: [1]\nseeds: [0]\nsettings: {n_data: 32}\n",
+        );
         let cell = p.cells.iter().find(|c| matches!(c.job, Job::Velocity { .. })).unwrap();
         let s = &cell.full_settings;
         let dev = Device::flex();
@@ -596,12 +635,18 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let batch = Batcher::new(&data, 32).next(&mut rng, &dev);
         let at = |lambda: f64| {
-            velocity_objective(&net, &teachers, &batch, &LambdaSchedule::Constant { value: lambda }, &dev).into_scalar::<f32>()
+            velocity_objective(&net, &teachers, &batch, &LambdaSchedule::Constant { value: lambda }, &dev)
+                .into_scalar::<f32>()
         };
         let cfm = cfm_objective(&net, &batch).into_scalar::<f32>();
         assert!(at(1.0).abs() < 1e-9, "lambda = 1 is the distillation term alone: {}", at(1.0));
         assert!((at(0.0) - cfm).abs() < 1e-4 * cfm, "lambda = 0 is Eq. 4: {} vs {cfm}", at(0.0));
-        assert!((at(0.25) - 0.75 * cfm).abs() < 1e-4 * cfm, "(1 - lambda) weighs the CFM term: {} vs {}", at(0.25), 0.75 * cfm);
+        assert!(
+            (at(0.25) - 0.75 * cfm).abs() < 1e-4 * cfm,
+            "(1 - lambda) weighs the CFM term: {} vs {}",
+            at(0.25),
+            0.75 * cfm
+        );
         let _ = OptimConfig::lr_at;
     }
 
