@@ -355,7 +355,7 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
         }
         TasksCommand::Show { task, seed, out } => {
             let t = find_task(&task)?;
-            let xml = panda::scene_xml(t, seed).map_err(|m| Failure { code: 1, message: m })?;
+            let xml = panda::scene_xml(t, seed).map_err(|e| Failure { code: 1, message: e.to_string() })?;
             write_out(&out, xml.as_bytes())?;
             eprintln!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
@@ -399,7 +399,7 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             let t = find_task(&task)?;
             let cfg = cloud_config(&cloud)?;
             let png = panda::snapshot_png(t, seed, &cfg, (480, 380))
-                .map_err(|m| Failure { code: 1, message: m })?;
+                .map_err(|e| Failure { code: 1, message: e.to_string() })?;
             write_out(&out, &png)?;
             eprintln!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)

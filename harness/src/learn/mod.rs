@@ -106,3 +106,87 @@ pub fn sample_flow<N: VelocityNet>(
         keep_states,
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::amalgam::{AmalgamStudent, CommonFeatureBlock, FeatureSite, amalgam_loss};
+    use super::loss::DimWeights;
+    use super::net::ToyMlpConfig;
+    use super::train::{Batcher, TrainSet};
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn values(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    /// A batch of two tasks with a 2-D observation per row, and a one-hot task id.
+    fn batch(device: &Device) -> Batch {
+        let mut data = TrainSet::new(1, 2, 2);
+        for i in 0..12 {
+            let k = i % 2;
+            let onehot = if k == 0 { [1.0, 0.0] } else { [0.0, 1.0] };
+            data.push(k, &[k as f32 * 4.0 - 2.0], &[i as f32 * 0.1, -(i as f32) * 0.2], &onehot);
+        }
+        Batcher::new(&data, 12).next(&mut ChaCha8Rng::seed_from_u64(4), device)
+    }
+
+    fn expert(seed: u64, d_cond: usize, device: &Device) -> net::ToyMlp {
+        ToyMlpConfig { d_action: 1, d_cond, hidden: 8, layers: 2, time_dim: 4, time_scale: 20.0 }
+            .init(&mut ChaCha8Rng::seed_from_u64(seed), device)
+    }
+
+    /// Each row's teacher is its task's expert, fed that row's observation (not the task id).
+    #[test]
+    fn experts_see_the_observation_of_their_rows() {
+        let dev = Device::flex();
+        let b = batch(&dev);
+        let experts = [expert(1, 2, &dev), expert(2, 2, &dev)];
+        let got = values(teacher_velocity(&experts, &b));
+        for &(k, start, len) in &b.segments {
+            let obs = b.obs.as_ref().map(|o| Batch::rows(o, start, len));
+            let e = &experts[k];
+            let want = values(e.velocity(
+                Batch::rows(&b.zt, start, len),
+                Batch::rows(&b.t, start, len),
+                e.encode(obs),
+            ));
+            assert_eq!(&got[start..start + len], &want[..], "task {k}");
+            // Another observation gives another velocity: the observation is used.
+            let zero = Some(Tensor::<2>::zeros([len, 2], &dev));
+            let blind =
+                values(e.velocity(Batch::rows(&b.zt, start, len), Batch::rows(&b.t, start, len), zero));
+            assert_ne!(&got[start..start + len], &blind[..]);
+        }
+        // A student's condition is the encoded observation, then the task id.
+        let student = expert(3, 4, &dev);
+        let cond = values(b.condition(&student).unwrap());
+        let (obs, id) = (values(b.obs.clone().unwrap()), values(b.task_id.clone().unwrap()));
+        for r in 0..12 {
+            assert_eq!(&cond[r * 4..r * 4 + 2], &obs[r * 2..r * 2 + 2]);
+            assert_eq!(&cond[r * 4 + 2..r * 4 + 4], &id[r * 2..r * 2 + 2]);
+        }
+    }
+
+    /// The common feature block can sit on the condition vector: its widths are the
+    /// conditions' (the student's 4, the experts' 2), and the loss is finite on both sites.
+    #[test]
+    fn amalgamation_attaches_to_the_hidden_layer_or_the_condition() {
+        let dev = Device::flex();
+        let b = batch(&dev);
+        let experts = [expert(1, 2, &dev), expert(2, 2, &dev)];
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for (site, student_dim, expert_dim) in [(FeatureSite::Hidden, 8, 8), (FeatureSite::Condition, 4, 2)] {
+            let student = AmalgamStudent {
+                net: expert(3, 4, &dev),
+                block: CommonFeatureBlock::new(&mut rng, student_dim, &[expert_dim, expert_dim], 4, &dev),
+            };
+            let l = amalgam_loss(&student, &experts, &b, site, &DimWeights::Uniform);
+            for (what, x) in [("output", l.output), ("mmd", l.mmd), ("recon", l.recon)] {
+                let v = x.into_scalar::<f32>();
+                assert!(v.is_finite() && v >= 0.0, "{site:?} {what}: {v}");
+            }
+        }
+    }
+}

@@ -18,14 +18,25 @@ use polars::prelude::*;
 use serde::Serialize;
 
 use crate::core::archive::{ArchiveError, atomic_write};
-use tasks::sim::{CameraRig, CloudConfig};
+use tasks::sim::{CameraRig, CloudConfig, SimError};
 use tasks::suite::demos::DemoSet;
 use tasks::suite::{CheckResult, Episode, Task};
 
+/// Why a scene or a picture could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum FilesError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error("the scene has no </mujoco>")]
+    NoEnd,
+    #[error("cannot draw the snapshot: {0}")]
+    Draw(String),
+}
+
 /// The reset scene of `task` at `seed` as standalone MJCF, with its reset state (door
 /// angles, settled objects, the arm at home) as the keyframe `reset`.
-pub fn scene_xml(task: &'static dyn Task, seed: u64) -> Result<String, String> {
-    let ep = Episode::reset(task, seed).map_err(|e| e.to_string())?;
+pub fn scene_xml(task: &'static dyn Task, seed: u64) -> Result<String, FilesError> {
+    let ep = Episode::reset(task, seed)?;
     let fmt = |v: &[f64]| v.iter().map(|x| format!("{x:.6}")).collect::<Vec<_>>().join(" ");
     let key = format!(
         "  <keyframe>\n    <key name=\"reset\" qpos=\"{}\" ctrl=\"{}\"/>\n  </keyframe>\n</mujoco>",
@@ -33,7 +44,7 @@ pub fn scene_xml(task: &'static dyn Task, seed: u64) -> Result<String, String> {
         fmt(ep.sim.data.ctrl())
     );
     let xml = &ep.sim.xml;
-    let at = xml.rfind("</mujoco>").ok_or("the scene has no </mujoco>")?;
+    let at = xml.rfind("</mujoco>").ok_or(FilesError::NoEnd)?;
     let header = format!(
         "<!-- flowdistill task {} seed {seed}: base x {:.4} y {:.4} yaw {:.4} -->\n",
         task.name(),
@@ -44,8 +55,8 @@ pub fn scene_xml(task: &'static dyn Task, seed: u64) -> Result<String, String> {
     Ok(format!("{header}{}{key}\n", &xml[..at]))
 }
 
-fn e<E: std::fmt::Display>(err: E) -> String {
-    err.to_string()
+fn e<E: std::fmt::Display>(err: E) -> FilesError {
+    FilesError::Draw(err.to_string())
 }
 
 /// The observation cloud of `task` at reset, drawn in 3-D and coloured by height (PNG).
@@ -54,8 +65,8 @@ pub fn snapshot_png(
     seed: u64,
     cloud: &CloudConfig,
     size: (u32, u32),
-) -> Result<Vec<u8>, String> {
-    let mut ep = Episode::reset(task, seed).map_err(e)?;
+) -> Result<Vec<u8>, FilesError> {
+    let mut ep = Episode::reset(task, seed)?;
     let c = CameraRig::default().cloud(&mut ep.sim, cloud, seed);
     let title = format!("{} (seed {seed}, {} points)", task.name(), c.points.len());
     let (w, h) = size;
@@ -85,7 +96,7 @@ fn draw_cloud<DB: DrawingBackend>(
     title: &str,
     pts: &[[f32; 3]],
     cfg: &CloudConfig,
-) -> Result<(), String>
+) -> Result<(), FilesError>
 where
     DB::ErrorType: 'static,
 {
