@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::settings::{Reader, Settings, Value};
 use super::spec::Spec;
-use super::suite::{Registry, Suite, TaskDef};
+use super::suite::{DataKind, Registry, Suite, TaskDef};
 use crate::learn::lambda::LambdaSchedule;
 
 /// Bumped whenever the learning core (losses, training loop, samplers, networks) would give
@@ -230,15 +230,20 @@ fn cell_id(key: &HashKey<'_>) -> String {
     blake3::hash(&json).to_hex()[..16].to_string()
 }
 
-struct Builder<'s> {
+/// Builds a plan: cells added after their dependencies; equal ids are one cell. Suites that
+/// plan their own shape ([`Suite::plan`]) add cells through it.
+pub struct PlanBuilder<'s> {
     spec: &'s Spec,
     suite: &'static dyn Suite,
     cells: Vec<Cell>,
     index: BTreeMap<String, usize>,
+    notes: Vec<String>,
 }
 
-impl Builder<'_> {
-    fn add(
+impl PlanBuilder<'_> {
+    /// Adds a cell (or finds the equal one already planned) and returns its id. Every
+    /// dependency must have been added before.
+    pub fn add(
         &mut self,
         job: Job,
         tasks: Vec<TaskDef>,
@@ -250,8 +255,12 @@ impl Builder<'_> {
         let settings = v.settings.relevant_to(job.reader());
         let train_settings = v.settings.training_of(job.reader());
         let dep_ids: Vec<String> = deps.iter().map(|d| d.id.clone()).collect();
-        let dep_trains: Vec<String> =
-            deps.iter().map(|d| self.cells[self.index[&d.id]].train_id.clone()).collect();
+        let dep_trains: Vec<String> = deps
+            .iter()
+            .map(|d| {
+                self.cells[*self.index.get(&d.id).expect("dependencies are added first")].train_id.clone()
+            })
+            .collect();
         let key = |purpose, settings, deps| {
             cell_id(&HashKey {
                 version: LEARN_VERSION,
@@ -289,26 +298,50 @@ impl Builder<'_> {
         id
     }
 
-    fn alias(&mut self, id: &str, alias: String) {
+    /// Another name the cell `id` answers to.
+    pub fn alias(&mut self, id: &str, alias: String) {
         let c = &mut self.cells[self.index[id]];
         if !c.aliases.contains(&alias) {
             c.aliases.push(alias);
         }
     }
+
+    /// A note for people, printed with the plan.
+    pub fn note(&mut self, text: impl Into<String>) {
+        let text = text.into();
+        if !self.notes.contains(&text) {
+            self.notes.push(text);
+        }
+    }
 }
 
-/// Expands `spec` into its cells. The spec was validated against `registry`, so its suite
-/// is there.
+/// Expands `spec` into its cells, the way its suite plans them ([`Suite::plan`]; most use
+/// [`standard`]). The spec was validated against `registry`, so its suite is there.
 pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
     let suite = registry.get(spec.suite).expect("a validated spec names a registered suite");
-    let mut b = Builder { spec, suite, cells: Vec::new(), index: BTreeMap::new() };
-    let mut notes = Vec::new();
+    let mut b = PlanBuilder { spec, suite, cells: Vec::new(), index: BTreeMap::new(), notes: Vec::new() };
+    suite.plan(spec, &mut b);
+    Plan {
+        spec: spec.name.clone(),
+        suite: suite.name(),
+        learn_version: LEARN_VERSION,
+        suite_version: suite.version(),
+        cells: b.cells,
+        notes: b.notes,
+    }
+}
+
+/// The paper's shape from the common axes: for each variant x seed x task set, a data cell
+/// per task when the suite's models need one (`data`), the set's experts (each on its task's
+/// data cell), and one student per method (and per lambda for `velocity`; lambda = 0 is the
+/// naive cell, planned once with an alias), each on the set's data cells and experts. A spec
+/// with no methods plans its data cells only.
+pub fn standard(spec: &Spec, data: Option<DataKind>, b: &mut PlanBuilder<'_>) {
     let needs_experts = spec.methods.iter().any(|m| {
         m.needs_experts()
             && (*m != MethodName::Velocity || spec.lambdas.iter().any(|l| l.constant() != Some(0.0)))
     });
-    let data = suite.data();
-    // Data cells have no training seed; a spec with no methods plans only them.
+    // Data cells have no training seed.
     let seeds: Vec<Option<u64>> =
         if spec.methods.is_empty() { vec![None] } else { spec.seeds.iter().copied().map(Some).collect() };
     for variant in 0..spec.variants.len() {
@@ -362,6 +395,7 @@ pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
                                     let id =
                                         b.add(Job::Naive, tasks.clone(), seed, variant, data_deps.clone());
                                     b.alias(&id, "velocity[0]".into());
+                                    b.note("velocity with lambda = 0 is Eq. 4 on the pooled data, i.e. `naive`: it is trained once, as the naive cell");
                                 } else {
                                     let job = Job::Velocity { lambda: *lambda };
                                     b.add(job, tasks.clone(), seed, variant, with_experts.clone());
@@ -373,23 +407,8 @@ pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
             }
         }
     }
-    if spec.methods.contains(&MethodName::Velocity) && spec.lambdas.iter().any(|l| l.constant() == Some(0.0))
-    {
-        notes.push("velocity with lambda = 0 is Eq. 4 on the pooled data, i.e. `naive`: it is trained once, as the naive cell".into());
-    }
     if needs_experts && !spec.methods.contains(&MethodName::Expert) {
-        notes.push(
-            "experts are trained because distillation needs them; their metrics are reported too".into(),
-        );
-    }
-    // Every cell was added after the cells it depends on: the order is topological.
-    Plan {
-        spec: spec.name.clone(),
-        suite: suite.name(),
-        learn_version: LEARN_VERSION,
-        suite_version: suite.version(),
-        cells: b.cells,
-        notes,
+        b.note("experts are trained because distillation needs them; their metrics are reported too");
     }
 }
 

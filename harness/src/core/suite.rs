@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use serde_saphyr::Spanned;
 
 use super::archive::{ArchiveError, CellDir, Columns, Manifest, TrainedModel};
-use super::plan::{Cell, MethodName};
+use super::plan::{self, Cell, MethodName, PlanBuilder};
 use super::report::{ReportFile, Summary};
 use super::settings::{Scalar, SettingDef};
 use super::spec::{Ctx, SpecError};
@@ -157,6 +157,12 @@ pub trait Suite: Send + Sync {
     fn task(&self, entry: &Spanned<TaskEntry>, ctx: &Ctx<'_>) -> Result<TaskDef, SpecError>;
     /// The data cell the models of a task need, if any.
     fn data(&self) -> Option<DataKind>;
+    /// How a spec's cells are planned from the common axes (tasks / task_sets / k, methods,
+    /// lambdas, seeds, grid, zip). The default is the paper's shape, [`plan::standard`]:
+    /// data cells, experts, students.
+    fn plan(&self, spec: &super::spec::Spec, b: &mut PlanBuilder<'_>) {
+        plan::standard(spec, self.data(), b)
+    }
     /// Runs one cell (a data cell or a model), given its resolved dependencies.
     fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError>;
     /// The names of the suite's own tables (each row also gets the common key columns).

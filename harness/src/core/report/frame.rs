@@ -3,6 +3,7 @@
 use polars::prelude::*;
 
 use super::super::archive::{Archive, ArchiveError, Manifest};
+use super::super::plan::MethodName;
 
 fn col<'a>(df: &'a DataFrame, name: &str) -> PolarsResult<&'a Series> {
     Ok(df.column(name)?.as_materialized_series())
@@ -28,6 +29,16 @@ pub struct ModelKey {
     pub method: String,
     pub label: String,
     pub schedule: Option<String>,
+}
+
+impl ModelKey {
+    /// The method of a model's rows (`None` for a data cell's).
+    pub fn method_name(&self) -> Option<MethodName> {
+        MethodName::ALL.into_iter().find(|m| m.as_str() == self.method)
+    }
+    pub fn is(&self, method: MethodName) -> bool {
+        self.method_name() == Some(method)
+    }
 }
 
 /// One row of `metrics.parquet`.

@@ -58,7 +58,7 @@ fn method_rank(m: &str) -> usize {
 
 /// A model's name in tables: `Expert (a)`, `Velocity λ=0.5`; a data cell by its label.
 pub fn display_name(m: &ModelKey) -> String {
-    let Some(method) = MethodName::ALL.into_iter().find(|x| x.as_str() == m.method) else {
+    let Some(method) = m.method_name() else {
         return m.label.clone();
     };
     match method {
@@ -113,7 +113,7 @@ impl Summary {
         let mut g: Vec<(String, String)> = self
             .models
             .iter()
-            .filter(|m| m.method != "expert")
+            .filter(|m| !m.is(MethodName::Expert))
             .map(|m| (m.task_set.clone(), m.variant.clone()))
             .collect();
         if g.is_empty() {
@@ -130,11 +130,15 @@ impl Summary {
         let mut out: Vec<&ModelKey> = tasks
             .iter()
             .filter_map(|t| {
-                self.models.iter().find(|m| m.method == "expert" && m.variant == variant && m.task_set == *t)
+                self.models
+                    .iter()
+                    .find(|m| m.is(MethodName::Expert) && m.variant == variant && m.task_set == *t)
             })
             .collect();
         out.extend(
-            self.models.iter().filter(|m| m.method != "expert" && m.variant == variant && m.task_set == set),
+            self.models
+                .iter()
+                .filter(|m| !m.is(MethodName::Expert) && m.variant == variant && m.task_set == set),
         );
         if out.is_empty() {
             out.extend(self.models.iter().filter(|m| m.variant == variant && m.task_set == set));

@@ -1,6 +1,7 @@
 //! The toy's pieces of a report: its tables (`metrics.md`, `metrics.tex`) and its figure.
 
 use crate::core::archive::ArchiveError;
+use crate::core::plan::MethodName;
 use crate::core::report::frame::ModelKey;
 use crate::core::report::{ReportFile, Style, Summary, TableData, display_name, fmt_agg, latex, markdown};
 use crate::core::suite::ReportView;
@@ -35,7 +36,7 @@ fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
                 let mut r =
                     vec![display_name(m), n_of(m).to_string(), fmt_agg(s.get(m, "w1_pooled", None), style)];
                 for t in &tasks {
-                    r.push(if m.method == "expert" && m.task_set != *t {
+                    r.push(if m.is(MethodName::Expert) && m.task_set != *t {
                         String::new()
                     } else {
                         fmt_agg(s.get(m, "w1_task", Some(t)), style)
@@ -75,9 +76,9 @@ fn tables_for(s: &Summary, style: Style) -> Vec<TableData> {
         // 3. Sensitivity to lambda (lambda = 0 is the naive cell).
         let mut lam: Vec<(String, &ModelKey)> = Vec::new();
         for m in &models {
-            match m.method.as_str() {
-                "naive" => lam.push(("0".into(), m)),
-                "velocity" => lam.push((m.schedule.clone().unwrap_or_default(), m)),
+            match m.method_name() {
+                Some(MethodName::Naive) => lam.push(("0".into(), m)),
+                Some(MethodName::Velocity) => lam.push((m.schedule.clone().unwrap_or_default(), m)),
                 _ => {}
             }
         }
