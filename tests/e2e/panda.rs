@@ -152,3 +152,45 @@ fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
     assert_eq!(r.status.code(), Some(1), "{}", stderr(&r));
     assert!(stderr(&r).contains("steps.parquet"), "{}", stderr(&r));
 }
+
+/// At most `--jobs` cells are in flight at once, even though each demo cell runs its
+/// episodes in parallel on the same pool. (When cells were jobs of that pool, a worker
+/// waiting inside one cell's episodes took the next cell: all 8 demo cells of this spec
+/// were begun before any finished, each holding its demos in memory.) A cell is in flight
+/// from the moment its folder exists until its `result.json` does.
+#[test]
+fn panda_demo_cells_run_at_most_jobs_at_once() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let registry = harness::suites::registry();
+    let text =
+        "name: p\nsuite: panda\nk: [8]\nsettings: {demos: 6, cloud_points: 128, camera_resolution: 24}\n";
+    let spec = harness::core::spec::parse(text, std::path::Path::new("p.yaml"), &registry).unwrap();
+    let plan = harness::core::plan::plan(&spec, &registry);
+    assert_eq!(plan.cells.len(), 8);
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("a");
+    let stop = AtomicBool::new(false);
+    let most = std::thread::scope(|s| {
+        let watcher = s.spawn(|| {
+            let mut most = 0;
+            while !stop.load(Ordering::Relaxed) {
+                let begun = std::fs::read_dir(out.join("cells")).map(|r| r.count()).unwrap_or(0);
+                let done =
+                    files_under(&out.join("cells")).iter().filter(|p| p.ends_with("result.json")).count();
+                most = most.max(begun.saturating_sub(done));
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            most
+        });
+        let opts = harness::core::engine::RunOptions {
+            out: out.clone(),
+            jobs: 2,
+            compute: harness::learn::Compute::default(),
+        };
+        let summary = harness::core::engine::run(&spec, &plan, &registry, &opts).unwrap();
+        stop.store(true, Ordering::Relaxed);
+        assert_eq!((summary.ran, summary.failed.len()), (8, 0));
+        watcher.join().unwrap()
+    });
+    assert!((1..=2).contains(&most), "{most} cells were in flight at once with --jobs 2");
+}

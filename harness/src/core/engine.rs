@@ -14,7 +14,6 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use rayon::prelude::*;
 
 use super::archive::{Archive, ArchiveError};
 use super::plan::{Cell, Plan};
@@ -138,8 +137,9 @@ enum Outcome {
     Disk(ArchiveError),
 }
 
-/// Runs every unfinished cell of `plan` into `opts.out`, level by level of the DAG on a
-/// pool of `opts.jobs` threads, then writes the tables and the manifest. Errors are the
+/// Runs every unfinished cell of `plan` into `opts.out`, level by level of the DAG, at most
+/// `opts.jobs` cells at once on a pool of `opts.jobs` threads, then writes the tables and
+/// the manifest. Errors are the
 /// archive's (disk); cell failures are in the summary.
 pub fn run(
     spec: &Spec,
@@ -176,26 +176,36 @@ pub fn run(
     let outcomes: Mutex<BTreeMap<String, Outcome>> = Mutex::new(BTreeMap::new());
     for level in 0..=max_depth {
         let wave: Vec<&Cell> = todo.iter().copied().filter(|c| depth[c.id.as_str()] == level).collect();
-        pool.install(|| {
-            wave.par_iter().with_max_len(1).for_each(|cell| {
-                let t0 = Instant::now();
-                let outcome = run_one(&archive, plan, suite, cell, &opts.compute);
-                let label = match &outcome {
-                    Outcome::Ran => "ok",
-                    Outcome::Reused => "reused",
-                    Outcome::Failed(reason) => {
-                        let _ = archive.cell(&cell.id).fail("failed", reason);
-                        "FAILED"
+        // `jobs` dispatcher threads each hand one cell at a time to the pool, so at most
+        // `jobs` cells are in flight while their inner parallel work (burn, demo episodes)
+        // shares the pool's threads. (Cells as jobs of the pool itself would nest: a worker
+        // waiting inside one cell's parallel loop takes the next cell from the queue, and
+        // every cell of the level ends up started and none finished.)
+        let queue = Mutex::new(wave.iter().copied());
+        std::thread::scope(|scope| {
+            for _ in 0..opts.jobs.max(1).min(wave.len()) {
+                scope.spawn(|| {
+                    while let Some(cell) = queue.lock().expect("lock").next() {
+                        let t0 = Instant::now();
+                        let outcome = pool.install(|| run_one(&archive, plan, suite, cell, &opts.compute));
+                        let label = match &outcome {
+                            Outcome::Ran => "ok",
+                            Outcome::Reused => "reused",
+                            Outcome::Failed(reason) => {
+                                let _ = archive.cell(&cell.id).fail("failed", reason);
+                                "FAILED"
+                            }
+                            Outcome::Skipped(reason) => {
+                                let _ = archive.cell(&cell.id).fail("skipped", reason);
+                                "skipped"
+                            }
+                            Outcome::Disk(_) => "ERROR",
+                        };
+                        progress.finished(cell, label, t0.elapsed().as_secs_f64());
+                        outcomes.lock().expect("lock").insert(cell.id.clone(), outcome);
                     }
-                    Outcome::Skipped(reason) => {
-                        let _ = archive.cell(&cell.id).fail("skipped", reason);
-                        "skipped"
-                    }
-                    Outcome::Disk(_) => "ERROR",
-                };
-                progress.finished(cell, label, t0.elapsed().as_secs_f64());
-                outcomes.lock().expect("lock").insert(cell.id.clone(), outcome);
-            })
+                });
+            }
         });
         let mut o = outcomes.lock().expect("lock");
         let disk = o.iter().find(|(_, v)| matches!(v, Outcome::Disk(_))).map(|(k, _)| k.clone());
