@@ -123,7 +123,8 @@ fn levels(plan: &Plan) -> BTreeMap<&str, usize> {
     let mut depth: BTreeMap<&str, usize> = BTreeMap::new();
     // Plans are in topological order: every dependency comes before its dependents.
     for c in &plan.cells {
-        let d = c.deps.iter().filter_map(|d| depth.get(d.as_str())).map(|d| d + 1).max().unwrap_or(0);
+        let d =
+            c.dependencies.iter().filter_map(|d| depth.get(d.id.as_str())).map(|d| d + 1).max().unwrap_or(0);
         depth.insert(&c.id, d);
     }
     depth
@@ -176,18 +177,23 @@ pub fn run(
     let outcomes: Mutex<BTreeMap<String, Outcome>> = Mutex::new(BTreeMap::new());
     for level in 0..=max_depth {
         let wave: Vec<&Cell> = todo.iter().copied().filter(|c| depth[c.id.as_str()] == level).collect();
-        // `jobs` dispatcher threads each hand one cell at a time to the pool, so at most
-        // `jobs` cells are in flight while their inner parallel work (burn, demo episodes)
-        // shares the pool's threads. (Cells as jobs of the pool itself would nest: a worker
-        // waiting inside one cell's parallel loop takes the next cell from the queue, and
-        // every cell of the level ends up started and none finished.)
+        // `jobs` loops, spawned inside the pool, each take the next cell of the level until
+        // none is left: at most `jobs` cells are in flight, one per loop, and a worker that
+        // waits inside a cell's parallel work (burn, demo episodes) helps with the other
+        // cells' inner work, since no cell is queued as a job of its own. (Cells as jobs of
+        // the pool nest: a waiting worker starts the next cell, and every cell of a level is
+        // begun before any finishes.)
         let queue = Mutex::new(wave.iter().copied());
-        std::thread::scope(|scope| {
+        pool.scope(|scope| {
             for _ in 0..opts.jobs.max(1).min(wave.len()) {
-                scope.spawn(|| {
-                    while let Some(cell) = queue.lock().expect("lock").next() {
+                scope.spawn(|_| {
+                    loop {
+                        // Its own statement: a guard in a `while let` head would be held
+                        // for the whole cell, and the loops would take turns.
+                        let next = queue.lock().expect("lock").next();
+                        let Some(cell) = next else { break };
                         let t0 = Instant::now();
-                        let outcome = pool.install(|| run_one(&archive, plan, suite, cell, &opts.compute));
+                        let outcome = run_one(&archive, plan, suite, cell, &opts.compute);
                         let label = match &outcome {
                             Outcome::Ran => "ok",
                             Outcome::Reused => "reused",
@@ -234,9 +240,9 @@ pub fn run(
 /// Runs one cell whose dependencies have all been attempted.
 fn run_one(archive: &Archive, plan: &Plan, suite: &dyn Suite, cell: &Cell, compute: &Compute) -> Outcome {
     let dir = archive.cell(&cell.id);
-    let reuse = match archive.read_model(&cell.train_id) {
-        Ok(m) if !cell.is_data() => m,
-        Ok(_) => None,
+    // Only models have weights to reuse.
+    let reuse = match if cell.is_data() { Ok(None) } else { archive.read_model(&cell.train_id) } {
+        Ok(m) => m,
         Err(e) => return Outcome::Disk(e),
     };
     let mut deps = Resolved { dirs: Vec::new(), cells: Vec::new() };
@@ -315,7 +321,7 @@ mod tests {
         let archive = Archive::new(&opts.out);
         // A crash while the student was being written: its result never landed, a
         // temporary file and a stale lock were left behind.
-        let student = plan.cells.iter().find(|c| !c.deps.is_empty()).unwrap();
+        let student = plan.cells.iter().find(|c| !c.dependencies.is_empty()).unwrap();
         let dir_s = archive.cell(&student.id);
         std::fs::remove_file(dir_s.result_path()).unwrap();
         std::fs::remove_file(opts.out.join("models").join(format!("{}.json", student.train_id))).unwrap();
