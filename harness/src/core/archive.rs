@@ -81,6 +81,8 @@ pub fn file_hash(path: &Path) -> Result<String, ArchiveError> {
 pub enum ColumnData {
     F64(Vec<Option<f64>>),
     U64(Vec<Option<u64>>),
+    I64(Vec<Option<i64>>),
+    Bool(Vec<Option<bool>>),
     Str(Vec<Option<String>>),
 }
 
@@ -89,6 +91,8 @@ impl ColumnData {
         match self {
             ColumnData::F64(v) => v.len(),
             ColumnData::U64(v) => v.len(),
+            ColumnData::I64(v) => v.len(),
+            ColumnData::Bool(v) => v.len(),
             ColumnData::Str(v) => v.len(),
         }
     }
@@ -99,13 +103,38 @@ impl ColumnData {
         match self {
             ColumnData::F64(v) => Column::new(name.into(), v),
             ColumnData::U64(v) => Column::new(name.into(), v),
+            ColumnData::I64(v) => Column::new(name.into(), v),
+            ColumnData::Bool(v) => Column::new(name.into(), v),
             ColumnData::Str(v) => Column::new(name.into(), v),
+        }
+    }
+    /// `n` nulls of this column's type.
+    fn nulls_like(&self, n: usize) -> ColumnData {
+        match self {
+            ColumnData::F64(_) => ColumnData::F64(vec![None; n]),
+            ColumnData::U64(_) => ColumnData::U64(vec![None; n]),
+            ColumnData::I64(_) => ColumnData::I64(vec![None; n]),
+            ColumnData::Bool(_) => ColumnData::Bool(vec![None; n]),
+            ColumnData::Str(_) => ColumnData::Str(vec![None; n]),
+        }
+    }
+    /// A setting's value `n` times, in a column of this one's type (nulls when it has none).
+    fn repeat_like(&self, v: Option<&Value>, n: usize) -> ColumnData {
+        match (self, v) {
+            (ColumnData::I64(_), Some(Value::Int(i))) => ColumnData::I64(vec![Some(*i); n]),
+            (ColumnData::F64(_), Some(Value::Float(x))) => ColumnData::F64(vec![Some(*x); n]),
+            (ColumnData::F64(_), Some(Value::Int(i))) => ColumnData::F64(vec![Some(*i as f64); n]),
+            (ColumnData::Bool(_), Some(Value::Bool(b))) => ColumnData::Bool(vec![Some(*b); n]),
+            (ColumnData::Str(_), Some(Value::Str(s))) => ColumnData::Str(vec![Some(s.to_string()); n]),
+            (like, _) => like.nulls_like(n),
         }
     }
     fn append(&mut self, other: &ColumnData) -> bool {
         match (self, other) {
             (ColumnData::F64(a), ColumnData::F64(b)) => a.extend_from_slice(b),
             (ColumnData::U64(a), ColumnData::U64(b)) => a.extend_from_slice(b),
+            (ColumnData::I64(a), ColumnData::I64(b)) => a.extend_from_slice(b),
+            (ColumnData::Bool(a), ColumnData::Bool(b)) => a.extend_from_slice(b),
             (ColumnData::Str(a), ColumnData::Str(b)) => a.extend_from_slice(b),
             _ => return false,
         }
@@ -438,7 +467,7 @@ impl Archive {
                             "final_loss",
                             ColumnData::F64(vec![r.and_then(|r| r.curve.last().map(|c| c.1))]),
                         )
-                        .with("deps", ColumnData::Str(vec![Some(cell.deps.join(","))]))
+                        .with("deps", ColumnData::Str(vec![Some(cell.deps().join(","))]))
                         .with("aliases", ColumnData::Str(vec![Some(cell.aliases.join(","))]))
                         .with("train_id", ColumnData::Str(vec![Some(cell.train_id.clone())])),
                 )
@@ -523,7 +552,11 @@ impl Archive {
     /// Checks every table and every finished cell's files against their checksums. Returns
     /// the problems found, each naming its file.
     pub fn verify(&self) -> Result<Vec<String>, ArchiveError> {
-        let m = self.read_manifest()?;
+        Ok(self.problems(&self.read_manifest()?))
+    }
+
+    /// What does not match `m`: its tables, and the files of every finished cell.
+    fn problems(&self, m: &Manifest) -> Vec<String> {
         let mut problems = Vec::new();
         for name in COMMON_TABLES {
             if !m.tables.contains_key(name) {
@@ -561,13 +594,14 @@ impl Archive {
                 }
             }
         }
-        Ok(problems)
+        problems
     }
 
     /// The manifest, after checking that every table and cell file matches it: what
     /// `report` and `compare` read from.
     pub fn open_verified(&self) -> Result<Manifest, ArchiveError> {
-        let problems = self.verify()?;
+        let m = self.read_manifest()?;
+        let problems = self.problems(&m);
         if let Some(first) = problems.first() {
             return Err(ArchiveError::Invalid {
                 path: self.root.clone(),
@@ -578,7 +612,7 @@ impl Archive {
                 ),
             });
         }
-        self.read_manifest()
+        Ok(m)
     }
 }
 
@@ -601,15 +635,9 @@ struct TableBuilder {
     axes: Vec<&'static str>,
     rows: usize,
     key: Vec<(String, ColumnData)>,
-    axis_cols: Vec<AxisColumn>,
+    /// One column per swept setting, typed by the setting's values.
+    axis_cols: Vec<ColumnData>,
     own: Vec<(String, ColumnData)>,
-}
-
-enum AxisColumn {
-    Int(Vec<Option<i64>>),
-    Float(Vec<Option<f64>>),
-    Bool(Vec<Option<bool>>),
-    Str(Vec<Option<String>>),
 }
 
 impl TableBuilder {
@@ -621,10 +649,10 @@ impl TableBuilder {
             .axes
             .iter()
             .map(|a| match first.get(a) {
-                Some(Value::Int(_)) => AxisColumn::Int(vec![]),
-                Some(Value::Bool(_)) => AxisColumn::Bool(vec![]),
-                Some(Value::Str(_)) => AxisColumn::Str(vec![]),
-                _ => AxisColumn::Float(vec![]),
+                Some(Value::Int(_)) => ColumnData::I64(vec![]),
+                Some(Value::Bool(_)) => ColumnData::Bool(vec![]),
+                Some(Value::Str(_)) => ColumnData::Str(vec![]),
+                _ => ColumnData::F64(vec![]),
             })
             .collect();
         let key = vec![
@@ -654,7 +682,7 @@ impl TableBuilder {
                 if KEY_COLUMNS.contains(&name.as_str()) || self.axes.contains(&name.as_str()) {
                     return Err(format!("column `{name}` collides with a key column"));
                 }
-                self.own.push((name.clone(), empty_like(c)));
+                self.own.push((name.clone(), c.nulls_like(0)));
             }
         }
         let names: Vec<&str> = cols.columns.iter().map(|c| c.0.as_str()).collect();
@@ -679,19 +707,8 @@ impl TableBuilder {
             col.append(add);
         }
         for (a, col) in self.axes.iter().zip(&mut self.axis_cols) {
-            let v = cell.axes.get(a);
-            match (col, v) {
-                (AxisColumn::Int(c), Some(Value::Int(i))) => c.extend(std::iter::repeat_n(Some(*i), n)),
-                (AxisColumn::Float(c), Some(Value::Float(x))) => c.extend(std::iter::repeat_n(Some(*x), n)),
-                (AxisColumn::Float(c), Some(Value::Int(i))) => {
-                    c.extend(std::iter::repeat_n(Some(*i as f64), n))
-                }
-                (AxisColumn::Bool(c), Some(Value::Bool(b))) => c.extend(std::iter::repeat_n(Some(*b), n)),
-                (AxisColumn::Str(c), Some(Value::Str(s))) => {
-                    c.extend(std::iter::repeat_n(Some(s.to_string()), n))
-                }
-                (col, _) => col.extend_null(n),
-            }
+            let add = col.repeat_like(cell.axes.get(a), n);
+            col.append(&add);
         }
         for ((name, col), (_, add)) in self.own.iter_mut().zip(&cols.columns) {
             if !col.append(add) {
@@ -704,34 +721,8 @@ impl TableBuilder {
 
     fn frame(self) -> PolarsResult<DataFrame> {
         let mut cols: Vec<Column> = self.key.iter().map(|(n, c)| c.column(n)).collect();
-        for (a, c) in self.axes.iter().zip(&self.axis_cols) {
-            cols.push(match c {
-                AxisColumn::Int(v) => Column::new((*a).into(), v),
-                AxisColumn::Float(v) => Column::new((*a).into(), v),
-                AxisColumn::Bool(v) => Column::new((*a).into(), v),
-                AxisColumn::Str(v) => Column::new((*a).into(), v),
-            });
-        }
+        cols.extend(self.axes.iter().zip(&self.axis_cols).map(|(a, c)| c.column(a)));
         cols.extend(self.own.iter().map(|(n, c)| c.column(n)));
         DataFrame::new_infer_height(cols)
-    }
-}
-
-impl AxisColumn {
-    fn extend_null(&mut self, n: usize) {
-        match self {
-            AxisColumn::Int(c) => c.extend(std::iter::repeat_n(None, n)),
-            AxisColumn::Float(c) => c.extend(std::iter::repeat_n(None, n)),
-            AxisColumn::Bool(c) => c.extend(std::iter::repeat_n(None, n)),
-            AxisColumn::Str(c) => c.extend(std::iter::repeat_n(None, n)),
-        }
-    }
-}
-
-fn empty_like(c: &ColumnData) -> ColumnData {
-    match c {
-        ColumnData::F64(_) => ColumnData::F64(vec![]),
-        ColumnData::U64(_) => ColumnData::U64(vec![]),
-        ColumnData::Str(_) => ColumnData::Str(vec![]),
     }
 }

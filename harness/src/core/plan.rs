@@ -149,12 +149,12 @@ pub struct Dep {
     pub task: String,
 }
 
-/// One node of the plan.
-#[derive(Debug, Clone, Serialize)]
+/// One node of the plan. It serialises with `deps` (the dependencies' ids, in order) beside
+/// `dependencies` (the same, typed).
+#[derive(Debug, Clone)]
 pub struct Cell {
     pub id: String,
     pub suite: &'static str,
-    #[serde(flatten)]
     pub job: Job,
     /// The tasks the cell is about: a data cell's or an expert's one task, or the task set.
     pub tasks: Vec<TaskDef>,
@@ -166,9 +166,7 @@ pub struct Cell {
     pub variant_label: String,
     /// The settings the cell's kind depends on (what the id covers).
     pub settings: BTreeMap<&'static str, Value>,
-    /// Ids of the cells this one needs, in order (as `dependencies`).
-    pub deps: Vec<String>,
-    /// The same dependencies with their kinds.
+    /// The cells this one needs, in order, with their kinds.
     pub dependencies: Vec<Dep>,
     /// Hash of what the trained weights depend on (the id less the evaluation-only
     /// settings, with the dependencies' training ids for their ids): cells that differ only
@@ -176,11 +174,52 @@ pub struct Cell {
     pub train_id: String,
     /// Other names this cell answers to (e.g. `velocity[0]`, which is `naive`).
     pub aliases: Vec<String>,
-    #[serde(skip)]
     pub full_settings: Settings,
 }
 
+impl Serialize for Cell {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        #[derive(Serialize)]
+        struct View<'a> {
+            id: &'a str,
+            suite: &'static str,
+            #[serde(flatten)]
+            job: &'a Job,
+            tasks: &'a [TaskDef],
+            seed: Option<u64>,
+            variant: usize,
+            axes: &'a BTreeMap<&'static str, Value>,
+            variant_label: &'a str,
+            settings: &'a BTreeMap<&'static str, Value>,
+            deps: Vec<&'a str>,
+            dependencies: &'a [Dep],
+            train_id: &'a str,
+            aliases: &'a [String],
+        }
+        View {
+            id: &self.id,
+            suite: self.suite,
+            job: &self.job,
+            tasks: &self.tasks,
+            seed: self.seed,
+            variant: self.variant,
+            axes: &self.axes,
+            variant_label: &self.variant_label,
+            settings: &self.settings,
+            deps: self.deps(),
+            dependencies: &self.dependencies,
+            train_id: &self.train_id,
+            aliases: &self.aliases,
+        }
+        .serialize(s)
+    }
+}
+
 impl Cell {
+    /// The ids of the cells this one needs, in order.
+    pub fn deps(&self) -> Vec<&str> {
+        self.dependencies.iter().map(|d| d.id.as_str()).collect()
+    }
     pub fn task_names(&self) -> String {
         self.tasks.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(",")
     }
@@ -288,7 +327,6 @@ impl PlanBuilder<'_> {
                 axes: v.axes.clone(),
                 variant_label: v.label(),
                 settings,
-                deps: dep_ids,
                 dependencies: deps,
                 train_id,
                 aliases: Vec::new(),
@@ -458,7 +496,7 @@ zip:
                     c.task_names(),
                     c.seed.map(|s| s.to_string()).unwrap_or_default(),
                     c.variant_label,
-                    c.deps.join("+"),
+                    c.deps().join("+"),
                     c.aliases.join("+")
                 )
             })
@@ -485,7 +523,7 @@ zip:
                 assert_eq!(e.tasks[0].name, d.task);
             }
             let pos = |id: &str| p.cells.iter().position(|c| c.id == id).unwrap();
-            assert!(s.deps.iter().all(|d| pos(d) < pos(&s.id)), "deps come first");
+            assert!(s.deps().iter().all(|d| pos(d) < pos(&s.id)), "deps come first");
         }
         // The K = 2 and K = 3 students of one seed and variant use the same experts of a, b.
         let find = |k: usize| {
@@ -494,7 +532,7 @@ zip:
                 .find(|c| c.tasks.len() == k && c.seed == Some(0) && c.variant == 0 && c.job == Job::Target)
                 .unwrap()
         };
-        assert_eq!(find(2).deps[..], find(3).deps[..2]);
+        assert_eq!(find(2).deps()[..], find(3).deps()[..2]);
     }
 
     #[test]
@@ -557,7 +595,7 @@ zip:
     fn panda_plans_one_data_cell_per_task_across_sets() {
         let p = plan_of("name: p\nsuite: panda\nk: [2, 4]\n");
         assert_eq!(p.cells.len(), 4, "the K = 2 tasks are in both sets and collected once");
-        assert!(p.cells.iter().all(|c| c.is_data() && c.seed.is_none() && c.deps.is_empty()));
+        assert!(p.cells.iter().all(|c| c.is_data() && c.seed.is_none() && c.deps().is_empty()));
         assert_eq!(p.cells[0].job.label(), "demos[unplug_charger]");
         let ids = |text: &str| plan_of(text).cells.iter().map(|c| c.id.clone()).collect::<Vec<_>>();
         let a = ids("name: p\nsuite: panda\ntasks: [close_door]\n");

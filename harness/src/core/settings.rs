@@ -202,10 +202,18 @@ pub fn check(def: &SettingDef, raw: &Scalar) -> Result<Value, String> {
 }
 
 /// A complete, validated assignment of every setting of a spec's table.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct Settings {
     values: BTreeMap<&'static str, Value>,
-    scopes: BTreeMap<&'static str, Scope>,
+    /// The rows the values are of (their scopes decide what a hash covers).
+    table: Table,
+}
+
+/// Two assignments are equal when their values are.
+impl PartialEq for Settings {
+    fn eq(&self, other: &Self) -> bool {
+        self.values == other.values
+    }
 }
 
 impl Serialize for Settings {
@@ -223,17 +231,13 @@ pub enum Reader {
 
 impl Settings {
     pub fn profile(table: Table, smoke: bool) -> Self {
-        let mut s = Settings { values: BTreeMap::new(), scopes: BTreeMap::new() };
-        for d in table.rows() {
-            s.values.insert(d.name, if smoke { d.smoke } else { d.default });
-            s.scopes.insert(d.name, d.scope);
-        }
-        s
+        let values = table.rows().map(|d| (d.name, if smoke { d.smoke } else { d.default })).collect();
+        Settings { values, table }
     }
 
     /// Sets a validated value of a setting of this table.
     pub fn set(&mut self, name: &'static str, value: Value) {
-        debug_assert!(self.scopes.contains_key(name), "{name} is a row of the table");
+        debug_assert!(self.table.def(name).is_some(), "{name} is a row of the table");
         self.values.insert(name, value);
     }
 
@@ -265,7 +269,7 @@ impl Settings {
     }
 
     fn select(&self, keep: impl Fn(Scope) -> bool) -> BTreeMap<&'static str, Value> {
-        self.values.iter().filter(|(k, _)| keep(self.scopes[*k])).map(|(k, v)| (*k, *v)).collect()
+        self.table.rows().filter(|d| keep(d.scope)).map(|d| (d.name, self.values[d.name])).collect()
     }
 
     fn get(&self, name: &str) -> Value {

@@ -172,20 +172,17 @@ pub fn parse(text: &str, path: &Path, registry: &Registry) -> Result<Spec, SpecE
     resolve(raw, text, &ctx, registry)
 }
 
-/// The checks every list axis shares: present lists are not empty.
+/// The check every list of a spec shares: a list that is given is not empty.
 fn nonempty<'a, T>(
     ctx: &Ctx<'_>,
-    list: &'a Option<Spanned<Vec<T>>>,
+    list: &'a Spanned<Vec<T>>,
     what: &str,
     expected: &str,
-) -> Result<Option<&'a [T]>, SpecError> {
-    match list {
-        None => Ok(None),
-        Some(l) if l.value.is_empty() => {
-            Err(ctx.at(l.referenced, format!("`{what}` is empty; expected {expected}")))
-        }
-        Some(l) => Ok(Some(&l.value)),
+) -> Result<&'a [T], SpecError> {
+    if list.value.is_empty() {
+        return Err(ctx.at(list.referenced, format!("`{what}` is empty; expected {expected}")));
     }
+    Ok(&list.value)
 }
 
 fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Result<Spec, SpecError> {
@@ -219,30 +216,29 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
         }
     };
     // tasks: the suite reads each entry; names are unique.
-    let tasks: Vec<TaskDef> = match nonempty(ctx, &raw.tasks, "tasks", "at least one task")? {
-        None => suite.default_tasks(),
-        Some(list) => {
-            let mut out: Vec<TaskDef> = Vec::new();
-            for entry in list {
-                let t = suite.task(entry, ctx)?;
-                if out.iter().any(|o| o.name == t.name) {
-                    return Err(ctx.at(entry.referenced, format!("task {:?} is listed twice", t.name)));
+    let tasks: Vec<TaskDef> =
+        match raw.tasks.as_ref().map(|l| nonempty(ctx, l, "tasks", "at least one task")).transpose()? {
+            None => suite.default_tasks(),
+            Some(list) => {
+                let mut out: Vec<TaskDef> = Vec::new();
+                for entry in list {
+                    let t = suite.task(entry, ctx)?;
+                    if out.iter().any(|o| o.name == t.name) {
+                        return Err(ctx.at(entry.referenced, format!("task {:?} is listed twice", t.name)));
+                    }
+                    out.push(t);
                 }
-                out.push(t);
+                out
             }
-            out
-        }
-    };
+        };
     // task sets: named sets, or the first K tasks, or all of them.
     let task_sets: Vec<Vec<usize>> = match (&raw.task_sets, &raw.k) {
         (Some(_), Some(k)) => {
             return Err(ctx.at(k.referenced, "give either `task_sets` or `k`, not both"));
         }
-        (Some(_), None) => {
-            let sets = nonempty(ctx, &raw.task_sets, "task_sets", "at least one list of task names")?
-                .expect("present");
+        (Some(sets), None) => {
             let mut out = Vec::new();
-            for set in sets {
+            for set in nonempty(ctx, sets, "task_sets", "at least one list of task names")? {
                 if set.value.is_empty() {
                     return Err(
                         ctx.at(set.referenced, "a task set is empty; expected at least one task name")
@@ -269,10 +265,9 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
             }
             out
         }
-        (None, Some(_)) => {
-            let ks = nonempty(ctx, &raw.k, "k", "at least one task-set size")?.expect("present");
+        (None, Some(ks)) => {
             let mut out: Vec<Vec<usize>> = Vec::new();
-            for k in ks {
+            for k in nonempty(ctx, ks, "k", "at least one task-set size")? {
                 if k.value < 1 || k.value as usize > tasks.len() {
                     return Err(ctx.at(
                         k.referenced,
@@ -298,13 +293,9 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
     let offered: Vec<&str> = suite.methods().iter().map(|m| m.as_str()).collect();
     let mut methods = Vec::new();
     if let Some(list) = &raw.methods {
-        if list.value.is_empty() {
-            return Err(ctx.at(
-                list.referenced,
-                "`methods` is empty; expected at least one of expert, naive, amalgamation, target, velocity",
-            ));
-        }
-        for m in &list.value {
+        for m in
+            nonempty(ctx, list, "methods", "at least one of expert, naive, amalgamation, target, velocity")?
+        {
             let Some(name) = MethodName::ALL.into_iter().find(|n| n.as_str() == m.value) else {
                 return Err(ctx.at(
                     m.referenced,
@@ -339,10 +330,7 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
     // lambdas
     let mut lambdas = Vec::new();
     if let Some(ls) = &raw.lambda {
-        if ls.value.is_empty() {
-            return Err(ctx.at(ls.referenced, "`lambda` is empty; expected numbers in [0, 1]"));
-        }
-        for l in &ls.value {
+        for l in nonempty(ctx, ls, "lambda", "numbers in [0, 1]")? {
             if !(0.0..=1.0).contains(&l.value) {
                 return Err(
                     ctx.at(l.referenced, format!("lambda must be a number in [0, 1], got {}", l.value))
@@ -356,13 +344,8 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
         }
     }
     if let Some(ss) = &raw.lambda_schedules {
-        if ss.value.is_empty() {
-            return Err(ctx.at(
-                ss.referenced,
-                "`lambda_schedules` is empty; expected schedules such as {kind: linear, start: 1, end: 0}",
-            ));
-        }
-        for s in &ss.value {
+        for s in nonempty(ctx, ss, "lambda_schedules", "schedules such as {kind: linear, start: 1, end: 0}")?
+        {
             for (what, x) in s.value.parameters() {
                 if !(0.0..=1.0).contains(&x) {
                     return Err(ctx.at(
@@ -398,10 +381,7 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
         (None, false) => return Err(ctx.top("missing `seeds`; expected a list of seeds >= 0")),
         (None, true) => {}
         (Some(list), false) => {
-            if list.value.is_empty() {
-                return Err(ctx.at(list.referenced, "`seeds` is empty; expected at least one seed >= 0"));
-            }
-            for s in &list.value {
+            for s in nonempty(ctx, list, "seeds", "at least one seed >= 0")? {
                 if s.value < 0 {
                     return Err(
                         ctx.at(s.referenced, format!("seed must be an integer >= 0, got {}", s.value))

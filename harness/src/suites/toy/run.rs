@@ -58,6 +58,9 @@ pub struct ToyResult {
     pub density_bin: f64,
     /// `density[i * DENSITY_BINS + j]` at `density_t[i]`, `density_x[j]`.
     pub density: Vec<f64>,
+    /// The model's loss curve, `(step, loss)`.
+    pub curve: Vec<(usize, f64)>,
+    pub eval_seconds: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -183,7 +186,6 @@ fn cell_tasks(cell: &Cell) -> Result<Vec<ToyTask>, CellError> {
 pub fn run_cell(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let experts = if cx.reuse.is_some() { Vec::new() } else { cx.deps.checkpoints()? };
     let (result, trained, log) = evaluate_cell(cx.cell, &experts, cx.reuse.as_ref(), cx.compute)?;
-    let result: &EvalResult = &result;
     let n = cx.cell.full_settings.count("n_eval") as u64;
     let metrics = result
         .metrics
@@ -193,7 +195,7 @@ pub fn run_cell(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let train_seconds = trained.train_seconds;
     Ok(CellOutput {
         metrics,
-        tables: tables(&result.eval),
+        tables: tables(&result),
         trained: Some(trained),
         train_seconds,
         eval_seconds: result.eval_seconds,
@@ -261,7 +263,7 @@ pub fn evaluate_cell(
     experts: &[Vec<u8>],
     trained: Option<&TrainedModel>,
     compute: &Compute,
-) -> Result<(EvalResult, TrainedModel, Vec<String>), CellError> {
+) -> Result<(ToyResult, TrainedModel, Vec<String>), CellError> {
     let plain = compute.plain();
     let (conditioned, d_cond) = conditioning(cell);
     let mut log = Vec::new();
@@ -287,26 +289,8 @@ pub fn evaluate_cell(
         Some(m) => m.checkpoint.clone(),
         None => checkpoint_bytes(&model)?,
     };
-    Ok((
-        EvalResult { eval: result, eval_seconds, curve: curve.clone() },
-        TrainedModel { checkpoint, curve, train_seconds },
-        log,
-    ))
-}
-
-/// A toy evaluation and what it cost.
-#[derive(Debug, Clone)]
-pub struct EvalResult {
-    pub eval: ToyResult,
-    pub eval_seconds: f64,
-    pub curve: Vec<(usize, f64)>,
-}
-
-impl std::ops::Deref for EvalResult {
-    type Target = ToyResult;
-    fn deref(&self) -> &ToyResult {
-        &self.eval
-    }
+    let result = ToyResult { curve: curve.clone(), eval_seconds, ..result };
+    Ok((result, TrainedModel { checkpoint, curve, train_seconds }, log))
 }
 
 /// Trains `cell`'s method; training notes go to `log`.
@@ -336,10 +320,10 @@ fn train_cell(
         }
     }
     let teachers: Vec<ToyMlp> = experts.iter().map(|b| load_expert(s, b, plain)).collect::<Result<_, _>>()?;
-    if teachers.len() != cell.deps.len() {
+    if teachers.len() != cell.dependencies.len() {
         return Err(CellError::Other(format!(
             "expected {} expert checkpoints, got {}",
-            cell.deps.len(),
+            cell.dependencies.len(),
             teachers.len()
         )));
     }
@@ -518,6 +502,8 @@ fn evaluate(
         density_x: (0..DENSITY_BINS).map(|j| lo + bin * (j as f64 + 0.5)).collect(),
         density_bin: bin,
         density,
+        curve: Vec::new(),
+        eval_seconds: 0.0,
     })
 }
 
@@ -539,7 +525,7 @@ mod tests {
         r.metrics.iter().find(|m| m.name == name && m.task.as_deref() == Some(task)).unwrap().value
     }
 
-    fn run(cell: &Cell, experts: &[Vec<u8>]) -> (EvalResult, TrainedModel, Vec<String>) {
+    fn run(cell: &Cell, experts: &[Vec<u8>]) -> (ToyResult, TrainedModel, Vec<String>) {
         evaluate_cell(cell, experts, None, &Compute::default())
             .unwrap_or_else(|e| panic!("{}: {e}", cell.job.label()))
     }
@@ -583,7 +569,7 @@ mod tests {
             ));
             let mut ckpts: BTreeMap<String, Vec<u8>> = Default::default();
             for cell in &p.cells {
-                let experts: Vec<Vec<u8>> = cell.deps.iter().map(|d| ckpts[d].clone()).collect();
+                let experts: Vec<Vec<u8>> = cell.deps().iter().map(|d| ckpts[*d].clone()).collect();
                 let (r, trained, _) = run(cell, &experts);
                 let name = cell.job.label();
                 assert_eq!(r.samples.len(), 64, "{name}");
