@@ -91,11 +91,12 @@ pub enum TasksCommand {
         tasks: Vec<String>,
         #[arg(long, default_value_t = 100)]
         episodes: usize,
+        /// Evaluation seed: episode i is seeded eval_seed(seed, i), a stream no demo seed is in.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// expert, idle or random.
-        #[arg(long, default_value = "expert")]
-        policy: String,
+        /// expert, replay, idle or random; several, comma-separated, give a row each.
+        #[arg(long, default_value = "expert", value_delimiter = ',')]
+        policy: Vec<String>,
         /// Print a JSON list of objects (task, policy, episodes, successes, mean_steps, failed).
         #[arg(long)]
         json: bool,
@@ -116,8 +117,13 @@ pub enum TasksCommand {
     /// Collect the expert's demos of a task into a folder (parquet + demos.json).
     Demos {
         task: String,
+        /// Training demos.
         #[arg(long, default_value_t = 100)]
         n: usize,
+        /// Validation demos, kept after the training ones.
+        #[arg(long, default_value_t = 10)]
+        validation: usize,
+        /// Demo seed: attempt i is seeded demo_seed(seed, i).
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -329,7 +335,7 @@ fn write_out(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
 }
 
 fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
-    use tasks::suite::{self, PolicyKind};
+    use tasks::suite;
     match command {
         TasksCommand::List { json } => {
             if json {
@@ -361,7 +367,14 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             Ok(ExitCode::SUCCESS)
         }
         TasksCommand::Check { tasks: names, episodes, seed, policy, json, jobs } => {
-            let policy: PolicyKind = policy.parse().map_err(Failure::input)?;
+            for p in &policy {
+                if !suite::policy::SCRIPTED.contains(&p.as_str()) {
+                    return Err(Failure::input(format!(
+                        "unknown policy '{p}'; known policies: {}",
+                        suite::policy::SCRIPTED.join(", ")
+                    )));
+                }
+            }
             if episodes == 0 {
                 return Err(Failure::input("--episodes must be at least 1"));
             }
@@ -372,9 +385,10 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             };
             let pool = pool(jobs)?;
             let mut rows = Vec::new();
-            for t in list {
+            for (t, p) in list.iter().flat_map(|t| policy.iter().map(move |p| (*t, p))) {
+                let mut pol = suite::policy::scripted(p, t).map_err(|message| Failure { code: 1, message })?;
                 let r = pool
-                    .install(|| suite::check(t, episodes, seed, policy))
+                    .install(|| suite::check(t, episodes, seed, pol.as_mut()))
                     .map_err(|e| Failure { code: 1, message: format!("{}: {e}", t.name()) })?;
                 if !json {
                     eprint!(
@@ -404,17 +418,17 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             eprintln!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        TasksCommand::Demos { task, n, seed, out, cloud, jobs } => {
+        TasksCommand::Demos { task, n, validation, seed, out, cloud, jobs } => {
             let t = find_task(&task)?;
             if n == 0 {
                 return Err(Failure::input("--n must be at least 1"));
             }
-            let cfg = tasks::suite::demos::DemoConfig { n, seed, cloud: cloud_config(&cloud)? };
+            let cfg = tasks::suite::demos::DemoConfig { n, validation, seed, cloud: cloud_config(&cloud)? };
             let pool = pool(jobs)?;
-            let bar = indicatif::ProgressBar::new(n as u64);
+            let bar = indicatif::ProgressBar::new((n + validation) as u64);
             let t0 = std::time::Instant::now();
             let set = pool
-                .install(|| tasks::suite::demos::collect(t, &cfg, &|| bar.inc(1)))
+                .install(|| tasks::suite::demos::collect(t, &cfg, &|k| bar.inc(k)))
                 .map_err(|e| Failure { code: 1, message: e.to_string() })?;
             bar.finish_and_clear();
             panda::write_demos(&out, &set).map_err(|e| Failure { code: 1, message: e.to_string() })?;

@@ -1,5 +1,6 @@
-//! The Panda suite's costs: raw physics, a control step, a point cloud, a whole expert
-//! episode. `cargo bench -p flowdistill-tasks --bench sim`; ratios against the raw
+//! The Panda suite's costs: raw physics, a control step, a point cloud, an observation, a
+//! whole expert episode, and the evaluator's throughput (100 lock-step episodes with clouds,
+//! 1 and 2 threads). `cargo bench -p flowdistill-tasks --bench sim`; ratios against the raw
 //! `mj_step` of the same scene are printed at the end (machines are noisy; compare
 //! within one run).
 
@@ -8,7 +9,10 @@ use std::time::{Duration, Instant};
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use tasks::sim::{Action, CameraRig, CloudConfig, SUBSTEPS};
-use tasks::suite::{self, Episode, PolicyKind};
+use tasks::suite::eval::{EvalConfig, evaluate};
+use tasks::suite::obs::observe;
+use tasks::suite::policy::Expert;
+use tasks::suite::{self, Episode};
 
 fn scene() -> Episode {
     Episode::reset(suite::find("open_fridge").expect("task"), 3).expect("reset")
@@ -51,13 +55,17 @@ fn bench(c: &mut Criterion) {
         b.iter(|| black_box(rig.cloud(&mut ep.sim, &small, 0)))
     });
 
-    let task = suite::find("close_door").expect("task");
-    g.bench_function("expert episode close_door (reset + run)", |b| {
-        b.iter(|| {
-            let mut ep = Episode::reset(task, 17).expect("reset");
-            black_box(suite::run(&mut ep, PolicyKind::Expert, |_, _, _| {}).expect("run"))
-        })
+    let mut ep = scene();
+    g.bench_function("observation (cloud 5 x 128x128 -> 4096 points + proprioception)", |b| {
+        b.iter(|| black_box(observe(&mut ep.sim, &rig, Some(&cfg), 3, 0)))
     });
+
+    let task = suite::find("close_door").expect("task");
+    let one = |seed: u64| {
+        let mut expert = Expert::default();
+        black_box(evaluate(task, &[(0, seed)], &mut expert, &EvalConfig::default()).expect("run"))
+    };
+    g.bench_function("expert episode close_door (reset + run, no clouds)", |b| b.iter(|| one(17)));
     g.finish();
 
     // Ratios in this process, from a plain timing loop over the same work.
@@ -82,8 +90,7 @@ fn bench(c: &mut Criterion) {
         black_box(rig.cloud(&mut ep.sim, &cfg, 0));
     });
     let episode = time(10, &mut || {
-        let mut ep = Episode::reset(task, 17).expect("reset");
-        black_box(suite::run(&mut ep, PolicyKind::Expert, |_, _, _| {}).expect("run"));
+        one(17);
     });
     println!(
         "\nratios to 25 raw mj_step ({:.1} us): control step {:.2}x, point cloud {:.1}x, close_door expert episode {:.1}x",
@@ -92,6 +99,28 @@ fn bench(c: &mut Criterion) {
         cloud / raw,
         episode / raw
     );
+
+    // The evaluator's throughput: 100 lock-step expert episodes of close_door with
+    // PointFlowMatch-size clouds at every step, on 1 and on 2 threads.
+    let seeds: Vec<(u64, u64)> = (0..100).map(|i| (i, suite::eval_seed(0, i))).collect();
+    let mut eps = Vec::new();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+        let t0 = Instant::now();
+        let runs = pool.install(|| {
+            let mut expert = Expert::with_clouds();
+            evaluate(task, &seeds, &mut expert, &EvalConfig::default()).expect("evaluate")
+        });
+        let secs = t0.elapsed().as_secs_f64();
+        let steps: usize = runs.iter().map(|r| r.record.steps).sum();
+        eps.push(100.0 / secs);
+        println!(
+            "evaluator, 100 lock-step close_door expert episodes with 4096-point clouds, {threads} thread(s): {secs:.1} s, {:.2} episodes/s, {:.0} steps/s",
+            100.0 / secs,
+            steps as f64 / secs
+        );
+    }
+    println!("evaluator speed-up of 2 threads over 1: {:.2}x", eps[1] / eps[0]);
 }
 
 criterion_group!(benches, bench);

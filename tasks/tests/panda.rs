@@ -95,7 +95,7 @@ fn garbage_actions_are_sanitised_and_the_arm_stays_finite() {
         let after = sim.arm_q();
         assert!(after.iter().all(|x| x.is_finite()));
         for i in 0..7 {
-            assert!((after[i] - before[i]).abs() < tasks::sim::control::MAX_JOINT_STEP + 0.05);
+            assert!((after[i] - before[i]).abs() < tasks::sim::control::MAX_JOINT_STEP[i] + 0.05);
             assert!(after[i] >= sim.controller.lower[i] - 0.02 && after[i] <= sim.controller.upper[i] + 0.02);
         }
     }

@@ -2,7 +2,8 @@
 
 use tasks::sim::CloudConfig;
 use tasks::suite::demos::{DemoConfig, collect};
-use tasks::suite::{self, Episode, PolicyKind, TASKS, episode_seed};
+use tasks::suite::policy::{Expert, Idle};
+use tasks::suite::{self, Episode, TASKS, episode_seed};
 
 #[test]
 fn sixteen_tasks_with_unique_names_and_the_papers_eight_first() {
@@ -67,10 +68,10 @@ fn success_conditions_hold_on_hand_set_solved_states_and_not_on_near_misses() {
 #[test]
 fn experts_succeed_on_a_few_seeds_of_every_task_and_idle_does_not() {
     for task in TASKS {
-        let r = suite::check(*task, 3, 42, PolicyKind::Expert).unwrap();
+        let r = suite::check(*task, 3, 42, &mut Expert::default()).unwrap();
         assert_eq!(r.successes, 3, "{}: expert failed episodes {:?}", task.name(), r.failed);
         assert!(r.mean_steps < task.max_steps() as f64);
-        let idle = suite::check(*task, 1, 42, PolicyKind::Idle).unwrap();
+        let idle = suite::check(*task, 1, 42, &mut Idle::default()).unwrap();
         assert_eq!(idle.successes, 0, "{}: idle succeeds", task.name());
     }
 }
@@ -79,13 +80,14 @@ fn experts_succeed_on_a_few_seeds_of_every_task_and_idle_does_not() {
 fn demo_collection_is_deterministic_across_thread_counts() {
     let task = suite::find("close_door").unwrap();
     let cfg =
-        DemoConfig { n: 2, seed: 9, cloud: CloudConfig { resolution: 24, points: 64, ..Default::default() } };
+        DemoConfig { n: 2, validation: 1, seed: 9, cloud: CloudConfig { resolution: 24, points: 64, ..Default::default() } };
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-    let a = one.install(|| collect(task, &cfg, &|| {})).unwrap();
-    let b = two.install(|| collect(task, &cfg, &|| {})).unwrap();
+    let a = one.install(|| collect(task, &cfg, &|_| {})).unwrap();
+    let b = two.install(|| collect(task, &cfg, &|_| {})).unwrap();
     assert_eq!(a, b);
-    assert_eq!(a.episodes.len(), 2);
+    assert_eq!(a.episodes.len(), 3);
+    assert_eq!(a.episodes.iter().map(|e| e.validation).collect::<Vec<_>>(), [false, false, true]);
     let ep = &a.episodes[0];
     assert!(ep.steps.len() > 20);
     for s in &ep.steps {
@@ -93,6 +95,6 @@ fn demo_collection_is_deterministic_across_thread_counts() {
         assert!(s.cloud.iter().all(|p| p.iter().all(|x| x.is_finite()) && p[2] > 0.0));
         assert!((0.0..=1.0).contains(&s.action[9]));
     }
-    let other = collect(task, &DemoConfig { seed: 10, ..cfg.clone() }, &|| {}).unwrap();
+    let other = collect(task, &DemoConfig { seed: 10, ..cfg.clone() }, &|_| {}).unwrap();
     assert_ne!(a.episodes[0].steps[0].cloud, other.episodes[0].steps[0].cloud);
 }

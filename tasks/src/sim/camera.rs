@@ -1,7 +1,7 @@
 //! Point clouds from simulated depth cameras, by ray casting against the scene
 //! (`mj_multiRay`), placed like RLBench's five: front, left and right shoulder, overhead and
-//! wrist. Points are in the world frame, cropped to the workspace box (which leaves the
-//! table top out), voxel-downsampled and then sampled to a fixed count, as PointFlowMatch
+//! wrist. Points are in the world frame, cropped to PointFlowMatch's workspace box (the robot's
+//! base out, the table top in), voxel-downsampled and then sampled to a fixed count, as PointFlowMatch
 //! does with its RGB-D cameras.
 
 use std::collections::HashMap;
@@ -32,8 +32,11 @@ impl Default for CloudConfig {
             resolution: 128,
             points: 4096,
             voxel: 0.01,
-            crop_min: [-0.2, -0.7, 0.005],
-            crop_max: [1.1, 0.7, 1.2],
+            // PointFlowMatch's workspace (pfp/envs/rlbench_env.py), relative to the robot's
+            // base at the origin on the table top: x from 0.1 m in front of the base to 1 m,
+            // y within 0.65 m, z from 5 cm below the base (so the table top stays) to 2 m.
+            crop_min: [0.1, -0.65, -0.05],
+            crop_max: [1.0, 0.65, 2.0],
         }
     }
 }

@@ -5,9 +5,10 @@
 //! gripper command in [0, 1] (1 = open), 10 numbers. Once per control step the controller
 //! solves inverse kinematics for the target by damped least squares on MuJoCo's site
 //! Jacobian (a few Gauss-Newton iterations on a scratch copy of the state, with a null-space
-//! pull towards the home posture), limits the joint change to [`MAX_JOINT_STEP`] (Franka's
-//! ~2.2 rad/s over 50 ms) and the joint ranges, and hands the joint targets to the position
-//! actuators; the fingers get 0.04 m x the gripper command each.
+//! pull towards the home posture), limits each joint's change to [`MAX_JOINT_STEP`] (Franka's
+//! datasheet speed limits over 50 ms) and the joint ranges, and hands the joint targets to the
+//! position actuators. The gripper is binary, as RLBench's: a command of at least
+//! [`GRIPPER_THRESHOLD`] opens the fingers fully (0.04 m each), anything below closes them.
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
@@ -15,8 +16,17 @@ use super::geom;
 
 /// Numbers in an action.
 pub const ACTION_DIM: usize = 10;
-/// Largest change of any joint target per control step (rad).
-pub const MAX_JOINT_STEP: f64 = 0.12;
+/// Largest change of each joint target per control step (rad): Franka's datasheet limits
+/// (2.175 rad/s for joints 1-4, 2.61 rad/s for joints 5-7) times the 0.05 s control step.
+pub const MAX_JOINT_STEP: [f64; 7] = [0.10875, 0.10875, 0.10875, 0.10875, 0.1305, 0.1305, 0.1305];
+/// Gripper commands at or above this open the gripper; below it, close it (RLBench's
+/// discrete gripper; PointFlowMatch's predicted gripper value is compared with the same 0.5).
+pub const GRIPPER_THRESHOLD: f64 = 0.5;
+
+/// The finger target (m, each finger) for a gripper command.
+pub fn finger_target(command: f64) -> f64 {
+    if command >= GRIPPER_THRESHOLD { 0.04 } else { 0.0 }
+}
 /// Damping of the least-squares solve (m / rad).
 pub const DAMPING: f64 = 0.03;
 /// Gauss-Newton iterations per control step.
@@ -35,7 +45,7 @@ pub struct Pose {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Action {
     pub pose: Pose,
-    /// 1 = open, 0 = closed.
+    /// 1 = open, 0 = closed; thresholded at [`GRIPPER_THRESHOLD`].
     pub gripper: f64,
 }
 
@@ -116,7 +126,7 @@ impl Controller {
     pub fn limit_step(&self, from: &[f64; 7], to: &mut [f64; 7]) {
         for i in 0..7 {
             to[i] = to[i]
-                .clamp(from[i] - MAX_JOINT_STEP, from[i] + MAX_JOINT_STEP)
+                .clamp(from[i] - MAX_JOINT_STEP[i], from[i] + MAX_JOINT_STEP[i])
                 .clamp(self.lower[i], self.upper[i]);
         }
     }

@@ -15,6 +15,10 @@ pub const HOME: [f64; 7] = {
     [0.0, -FRAC_PI_4, 0.0, -3.0 * FRAC_PI_4, 0.0, FRAC_PI_2, FRAC_PI_4]
 };
 
+/// Opening (fraction of the full 0.08 m gap) above which the gripper counts as open, as
+/// RLBench's `gripper_open` (its `get_open_amount() > 0.95`).
+pub const GRIPPER_OPEN_AMOUNT: f64 = 0.95;
+
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     #[error("the scene does not compile: {0}")]
@@ -137,12 +141,18 @@ impl Sim {
         ((q[self.robot.finger_qpos[0]] + q[self.robot.finger_qpos[1]]) / 0.08).clamp(0.0, 1.0)
     }
 
+    /// RLBench's binary `gripper_open`: 1 when the fingers are (nearly) fully open, opening
+    /// above [`GRIPPER_OPEN_AMOUNT`], else 0 (closing, closed, or closed on an object).
+    pub fn gripper_open(&self) -> f64 {
+        if self.gripper_opening() > GRIPPER_OPEN_AMOUNT { 1.0 } else { 0.0 }
+    }
+
     /// PointFlowMatch's 10-D proprioception: tcp position, first two rotation columns,
-    /// gripper opening.
+    /// binary gripper-open.
     pub fn proprio(&self) -> [f64; 10] {
         let p = self.tcp();
         let r = geom::rot6d(&p.rot);
-        [p.pos.x, p.pos.y, p.pos.z, r[0], r[1], r[2], r[3], r[4], r[5], self.gripper_opening()]
+        [p.pos.x, p.pos.y, p.pos.z, r[0], r[1], r[2], r[3], r[4], r[5], self.gripper_open()]
     }
 
     /// Applies one action: IK on the scratch state, joint targets to the actuators, then
@@ -184,7 +194,7 @@ impl Sim {
             self.data.ctrl_mut()[r.arm_act[i]] = q[i];
         }
         for k in 0..2 {
-            self.data.ctrl_mut()[r.finger_act[k]] = 0.04 * action.gripper;
+            self.data.ctrl_mut()[r.finger_act[k]] = super::control::finger_target(action.gripper);
         }
         for _ in 0..SUBSTEPS {
             self.data.step();

@@ -10,16 +10,20 @@
 pub mod appliance;
 pub mod demos;
 pub mod door;
+pub mod eval;
 pub mod flap;
+pub mod obs;
 pub mod parts;
 pub mod pick;
 pub mod plan;
+pub mod policy;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::sim::{Action, Pose, Pose2, SceneParts, Sim, SimError};
+use crate::sim::{Pose2, SceneParts, Sim, SimError};
 pub use plan::Plan;
+pub use policy::Policy;
 
 /// Declares each task's module (a file beside this one) and lists its value in [`TASKS`],
 /// in one line per task.
@@ -99,7 +103,22 @@ pub trait Task: Sync + Send {
     fn expert(&self, sim: &Sim, base: &Pose2) -> Result<Plan, SimError>;
 }
 
-/// The seed of episode `i` of a run seeded `seed` (SplitMix64 of both), so episodes are
+/// Set in every evaluation seed and clear in every demo seed: the two never meet.
+const EVAL_BIT: u64 = 1 << 63;
+
+/// The seed of demo attempt `i` of a collection seeded `seed` (top bit clear).
+pub fn demo_seed(seed: u64, i: u64) -> u64 {
+    episode_seed(seed, i) & !EVAL_BIT
+}
+
+/// The seed of evaluation episode `i` of a run seeded `seed`: its own derived stream (the
+/// seed mixed with a constant first) with the top bit set, so no evaluation episode is ever
+/// a demo episode, whatever the two seeds.
+pub fn eval_seed(seed: u64, i: u64) -> u64 {
+    episode_seed(seed ^ 0xE7A1_0000_5EED_0001, i) | EVAL_BIT
+}
+
+/// A 64-bit hash of a run's seed and an index (SplitMix64 of both), so episodes are
 /// independent and any one can be replayed alone.
 pub fn episode_seed(seed: u64, i: u64) -> u64 {
     let mut z = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(i).wrapping_add(0x632B_E59B_D9B4_E019);
@@ -141,87 +160,6 @@ impl Episode {
     }
 }
 
-/// Who acts in an episode.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PolicyKind {
-    /// The task's scripted expert.
-    Expert,
-    /// Holds the initial tcp pose with the gripper open.
-    Idle,
-    /// Each step a target within 2 cm and 0.1 rad of the current tcp pose (twice the
-    /// experts' 1 cm per step) and a random gripper command: a random walk.
-    Random,
-}
-
-impl std::str::FromStr for PolicyKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "expert" => Ok(PolicyKind::Expert),
-            "idle" => Ok(PolicyKind::Idle),
-            "random" => Ok(PolicyKind::Random),
-            _ => Err(format!("unknown policy '{s}'; known policies: expert, idle, random")),
-        }
-    }
-}
-
-/// How an episode ended.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-pub struct Outcome {
-    pub success: bool,
-    /// Control steps taken (success is checked after each).
-    pub steps: usize,
-}
-
-/// Runs an episode with a built-in policy. `observe` sees the state before each action and
-/// the action taken (demo collection records both).
-pub fn run(
-    ep: &mut Episode,
-    policy: PolicyKind,
-    mut observe: impl FnMut(&mut Sim, &Action, usize),
-) -> Result<Outcome, SimError> {
-    let start: Pose = ep.sim.tcp();
-    let plan = match policy {
-        PolicyKind::Expert => Some(ep.task.expert(&ep.sim, &ep.base)?),
-        _ => None,
-    };
-    let max = ep.task.max_steps();
-    let mut last = Action { pose: start, gripper: 1.0 };
-    for step in 0..max {
-        let action = match (&plan, policy) {
-            (Some(p), _) => *p.actions.get(step).unwrap_or(&last),
-            (None, PolicyKind::Random) => random_action(&ep.sim, &mut ep.rng),
-            _ => Action { pose: start, gripper: 1.0 },
-        };
-        observe(&mut ep.sim, &action, step);
-        ep.sim.step(&action);
-        last = action;
-        if ep.success()? {
-            return Ok(Outcome { success: true, steps: step + 1 });
-        }
-    }
-    Ok(Outcome { success: false, steps: max })
-}
-
-fn random_action(sim: &Sim, rng: &mut ChaCha8Rng) -> Action {
-    let now = sim.tcp();
-    let d = nalgebra::Vector3::new(
-        rng.random_range(-0.02..0.02),
-        rng.random_range(-0.02..0.02),
-        rng.random_range(-0.02..0.02),
-    );
-    let axis = nalgebra::Vector3::new(
-        rng.random_range(-1.0..1.0),
-        rng.random_range(-1.0..1.0),
-        rng.random_range(-1.0..1.0),
-    );
-    let rot = crate::sim::geom::rot_axis(&axis, rng.random_range(-0.1..0.1)) * now.rot;
-    let pos = now.pos + d;
-    // Keep the target above the table.
-    let pos = nalgebra::Vector3::new(pos.x, pos.y, pos.z.max(0.02));
-    Action { pose: Pose { pos, rot }, gripper: if rng.random_bool(0.5) { 1.0 } else { 0.0 } }
-}
-
 /// Per-task result of [`check`].
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct CheckResult {
@@ -230,44 +168,28 @@ pub struct CheckResult {
     pub episodes: usize,
     pub successes: usize,
     pub mean_steps: f64,
-    /// Indices of the failed episodes (episode i is seeded `episode_seed(seed, i)`).
+    /// Indices of the failed episodes (episode i is seeded `eval_seed(seed, i)`).
     pub failed: Vec<u64>,
 }
 
-/// Runs `episodes` episodes of `task` with `policy`, episode i seeded [`episode_seed`]`(seed, i)`,
-/// in parallel over the rayon pool.
+/// Runs `episodes` evaluation episodes of `task` with `policy` (episode i seeded
+/// [`eval_seed`]`(seed, i)`) through the lock-step evaluator, physics over the rayon pool.
 pub fn check(
     task: &'static dyn Task,
     episodes: usize,
     seed: u64,
-    policy: PolicyKind,
+    policy: &mut dyn Policy,
 ) -> Result<CheckResult, SimError> {
-    use rayon::prelude::*;
-    let outs: Vec<Result<(u64, Outcome), SimError>> = (0..episodes as u64)
-        .into_par_iter()
-        .map(|i| {
-            let mut ep = Episode::reset(task, episode_seed(seed, i))?;
-            Ok((i, run(&mut ep, policy, |_, _, _| {})?))
-        })
-        .collect();
-    let mut successes = 0;
-    let mut steps = 0;
-    let mut failed = Vec::new();
-    for o in outs {
-        let (i, out) = o?;
-        steps += out.steps;
-        if out.success {
-            successes += 1;
-        } else {
-            failed.push(i);
-        }
-    }
+    let seeds: Vec<(u64, u64)> = (0..episodes as u64).map(|i| (i, eval_seed(seed, i))).collect();
+    let runs = eval::evaluate(task, &seeds, policy, &eval::EvalConfig::default())?;
+    let successes = runs.iter().filter(|r| r.record.success).count();
+    let steps: usize = runs.iter().map(|r| r.record.steps).sum();
     Ok(CheckResult {
         task: task.name().into(),
-        policy: format!("{policy:?}").to_lowercase(),
+        policy: policy.name(),
         episodes,
         successes,
         mean_steps: if episodes > 0 { steps as f64 / episodes as f64 } else { 0.0 },
-        failed,
+        failed: runs.iter().filter(|r| !r.record.success).map(|r| r.record.index).collect(),
     })
 }

@@ -2,13 +2,16 @@
 //! and the success table of `tasks check`.
 //!
 //! Demo folder format (read with pandas/pyarrow/polars; documented in `results/README.md`):
-//! - `demos.json`: task, config (n, seed, cloud settings), kept attempts, failed attempts,
-//!   rows, the blake3 of each parquet file, and the versions that made it.
-//! - `episodes.parquet`: one row per kept demo: `episode` (0..n), `attempt`, `seed`,
-//!   `steps`, `first_row` (into steps.parquet), `base_x`, `base_y`, `base_yaw`.
+//! - `demos.json` (format `flowdistill-demos-2`): task, config (n, validation, seed, cloud
+//!   settings), kept attempts, failed attempts, rows, the blake3 of each parquet file, and the
+//!   versions that made it.
+//! - `episodes.parquet`: one row per kept demo: `episode` (0..n + validation), `attempt`,
+//!   `seed`, `steps`, `first_row` (into steps.parquet), `split` (`train` for the first n,
+//!   then `validation`), `base_x`, `base_y`, `base_yaw`.
 //! - `steps.parquet`: one row per control step: `episode`, `step`, `proprio` (10 float32:
-//!   tcp xyz, rotation columns 1-2, gripper opening), `action` (10 float32: target tcp xyz,
-//!   rot6d, gripper command; 1 = open), `cloud` (3 N float32: x0 y0 z0 x1 ..., world frame).
+//!   tcp xyz, rotation columns 1-2, binary gripper-open), `action` (10 float32: target tcp
+//!   xyz, rot6d, gripper command: 1 open, 0 closed), `cloud` (3 N float32: x0 y0 z0 x1 ...,
+//!   world frame).
 
 use std::io::Cursor;
 use std::path::Path;
@@ -168,6 +171,7 @@ fn frames(set: &DemoSet) -> PolarsResult<(DataFrame, DataFrame)> {
     let mut seed = Vec::new();
     let mut steps_n = Vec::new();
     let mut first = Vec::new();
+    let mut split = Vec::new();
     let (mut bx, mut by, mut byaw) = (Vec::new(), Vec::new(), Vec::new());
     let mut s_ep = Vec::new();
     let mut s_step = Vec::new();
@@ -181,6 +185,7 @@ fn frames(set: &DemoSet) -> PolarsResult<(DataFrame, DataFrame)> {
         seed.push(ep.seed);
         steps_n.push(ep.steps.len() as u32);
         first.push(row);
+        split.push(if ep.validation { "validation" } else { "train" });
         bx.push(ep.base.x);
         by.push(ep.base.y);
         byaw.push(ep.base.yaw);
@@ -200,6 +205,7 @@ fn frames(set: &DemoSet) -> PolarsResult<(DataFrame, DataFrame)> {
         Column::new("seed".into(), seed),
         Column::new("steps".into(), steps_n),
         Column::new("first_row".into(), first),
+        Column::new("split".into(), split),
         Column::new("base_x".into(), bx),
         Column::new("base_y".into(), by),
         Column::new("base_yaw".into(), byaw),
@@ -228,7 +234,7 @@ pub fn write_demos(dir: &Path, set: &DemoSet) -> Result<(), ArchiveError> {
         files.insert(name, blake3::hash(&bytes).to_hex().to_string());
     }
     let index = DemoIndex {
-        format: "flowdistill-demos-1",
+        format: "flowdistill-demos-2",
         task: &set.task,
         config: &set.config,
         kept: set.episodes.len(),

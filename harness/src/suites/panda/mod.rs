@@ -28,12 +28,13 @@ pub struct Panda;
 pub static PANDA: Panda = Panda;
 
 /// Bumped when demo collection changes what it records.
-pub const VERSION: &str = "panda-demos-2";
+pub const VERSION: &str = "panda-demos-3";
 
 use Value::Int as I;
 #[rustfmt::skip] // a table: one setting a line
 const SETTINGS: &[SettingDef] = &[
-    SettingDef { name: "demos", kind: Kind::CountIn { min: 1, max: 100_000 }, scope: Scope::Data, smoke: I(4), default: I(100), doc: "panda: expert demos kept per task (paper: 100)" },
+    SettingDef { name: "demos", kind: Kind::CountIn { min: 1, max: 100_000 }, scope: Scope::Data, smoke: I(4), default: I(100), doc: "panda: training demos kept per task (paper: 100)" },
+    SettingDef { name: "validation_demos", kind: Kind::CountIn { min: 0, max: 100_000 }, scope: Scope::Data, smoke: I(1), default: I(10), doc: "panda: validation demos kept per task after the training ones (PFP: 10)" },
     SettingDef { name: "demo_seed", kind: Kind::Count { min: 0 }, scope: Scope::Data, smoke: I(0), default: I(0), doc: "panda: seed of the demo episodes (attempt i is episode_seed(seed, i))" },
     SettingDef { name: "cloud_points", kind: Kind::CountIn { min: 1, max: 65_536 }, scope: Scope::Data, smoke: I(512), default: I(4096), doc: "panda: points per observation cloud (PFP: 4096)" },
     SettingDef { name: "camera_resolution", kind: Kind::CountIn { min: 8, max: 1024 }, scope: Scope::Data, smoke: I(48), default: I(128), doc: "panda: pixels per side of each of the five cameras (PFP: 128)" },
@@ -43,6 +44,7 @@ const SETTINGS: &[SettingDef] = &[
 pub fn demo_config(s: &Settings) -> DemoConfig {
     DemoConfig {
         n: s.count("demos"),
+        validation: s.count("validation_demos"),
         seed: s.count("demo_seed") as u64,
         cloud: CloudConfig {
             points: s.count("cloud_points"),
@@ -103,7 +105,7 @@ impl Suite for Panda {
         let config = demo_config(&cx.cell.full_settings);
         let t0 = std::time::Instant::now();
         let set =
-            tasks::suite::demos::collect(t, &config, &|| {}).map_err(|e| CellError::Other(e.to_string()))?;
+            tasks::suite::demos::collect(t, &config, &|_| {}).map_err(|e| CellError::Other(e.to_string()))?;
         files::write_demos(&cx.dir.0, &set)?;
         let seconds = t0.elapsed().as_secs_f64();
         let steps: usize = set.episodes.iter().map(|e| e.steps.len()).sum();
@@ -111,6 +113,7 @@ impl Suite for Panda {
         let row = Columns::default()
             .with("task", ColumnData::Str(vec![Some(task.clone())]))
             .with("n", ColumnData::U64(vec![Some(config.n as u64)]))
+            .with("validation", ColumnData::U64(vec![Some(config.validation as u64)]))
             .with("demo_seed", ColumnData::U64(vec![Some(config.seed)]))
             .with("kept", ColumnData::U64(vec![Some(kept as u64)]))
             .with("failed_attempts", ColumnData::U64(vec![Some(set.failed.len() as u64)]))
@@ -138,30 +141,32 @@ impl Suite for Panda {
         let polars = |source| ArchiveError::Polars { path: view.archive.table_path("panda_demos"), source };
         let task = strs(&df, "task").map_err(polars)?;
         let id = strs(&df, "cell").map_err(polars)?;
-        let [n, seed, kept, failed, steps] =
-            ["n", "demo_seed", "kept", "failed_attempts", "steps"].map(|c| uints(&df, c).unwrap_or_default());
+        let [n, val, seed, kept, failed, steps] =
+            ["n", "validation", "demo_seed", "kept", "failed_attempts", "steps"].map(|c| uints(&df, c).unwrap_or_default());
         let [mean, secs] = ["mean_steps", "seconds"].map(|c| floats(&df, c).unwrap_or_default());
         let mut md = String::from(
-            "| task | demos | failed attempts | steps | mean steps | seconds |\n|---|---|---|---|---|---|\n",
+            "| task | train + validation demos | failed attempts | steps | mean steps | seconds |\n|---|---|---|---|---|---|\n",
         );
-        let mut csv = String::from("task,cell,n,demo_seed,kept,failed_attempts,steps,mean_steps,seconds\n");
+        let mut csv = String::from("task,cell,n,validation,demo_seed,kept,failed_attempts,steps,mean_steps,seconds\n");
         let u = |v: &[Option<u64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
         let f = |v: &[Option<f64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
         for i in 0..df.height() {
             let name = task[i].clone().unwrap_or_default();
             md += &format!(
-                "| {name} | {} | {} | {} | {:.1} | {:.1} |\n",
-                u(&kept, i),
+                "| {name} | {} + {} | {} | {} | {:.1} | {:.1} |\n",
+                u(&n, i),
+                u(&val, i),
                 u(&failed, i),
                 u(&steps, i),
                 f(&mean, i),
                 f(&secs, i)
             );
             csv += &format!(
-                "{},{},{},{},{},{},{},{:.3},{:.3}\n",
+                "{},{},{},{},{},{},{},{},{:.3},{:.3}\n",
                 csv_field(&name),
                 id[i].clone().unwrap_or_default(),
                 u(&n, i),
+                u(&val, i),
                 u(&seed, i),
                 u(&kept, i),
                 u(&failed, i),
