@@ -19,8 +19,12 @@
   site `tcp` lies between the fingertip pads, 0.1034 m from the flange.
 
   Arm links compensate gravity (gravcomp), as Franka's own controller does; position actuators
-  track joint targets (gains after Franka's joint impedance defaults). Robot geoms collide with
-  the scene, not with each other (contype 2, conaffinity 1).
+  track joint targets with MuJoCo Menagerie's Panda gains (kp 4500/3500/2000), far stiffer than
+  Franka's joint-impedance example (600..50): a position-controlled arm, as RLBench's is.
+  The fingers' targets reach 1.5 cm past closed, so a closed gripper squeezes what it holds
+  with up to its 35 N per finger (the Franka Hand's 70 N continuous force) instead of a force
+  that fades as the fingers near their target. Robot geoms collide with the scene, not with
+  each other (contype 2, conaffinity 1).
 
   Load on its own: python -c "import mujoco; mujoco.MjModel.from_xml_path('panda.xml')".
   Scenes splice their bodies in at the scene:* markers below.
@@ -126,8 +130,8 @@
     <position class="panda" name="actuator5" joint="joint5" kp="2000" kv="200" forcerange="-12 12"/>
     <position class="panda" name="actuator6" joint="joint6" kp="2000" kv="200" forcerange="-12 12" ctrlrange="-0.0175 3.7525"/>
     <position class="panda" name="actuator7" joint="joint7" kp="2000" kv="200" forcerange="-12 12"/>
-    <position class="panda" name="finger1" joint="finger_joint1" kp="1500" kv="30" forcerange="-35 35" ctrlrange="0 0.04"/>
-    <position class="panda" name="finger2" joint="finger_joint2" kp="1500" kv="30" forcerange="-35 35" ctrlrange="0 0.04"/>
+    <position class="panda" name="finger1" joint="finger_joint1" kp="1500" kv="30" forcerange="-35 35" ctrlrange="-0.015 0.04"/>
+    <position class="panda" name="finger2" joint="finger_joint2" kp="1500" kv="30" forcerange="-35 35" ctrlrange="-0.015 0.04"/>
   </actuator>
 
   <keyframe>

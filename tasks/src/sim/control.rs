@@ -23,9 +23,10 @@ pub const MAX_JOINT_STEP: [f64; 7] = [0.10875, 0.10875, 0.10875, 0.10875, 0.1305
 /// discrete gripper; PointFlowMatch's predicted gripper value is compared with the same 0.5).
 pub const GRIPPER_THRESHOLD: f64 = 0.5;
 
-/// The finger target (m, each finger) for a gripper command.
+/// The finger target (m, each finger) for a gripper command: fully open, or 1.5 cm past
+/// closed (the joint stops at 0), so a closed grip presses with up to the actuator's 35 N.
 pub fn finger_target(command: f64) -> f64 {
-    if command >= GRIPPER_THRESHOLD { 0.04 } else { 0.0 }
+    if command >= GRIPPER_THRESHOLD { 0.04 } else { -0.015 }
 }
 /// Damping of the least-squares solve (m / rad).
 pub const DAMPING: f64 = 0.03;

@@ -90,6 +90,16 @@ pub fn horizontal(dir_yaw: f64, fingers_vertical: bool) -> Matrix3<f64> {
     Matrix3::from_columns(&[x, y, z])
 }
 
+/// An approach orientation pitched down from horizontal: tcp z along the direction at
+/// `dir_yaw` tilted `pitch` rad below the horizon, the fingers' axis (hand y) horizontal, so
+/// the fingers close round a vertical bar. `pitch` 0 is [`horizontal`]`(dir_yaw, false)`.
+pub fn pitched(dir_yaw: f64, pitch: f64) -> Matrix3<f64> {
+    let z = Vector3::new(pitch.cos() * dir_yaw.cos(), pitch.cos() * dir_yaw.sin(), -pitch.sin());
+    let y = z.cross(&Vector3::z()).normalize();
+    let x = y.cross(&z);
+    Matrix3::from_columns(&[x, y, z])
+}
+
 /// Smooth 0..1 ease (cosine), for waypoint interpolation.
 pub fn ease(s: f64) -> f64 {
     0.5 - 0.5 * (std::f64::consts::PI * s.clamp(0.0, 1.0)).cos()
@@ -113,7 +123,8 @@ mod tests {
 
     #[test]
     fn grasp_frames_are_rotations() {
-        for m in [top_down(0.7), horizontal(-0.4, true), horizontal(2.0, false)] {
+        assert!((pitched(0.3, 0.0) - horizontal(0.3, false)).norm() < 1e-12);
+        for m in [top_down(0.7), horizontal(-0.4, true), horizontal(2.0, false), pitched(-0.5, 0.6)] {
             assert!((m.transpose() * m - Matrix3::identity()).norm() < 1e-12);
             assert!((m.determinant() - 1.0).abs() < 1e-12);
         }

@@ -112,7 +112,7 @@ impl Task for Appliance {
                 plan.grip(0.0, 6);
                 door.push_closed(&mut plan, base, th, th - 2f64.to_radians());
             }
-            Goal::Open(threshold) => door.pull_open(&mut plan, base, threshold + 25f64.to_radians()),
+            Goal::Open(threshold) => door.grasp_open(&mut plan, base, threshold + 14f64.to_radians()),
         }
         Ok(plan)
     }

@@ -25,13 +25,13 @@ impl Task for CloseDoor {
         "close_door"
     }
     fn holds(&self) -> &'static str {
-        "a door (0.30 x 0.35 m) hinged in a frame on a base plate, open 60-75 deg towards the robot"
+        "a door (0.30 x 0.35 m) hinged in a frame on a base plate, open 45-80 deg towards the robot"
     }
     fn success_condition(&self) -> &'static str {
         "the door's hinge has moved more than 25 deg towards closed from where it started"
     }
     fn spawn(&self) -> Spawn {
-        Spawn { x: (0.5, 0.6), y: (-0.1, 0.1), yaw: std::f64::consts::FRAC_PI_4 }
+        Spawn { x: (0.42, 0.65), y: (-0.26, 0.26), yaw: std::f64::consts::FRAC_PI_4 }
     }
     fn scene(&self, base: &Pose2) -> SceneParts {
         let mut b = format!("<body name=\"door_base\" {}>\n", base.attrs());
@@ -44,7 +44,7 @@ impl Task for CloseDoor {
         SceneParts { worldbody: b, ..Default::default() }
     }
     fn init(&self, sim: &mut Sim, rng: &mut ChaCha8Rng) -> Result<Vec<f64>, SimError> {
-        let th = rng.random_range(60f64.to_radians()..75f64.to_radians());
+        let th = rng.random_range(45f64.to_radians()..80f64.to_radians());
         let j = sim.joint(&DOOR.joint())?;
         sim.set_joint_value(j, th);
         Ok(vec![th])

@@ -21,7 +21,7 @@ impl Task for CloseLaptopLid {
         "close_laptop_lid"
     }
     fn holds(&self) -> &'static str {
-        "a laptop (0.22 x 0.30 m base) whose screen, on a friction hinge at the back, stands open 95-105 deg"
+        "a laptop (0.22 x 0.30 m base) whose screen, on a friction hinge at the back (0.6 N m, twice the screen's largest gravity torque, so it holds any angle), stands open 95-105 deg"
     }
     fn success_condition(&self) -> &'static str {
         "the screen's hinge is within 10 deg of closed"
@@ -34,7 +34,7 @@ impl Task for CloseLaptopLid {
         b += &bx("laptop_base", [0.0, 0.0, 0.01], [0.11, 0.15, 0.01], "fixed");
         b += &format!("<body name=\"laptop_screen\" pos=\"{} 0 {}\">\n", SCREEN.hinge[0], SCREEN.hinge[1]);
         b += &inertial([-LEN / 2.0, 0.0, THICK / 2.0], 0.3, [LEN / 2.0, 0.145, THICK / 2.0]);
-        b += r#"<joint name="laptop_hinge" type="hinge" axis="0 1 0" range="0 1.92" damping="0.05" frictionloss="0.1"/>
+        b += r#"<joint name="laptop_hinge" type="hinge" axis="0 1 0" range="0 1.92" damping="0.05" frictionloss="0.6"/>
 "#;
         b += &bx(
             "laptop_screen_panel",

@@ -1,6 +1,6 @@
 //! Vertical-axis hinged doors (door in a frame, fridge, microwave): geometry, the body's MJCF,
 //! and the two expert manoeuvres, pushing a door shut on its front face and pulling it open
-//! by hooking the closed fingers behind its handle bar, both along the hinge's arc.
+//! by grasping its handle bar from the front, both along the hinge's arc.
 //!
 //! Base frame: the door's front faces -x (towards the robot at yaw 0); the hinge line is at
 //! `hinge` (x, y; z from 0), on the door's +y edge; the door extends along -y by `width`.
@@ -10,7 +10,7 @@ use nalgebra::Vector3;
 
 use super::parts::{bx, cyl, hinge, inertial};
 use super::plan::{Plan, top_down_for_turn, yaw_of};
-use crate::sim::{Pose, Pose2};
+use crate::sim::{Pose, Pose2, geom};
 
 /// Door half-thickness.
 pub const HALF_T: f64 = 0.01;
@@ -20,6 +20,13 @@ pub const BAR_R: f64 = 0.009;
 /// The closed fingers' half-thickness along the hand's x axis (pads + finger box).
 pub const FINGER_HALF: f64 = 0.0085;
 
+/// How far below horizontal the hand points when it grasps a door's handle at height `z`
+/// (rad): nearly level at a fridge's handle, steeper at a microwave's low one, where a level
+/// hand would bring the forearm down to the table.
+pub fn grasp_pitch(z: f64) -> f64 {
+    (1.2 - 2.0 * z).clamp(0.4, 1.1)
+}
+
 #[derive(Clone, Copy, Debug)]
 pub struct Door {
     pub name: &'static str,
@@ -28,8 +35,7 @@ pub struct Door {
     pub width: f64,
     /// Bottom and top of the door panel (m above the table).
     pub z: (f64, f64),
-    /// Handle bar's vertical extent, if the door has one (a hook: bar and a standoff at its
-    /// bottom).
+    /// Handle bar's vertical extent, if the door has one (a bar on standoffs at both ends).
     pub handle: Option<(f64, f64)>,
     /// Opening limit (rad).
     pub max: f64,
@@ -57,17 +63,26 @@ impl Door {
             "obj",
         );
         if let Some((b0, b1)) = self.handle {
+            // A closed handle: a bar on two standoffs, one at each end, so it must be grasped
+            // (closed fingers around it) to pull the door; the bar is a sleeve turning on its
+            // axle, so a grip on it stays put while the door swings.
             let y = -w + 0.04;
             let x = -HALF_T - BAR_OFF;
-            s += &cyl(&format!("{}_bar", self.name), [x, y, b0], [x, y, b1], BAR_R, "handle");
-            // One standoff, at the bottom: the bar is a hook open at the top, so the closed
-            // fingers can come down between it and the door.
-            s += &bx(
-                &format!("{}_standoff", self.name),
-                [-HALF_T - BAR_OFF / 2.0, y, b0 + 0.008],
-                [BAR_OFF / 2.0, 0.008, 0.008],
-                "handle",
+            s += &format!(
+                "<body name=\"{n}_bar\" pos=\"{x:.5} {y:.5} {:.5}\">\n<inertial pos=\"0 0 0\" mass=\"0.05\" diaginertia=\"1e-4 1e-4 2e-6\"/>\n<joint name=\"{n}_bar_spin\" type=\"hinge\" axis=\"0 0 1\" damping=\"0.001\"/>\n{}</body>\n",
+                0.5 * (b0 + b1),
+                cyl(&format!("{}_bar_sleeve", self.name), [0.0, 0.0, -0.5 * (b1 - b0)], [0.0, 0.0, 0.5 * (b1 - b0)], BAR_R, "handle"),
+                n = self.name,
             );
+            for (k, z) in [(0, b0 + 0.008), (1, b1 - 0.008)] {
+                s += &bx(
+                    &format!("{}_standoff{k}", self.name),
+                    [-HALF_T - BAR_OFF / 2.0, y, z],
+                    [BAR_OFF / 2.0, 0.008, 0.008],
+                    "handle",
+                );
+            }
+            let _ = b1;
         }
         s += "</body>\n";
         s
@@ -116,12 +131,47 @@ impl Door {
         plan.move_pos(up);
     }
 
-    /// Pulls the door open from closed by `sweep` rad: the closed fingers come down into the
-    /// gap between the front face and the handle bar, press on the bar's inner side, and
-    /// follow the hinge's arc; then they leave the handle upwards.
-    pub fn pull_open(&self, plan: &mut Plan, base: &Pose2, sweep: f64) {
-        let (b0, b1) = self.handle.expect("a door opened by its handle has one");
-        let _ = b0;
+    /// The handle bar's centre (world) when the door is at `th`.
+    pub fn bar_center(&self, base: &Pose2, th: f64) -> Vector3<f64> {
+        let (b0, b1) = self.handle.unwrap_or((self.z.0, self.z.1));
+        self.point(base, th, self.width - 0.04, HALF_T + BAR_OFF, 0.5 * (b0 + b1))
+    }
+
+    /// Pulls the door open from closed by `sweep` rad: the open hand comes at the handle from
+    /// the front, pitched [`grasp_pitch`] below horizontal (fingers closing horizontally
+    /// round the vertical bar), grasps it, and carries it along the hinge's arc; then lets go
+    /// and backs away.
+    pub fn grasp_open(&self, plan: &mut Plan, base: &Pose2, sweep: f64) {
+        let bar = self.bar_center(base, 0.0);
+        let rot = geom::pitched(yaw_of(&-base.dir(Self::normal(0.0))), grasp_pitch(bar.z));
+        let into = Vector3::from(rot.column(2));
+        plan.grip(1.0, 2);
+        // Turn the hand first, well clear of the door, then approach along the tool axis: the
+        // controller tracks a pure translation far better than a turn and a long move at once.
+        plan.move_to(Pose { pos: bar - into * 0.2 + Vector3::new(0.0, 0.0, 0.04), rot });
+        plan.hold(4);
+        plan.move_to(Pose { pos: bar - into * 0.1, rot });
+        plan.move_to(Pose { pos: bar - into * 0.002, rot });
+        // The arm lags the plan: let it settle round the bar before closing.
+        plan.hold(8);
+        plan.grip(0.0, 10);
+        let h = base.point([self.hinge[0], self.hinge[1], 0.0]);
+        // The hand keeps its orientation; the sleeve turns in the grip. (Turning the hand with
+        // the door, wholly or in part, lost the grip or the reach far more often.)
+        plan.arc_pos(h, -Vector3::z(), sweep);
+        plan.hold(3);
+        plan.grip(1.0, 8);
+        let out = base.dir(Self::normal(sweep));
+        let at = plan.at.pos;
+        plan.move_pos(at + out * 0.1);
+        plan.move_pos(at + out * 0.1 + Vector3::new(0.0, 0.0, 0.1));
+    }
+
+    /// What the open-topped hook the handle once was allowed: the closed fingers come down
+    /// between the face and the bar and press the bar along the hinge's arc. With a closed
+    /// handle this opens nothing (a test shows it); no expert uses it.
+    pub fn hook_open(&self, plan: &mut Plan, base: &Pose2, sweep: f64) {
+        let Some((_, b1)) = self.handle else { return };
         let r = self.width - 0.04;
         let z = b1 - 0.03;
         let rot = Self::facing(base, 0.0, -sweep, &self.point(base, 0.0, r, 0.0, z));
@@ -133,11 +183,5 @@ impl Door {
         plan.move_to(Pose { pos: self.point(base, 0.0, r, press, z), rot });
         let h = base.point([self.hinge[0], self.hinge[1], 0.0]);
         plan.arc(h, -Vector3::z(), sweep);
-        plan.hold(4);
-        // Back off the bar towards the face, then up and away.
-        let th = sweep;
-        let rot = plan.at.rot;
-        plan.move_to(Pose { pos: self.point(base, th, r, gap, z), rot });
-        plan.move_to(Pose { pos: self.point(base, th, r, gap, b1 + 0.1), rot });
     }
 }

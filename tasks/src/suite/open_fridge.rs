@@ -9,7 +9,7 @@ pub const TASK: Appliance = Appliance {
     half: [0.15, 0.15, 0.25],
     handle: Some((0.3, 0.46)),
     damping: 0.5,
-    spawn_x: (0.66, 0.74),
+    spawn_x: (0.76, 0.84),
     holds: "a fridge (0.30 x 0.30 x 0.50 m cabinet with a shelf), door closed, hinged on its left edge, with a vertical bar handle",
     goal: Goal::Open(70.0 * std::f64::consts::PI / 180.0),
 };

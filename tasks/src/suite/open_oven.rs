@@ -23,7 +23,7 @@ impl Task for OpenOven {
         "open_oven"
     }
     fn holds(&self) -> &'static str {
-        "an oven (0.30 x 0.40 x 0.28 m) on a plinth, its door hinged at the bottom and closed, with a bar handle above the door's top edge"
+        "an oven (0.30 x 0.40 x 0.28 m) on a plinth, its door hinged at the bottom (2.5 N m of friction against at most 1.5 N m of gravity, so it stays where it is left) and closed, with a bar handle above the door's top edge"
     }
     fn success_condition(&self) -> &'static str {
         "the door's hinge has opened more than 80 deg and the gripper holds nothing"
@@ -39,7 +39,7 @@ impl Task for OpenOven {
         b += "</body>\n";
         b += &format!("<body name=\"oven_door\" pos=\"{} 0 {}\">\n", DOOR.hinge[0], DOOR.hinge[1]);
         b += &inertial([-THICK / 2.0, 0.0, DOOR_H / 2.0], 1.0, [THICK / 2.0, 0.19, DOOR_H / 2.0]);
-        b += r#"<joint name="oven_hinge" type="hinge" axis="0 -1 0" range="0 1.6" damping="0.4" frictionloss="0.35"/>
+        b += r#"<joint name="oven_hinge" type="hinge" axis="0 -1 0" range="0 1.6" damping="0.4" frictionloss="2.5"/>
 "#;
         b += &bx(
             "oven_door_panel",

@@ -50,10 +50,16 @@ pub fn vcyl(name: &str, pos: [f64; 3], radius: f64, half_height: f64, class: &st
     )
 }
 
-/// A hinge joint.
+/// A hinge joint with a little dry friction (0.02 N m).
 pub fn hinge(name: &str, axis: [f64; 3], range: (f64, f64), damping: f64) -> String {
+    hinge_f(name, axis, range, damping, 0.02)
+}
+
+/// A hinge joint with dry friction `friction` (N m): a panel whose gravity torque stays
+/// below it holds its angle when let go.
+pub fn hinge_f(name: &str, axis: [f64; 3], range: (f64, f64), damping: f64, friction: f64) -> String {
     format!(
-        r#"<joint name="{name}" type="hinge" axis="{}" range="{:.4} {:.4}" damping="{damping}" frictionloss="0.02"/>
+        r#"<joint name="{name}" type="hinge" axis="{}" range="{:.4} {:.4}" damping="{damping}" frictionloss="{friction}"/>
 "#,
         v(axis),
         range.0,
@@ -111,6 +117,9 @@ pub fn spinning_bar(name: &str, center: [f64; 3], half_len: f64, radius: f64) ->
     )
 }
 
+/// Dry friction of a box lid's hinge (N m), above the lid's largest gravity torque.
+pub const LID_FRICTION: f64 = 0.5;
+
 /// An open box (walls `t` = 1 cm) of outer half extents `hx`, `hy` and height `h` with a lid
 /// hinged along its back top edge (joint `<prefix>_lid_hinge`, 0 closed to 2.3 rad) and a
 /// spinning grip bar `bar_r` from the hinge and `bar_up` above the lid's face, on two posts.
@@ -125,7 +134,8 @@ pub fn lidded_box(prefix: &str, attrs: &str, [hx, hy, h]: [f64; 3], bar_r: f64, 
     b += &bx(&format!("{prefix}_right"), [0.0, -hy + t / 2.0, h / 2.0], [hx, t / 2.0, h / 2.0], "fixed");
     b += &format!("<body name=\"{prefix}_lid\" pos=\"{hx} 0 {}\">\n", h + 0.001);
     b += &inertial([-hx, 0.0, 0.006], 0.3, [hx, hy, 0.006]);
-    b += &hinge(&format!("{prefix}_lid_hinge"), [0.0, 1.0, 0.0], (0.0, 2.3), 0.05);
+    // 0.3 kg at about 0.1 m: at most 0.3 N m of gravity torque, held by 0.5 N m of friction.
+    b += &hinge_f(&format!("{prefix}_lid_hinge"), [0.0, 1.0, 0.0], (0.0, 2.3), 0.05, LID_FRICTION);
     b += &bx(
         &format!("{prefix}_lid_panel"),
         [-hx - 0.005, 0.0, 0.006],

@@ -10,7 +10,7 @@ use crate::sim::{Pose, Pose2, SceneParts, Sim, SimError};
 pub struct TakeFrameOffHanger;
 
 /// Wall front face (base x), rail top height.
-const WALL_X: f64 = 0.04;
+const WALL_X: f64 = 0.062;
 const RAIL_TOP: f64 = 0.308;
 /// Frame plate half extents; the frame body's origin is the plate's centre.
 const PLATE: [f64; 3] = [0.006, 0.1, 0.08];
@@ -39,6 +39,15 @@ impl Task for TakeFrameOffHanger {
         let mut b = format!("<body name=\"hanger\" {}>\n", base.attrs());
         b += &bx("hanger_wall", [WALL_X + 0.01, 0.0, 0.165], [0.01, 0.16, 0.165], "fixed");
         b += &bx("hanger_rail", [0.02, 0.0, RAIL_TOP - 0.008], [0.008, 0.03, 0.008], "fixed");
+        // Two brackets hold the rail off the wall, beside the frame's hook.
+        for (k, y) in [(0, -0.026), (1, 0.026)] {
+            b += &bx(
+                &format!("hanger_bracket{k}"),
+                [(0.028 + WALL_X) / 2.0, y, RAIL_TOP - 0.008],
+                [(WALL_X - 0.028) / 2.0, 0.004, 0.008],
+                "fixed",
+            );
+        }
         b += &region("hanger_region", [REGION[0], REGION[1], 0.002], [REGION_HALF[0], REGION_HALF[1], 0.002]);
         b += "</body>\n";
         b += &free_body("frame", base.point([PLATE_X, 0.0, PLATE_Z]), base.yaw);
@@ -80,10 +89,10 @@ impl Task for TakeFrameOffHanger {
         let top = f + fr * Vector3::new(0.0, GRIP_Y, PLATE[2] - 0.012);
         // Fingers close across the plate's thickness: the hand's y along the plate's normal.
         let yaw = base.yaw + std::f64::consts::FRAC_PI_2;
-        let mut plan = Plan::new(sim.tcp(), 0.5);
-        // Half open: the back finger must fit between the plate and the wall.
+        let mut plan = Plan::new(sim.tcp(), 1.0);
+        // Fully open, the back finger fits between the plate and the wall.
         let rot = super::plan::top_down(yaw);
-        plan.grip(0.45, 2);
+        plan.grip(1.0, 2);
         plan.move_to(Pose { pos: Vector3::new(top.x, top.y, top.z + 0.1), rot });
         plan.move_to(Pose { pos: top, rot });
         plan.grip(0.0, 10);

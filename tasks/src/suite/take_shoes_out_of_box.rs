@@ -63,19 +63,18 @@ impl Task for TakeShoesOutOfBox {
     fn expert(&self, sim: &Sim, base: &Pose2) -> Result<Plan, SimError> {
         let mut plan = Plan::new(sim.tcp(), 1.0);
         // The lid, as in open_box: carry its spinning bar round the hinge past upright.
-        let open = 120f64.to_radians();
+        let open = 105f64.to_radians();
         LID.turn_by_bar(&mut plan, base, BAR_R, BAR_UP, open);
         // Past upright the bar is on the lid's far side: let go, back off the lid along its
         // face's normal, and only then rise and come back over the box.
         plan.grip(1.0, 8);
-        plan.move_pos(LID.point(base, open, BAR_R, BAR_UP + 0.06, 0.0));
-        let up = plan.at.pos + Vector3::new(0.0, 0.0, 0.12);
-        plan.move_pos(up);
+        plan.move_pos(LID.point(base, open - 5f64.to_radians(), BAR_R, BAR_UP + 0.07, 0.0));
+        let p = plan.at.pos;
+        plan.move_pos(Vector3::new(p.x, p.y, H + 2.0 * HX + 0.15));
         for k in 0..2 {
             let s = sim.body(&format!("shoe{k}"))?;
             let p = sim.body_pos(s) + Vector3::new(0.0, 0.0, 0.008);
-            // Half open, so the fingers fit beside the shoe within the box.
-            plan.grip(0.8, 2);
+            plan.grip(1.0, 2);
             let rot = super::plan::top_down(super::pick::yaw(sim, s));
             plan.move_to(crate::sim::Pose { pos: Vector3::new(p.x, p.y, super::plan::TRAVEL_Z), rot });
             plan.move_to(crate::sim::Pose { pos: p, rot });
