@@ -98,3 +98,31 @@ fn demo_collection_is_deterministic_across_thread_counts() {
     let other = collect(task, &DemoConfig { seed: 10, ..cfg.clone() }, &|_| {}).unwrap();
     assert_ne!(a.episodes[0].steps[0].cloud, other.episodes[0].steps[0].cloud);
 }
+
+#[test]
+fn the_oven_door_and_the_laptop_lid_keep_their_angle_when_released() {
+    for (task, joint) in [("open_oven", "oven_hinge"), ("close_laptop_lid", "laptop_hinge")] {
+        for deg in [30.0f64, 60.0, 90.0] {
+            let mut ep = Episode::reset(suite::find(task).unwrap(), episode_seed(4, 0)).unwrap();
+            let j = ep.sim.joint(joint).unwrap();
+            ep.sim.set_joint_value(j, deg.to_radians());
+            // Two seconds with nothing touching it.
+            ep.sim.settle(40);
+            let now = ep.sim.joint_value(j).to_degrees();
+            assert!((now - deg).abs() < 2.0, "{task}: released at {deg} deg, it moved to {now:.1}");
+        }
+    }
+}
+
+#[test]
+fn a_book_dropped_top_down_beside_the_shelf_does_not_succeed() {
+    let task = suite::find("put_books_on_bookshelf").unwrap();
+    for y in [-0.25, 0.25] {
+        let mut ep = Episode::reset(task, episode_seed(6, 0)).unwrap();
+        let j = ep.sim.joint("book_free").unwrap();
+        let at = ep.base.point([0.0, y, 0.12]);
+        ep.sim.set_free_pos(j, at);
+        ep.sim.settle(30);
+        assert!(!ep.success().unwrap(), "a book dropped at y {y} beside the shelf counts as shelved");
+    }
+}

@@ -117,3 +117,30 @@ impl Task for Appliance {
         Ok(plan)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::{Episode, eval_seed, find};
+    use super::*;
+
+    #[test]
+    fn a_pre_closed_gripper_push_does_not_open_the_fridge() {
+        let fridge = super::super::open_fridge::TASK;
+        for i in 0..3 {
+            let mut ep = Episode::reset(find("open_fridge").unwrap(), eval_seed(2, i)).unwrap();
+            // The manoeuvre an open-topped hook allowed: closed fingers down behind the bar,
+            // pressed along the hinge's arc.
+            let mut plan = Plan::new(ep.sim.tcp(), 1.0);
+            fridge.door().hook_open(&mut plan, &ep.base, 95f64.to_radians());
+            for a in &plan.actions {
+                ep.sim.step(a);
+            }
+            let j = ep.sim.joint(&fridge.door().joint()).unwrap();
+            let th = ep.sim.joint_value(j).to_degrees();
+            // The fingers can nudge the bar's end (about 13 deg here), far from the 70 deg
+            // that counts as open; with the old open-topped hook this pulled it past 95.
+            assert!(th < 20.0, "the fridge door opened to {th:.1} deg without a grasp");
+            assert!(!ep.success().unwrap());
+        }
+    }
+}

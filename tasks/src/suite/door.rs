@@ -15,7 +15,7 @@ use crate::sim::{Pose, Pose2, geom};
 /// Door half-thickness.
 pub const HALF_T: f64 = 0.01;
 /// Handle bar: distance of its centre from the front face, and its radius.
-pub const BAR_OFF: f64 = 0.075;
+pub const BAR_OFF: f64 = 0.024;
 pub const BAR_R: f64 = 0.009;
 /// The closed fingers' half-thickness along the hand's x axis (pads + finger box).
 pub const FINGER_HALF: f64 = 0.0085;
