@@ -32,6 +32,8 @@ pub struct Appliance {
     pub handle: Option<(f64, f64)>,
     pub damping: f64,
     pub spawn_x: (f64, f64),
+    /// The base's y range is +-this (m).
+    pub spawn_y: f64,
     pub holds: &'static str,
     pub goal: Goal,
 }
@@ -66,7 +68,7 @@ impl Task for Appliance {
         }
     }
     fn spawn(&self) -> Spawn {
-        Spawn { x: self.spawn_x, y: (-0.1, 0.1), yaw: std::f64::consts::FRAC_PI_4 }
+        Spawn { x: self.spawn_x, y: (-self.spawn_y, self.spawn_y), yaw: std::f64::consts::FRAC_PI_4 }
     }
     fn scene(&self, base: &Pose2) -> SceneParts {
         let p = self.prefix;

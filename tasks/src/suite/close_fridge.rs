@@ -10,6 +10,7 @@ pub const TASK: Appliance = Appliance {
     handle: None,
     damping: 0.5,
     spawn_x: (0.6, 0.7),
+    spawn_y: 0.1,
     holds: "a fridge (0.30 x 0.30 x 0.50 m cabinet with a shelf) whose door, hinged on its left edge, stands open 60-80 deg",
     goal: Goal::Close,
 };

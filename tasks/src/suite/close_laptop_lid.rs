@@ -27,7 +27,7 @@ impl Task for CloseLaptopLid {
         "the screen's hinge is within 10 deg of closed"
     }
     fn spawn(&self) -> Spawn {
-        Spawn { x: (0.45, 0.55), y: (-0.12, 0.12), yaw: std::f64::consts::FRAC_PI_4 }
+        Spawn { x: (0.44, 0.58), y: (-0.18, 0.18), yaw: std::f64::consts::FRAC_PI_4 }
     }
     fn scene(&self, base: &Pose2) -> SceneParts {
         let mut b = format!("<body name=\"laptop\" {}>\n", base.attrs());

@@ -10,6 +10,7 @@ pub const TASK: Appliance = Appliance {
     handle: None,
     damping: 0.3,
     spawn_x: (0.66, 0.74),
+    spawn_y: 0.17,
     holds: "a microwave (0.24 x 0.28 x 0.22 m cabinet) whose door, hinged on its left edge, stands open 60-80 deg",
     goal: Goal::Close,
 };

@@ -151,14 +151,15 @@ impl Door {
         plan.move_to(Pose { pos: bar - into * 0.2 + Vector3::new(0.0, 0.0, 0.04), rot });
         plan.hold(4);
         plan.move_to(Pose { pos: bar - into * 0.1, rot });
-        plan.move_to(Pose { pos: bar - into * 0.002, rot });
-        // The arm lags the plan: let it settle round the bar before closing.
+        plan.hold(4);
+        // The last 10 cm at half speed, then let the arm settle round the bar before closing.
+        plan.move_in(Pose { pos: bar - into * 0.002, rot }, 20);
         plan.hold(8);
         plan.grip(0.0, 10);
         let h = base.point([self.hinge[0], self.hinge[1], 0.0]);
         // The hand keeps its orientation; the sleeve turns in the grip. (Turning the hand with
         // the door, wholly or in part, lost the grip or the reach far more often.)
-        plan.arc_pos(h, -Vector3::z(), sweep);
+        plan.arc_with(h, -Vector3::z(), sweep, 0.0, super::plan::CARRY_STEP_M);
         plan.hold(3);
         plan.grip(1.0, 8);
         let out = base.dir(Self::normal(sweep));

@@ -54,7 +54,7 @@ impl Flap {
     pub fn turn_by_bar(&self, plan: &mut Plan, base: &Pose2, r: f64, up: f64, sweep: f64) {
         let at = self.point(base, 0.0, r, up, 0.0);
         plan.grasp_top(at, base.yaw + std::f64::consts::FRAC_PI_2, 0.1);
-        self.follow(plan, base, sweep);
+        plan.arc_with(self.hinge_world(base), self.axis_world(base), sweep, 0.0, super::plan::CARRY_STEP_M);
     }
 
     /// Moves the tcp (keeping its orientation) along the panel's arc by `sweep` rad.

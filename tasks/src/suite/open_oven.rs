@@ -29,7 +29,7 @@ impl Task for OpenOven {
         "the door's hinge has opened more than 80 deg and the gripper holds nothing"
     }
     fn spawn(&self) -> Spawn {
-        Spawn { x: (0.8, 0.86), y: (-0.1, 0.1), yaw: std::f64::consts::FRAC_PI_4 }
+        Spawn { x: (0.72, 0.8), y: (-0.26, 0.26), yaw: std::f64::consts::FRAC_PI_4 }
     }
     fn scene(&self, base: &Pose2) -> SceneParts {
         let mut b = format!("<body name=\"oven\" {}>\n", base.attrs());

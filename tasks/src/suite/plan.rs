@@ -11,6 +11,8 @@ use crate::sim::{Action, Pose, geom};
 pub const STEP_M: f64 = 0.01;
 /// Lowest height (m) at which a grasp approaches its object from above.
 pub const TRAVEL_Z: f64 = 0.28;
+/// Largest tcp travel per control step while carrying a door or panel by its handle (m).
+pub const CARRY_STEP_M: f64 = 0.004;
 /// Largest tcp rotation per control step (rad).
 pub const STEP_RAD: f64 = 0.05;
 
@@ -62,27 +64,30 @@ impl Plan {
     /// Rotates the tcp pose (position and orientation) about the line through `center` along
     /// `axis` by `angle` radians, at constant angular speed (eased at both ends).
     pub fn arc(&mut self, center: Vector3<f64>, axis: Vector3<f64>, angle: f64) -> &mut Self {
-        let from = self.at;
-        let radius = (from.pos - center).cross(&axis.normalize()).norm();
-        let steps = ((radius * angle.abs() / STEP_M).max(angle.abs() / STEP_RAD).ceil() as usize).max(4);
-        for k in 1..=steps {
-            let a = angle * geom::ease(k as f64 / steps as f64);
-            let r: Matrix3<f64> = geom::rot_axis(&axis, a);
-            self.push(Pose { pos: center + r * (from.pos - center), rot: r * from.rot });
-        }
-        self
+        self.arc_with(center, axis, angle, 1.0, STEP_M)
     }
 
     /// Moves the tcp's position along the circle about the line through `center` along `axis`
     /// by `angle` radians, keeping its orientation (pushing a lid or flap along its arc).
     pub fn arc_pos(&mut self, center: Vector3<f64>, axis: Vector3<f64>, angle: f64) -> &mut Self {
+        self.arc_with(center, axis, angle, 0.0, STEP_M)
+    }
+
+    /// Moves the tcp along the circle about the line through `center` along `axis` by `angle`
+    /// radians, turning its orientation by `spin` x `angle` about the same axis (1: as if
+    /// fixed to the door, [`Plan::arc`]; 0: keeping it, [`Plan::arc_pos`]), at most `step_m`
+    /// of travel per control step (carrying a heavy door, the servos' lag at full speed pulls
+    /// the fingers off its handle: [`CARRY_STEP_M`]).
+    pub fn arc_with(&mut self, center: Vector3<f64>, axis: Vector3<f64>, angle: f64, spin: f64, step_m: f64) -> &mut Self {
         let from = self.at;
         let radius = (from.pos - center).cross(&axis.normalize()).norm();
-        let steps = ((radius * angle.abs() / STEP_M).ceil() as usize).max(4);
+        let steps =
+            ((radius * angle.abs() / step_m).max(spin.abs() * angle.abs() / STEP_RAD).ceil() as usize).max(4);
         for k in 1..=steps {
             let a = angle * geom::ease(k as f64 / steps as f64);
             let r: Matrix3<f64> = geom::rot_axis(&axis, a);
-            self.push(Pose { pos: center + r * (from.pos - center), rot: from.rot });
+            let turn: Matrix3<f64> = geom::rot_axis(&axis, a * spin);
+            self.push(Pose { pos: center + r * (from.pos - center), rot: turn * from.rot });
         }
         self
     }
@@ -106,6 +111,8 @@ impl Plan {
         let over = Vector3::new(pos.x, pos.y, (pos.z + clear).max(TRAVEL_Z));
         self.move_to(Pose { pos: over, rot });
         self.move_to(Pose { pos, rot });
+        // The arm lags the plan by a few steps: let it arrive before closing.
+        self.hold(4);
         self.grip(0.0, 10)
     }
 
