@@ -27,21 +27,23 @@ const TOP_Z: f64 = SURFACE + 0.06;
 const TOP_FRONT: f64 = 0.0;
 /// How far the board reaches out in front of the shelf's sides (a ledge to push from).
 const LEDGE: f64 = 0.07;
-const BOOK: [f64; 3] = [0.06, 0.025, 0.015];
+const BOOK: [f64; 3] = [0.06, 0.025, 0.02];
 const BOOK_AT: [f64; 2] = [-0.26, 0.0];
 /// The other books, lying in the shelf at its sides.
 const OTHERS_Y: [f64; 2] = [-0.095, 0.095];
 /// Where the expert sets the book down on the board's open front (base x of its centre).
 const SET_X: f64 = -0.08;
-/// Height of the tcp above the board while pushing (the fingertips just above the board).
-const PUSH_Z: f64 = 0.016;
+/// Height of the tcp above the board while pushing: the fingertips 1 cm above the board and
+/// the fingers' outer blocks (which end 5 mm above the tcp) below the book's top, so the
+/// fingers push the book's end face flat and cannot ride onto it.
+const PUSH_Z: f64 = 0.02;
 
 impl Task for PutBooksOnBookshelf {
     fn name(&self) -> &'static str {
         "put_books_on_bookshelf"
     }
     fn holds(&self) -> &'static str {
-        "a shelf (a board 0.1 m up between two sides and a back, reaching out in front as a ledge, and a top 6 cm above the board over its back half) holding two books at its sides, and a book (free, 0.12 x 0.05 x 0.03 m) on the table in front of it"
+        "a shelf (a board 0.1 m up between two sides and a back, reaching out in front as a ledge, and a top 6 cm above the board over its back half) holding two books at its sides, and a book (free, 0.12 x 0.05 x 0.04 m) on the table in front of it"
     }
     fn success_condition(&self) -> &'static str {
         "the book lies in the shelf with at least half of it under the top (its centre past the top's front edge, between the sides, on the board), and the gripper holds nothing"
