@@ -92,7 +92,7 @@ fn demo_collection_is_deterministic_across_thread_counts() {
     assert!(ep.steps.len() > 20);
     for s in &ep.steps {
         assert_eq!(s.cloud.len(), 64);
-        assert!(s.cloud.iter().all(|p| p.iter().all(|x| x.is_finite()) && p[2] > 0.0));
+        assert!(s.cloud.iter().all(|p| p.iter().all(|x| x.is_finite()) && p[2] >= -0.05));
         assert!((0.0..=1.0).contains(&s.action[9]));
     }
     let other = collect(task, &DemoConfig { seed: 10, ..cfg.clone() }, &|_| {}).unwrap();

@@ -134,13 +134,20 @@ fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
     assert!(manifest["plan"]["cells"][0]["seed"].is_null(), "demo cells have no training seed");
     let archive = harness::core::archive::Archive::new(sb.path("a"));
     let demos = archive.read_table("panda_demos").unwrap();
+    // 2 training demos and the smoke profile's 1 validation demo.
     let kept = harness::core::report::frame::uints(&demos, "kept").unwrap();
-    assert_eq!(kept, vec![Some(2)]);
+    assert_eq!(kept, vec![Some(3)]);
+    use polars::prelude::SerReader;
+    let episodes = polars::prelude::ParquetReader::new(std::fs::File::open(demo_cell(&sb.path("a")).join("episodes.parquet")).unwrap())
+        .finish()
+        .unwrap();
+    let split = harness::core::report::frame::strs(&episodes, "split").unwrap();
+    assert_eq!(split, vec![Some("train".to_string()), Some("train".into()), Some("validation".into())]);
     let cells = archive.read_table("cells").unwrap();
     let status = harness::core::report::frame::strs(&cells, "status").unwrap();
     assert_eq!(status, vec![Some("ok".to_string())]);
     let md = std::fs::read_to_string(sb.path("reports/a/demos.md")).expect("the run writes its report");
-    assert!(md.contains("| close_door | 2 | 0 |"), "{md}");
+    assert!(md.contains("| close_door | 2 + 1 | 0 |"), "{md}");
     let ok = sb.run(&["verify", "a"]);
     assert_eq!(ok.status.code(), Some(0), "{}", stdout(&ok));
     // A changed demo file is caught, and the report refuses the archive.

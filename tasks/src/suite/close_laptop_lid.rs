@@ -5,7 +5,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::flap::Flap;
-use super::parts::{bx, inertial};
+use super::parts::{bx, hinge_f, inertial};
 use super::plan::top_down;
 use super::{Plan, Spawn, Task};
 use crate::sim::{Pose, Pose2, SceneParts, Sim, SimError};
@@ -34,8 +34,7 @@ impl Task for CloseLaptopLid {
         b += &bx("laptop_base", [0.0, 0.0, 0.01], [0.11, 0.15, 0.01], "fixed");
         b += &format!("<body name=\"laptop_screen\" pos=\"{} 0 {}\">\n", SCREEN.hinge[0], SCREEN.hinge[1]);
         b += &inertial([-LEN / 2.0, 0.0, THICK / 2.0], 0.3, [LEN / 2.0, 0.145, THICK / 2.0]);
-        b += r#"<joint name="laptop_hinge" type="hinge" axis="0 1 0" range="0 1.92" damping="0.05" frictionloss="0.6"/>
-"#;
+        b += &hinge_f("laptop_hinge", [0.0, 1.0, 0.0], (0.0, 1.92), 0.05, 0.6);
         b += &bx(
             "laptop_screen_panel",
             [-LEN / 2.0, 0.0, THICK / 2.0],

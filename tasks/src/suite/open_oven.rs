@@ -2,7 +2,7 @@
 //! down open and let go.
 
 use super::flap::Flap;
-use super::parts::{bx, cabinet, inertial, spinning_bar};
+use super::parts::{bx, cabinet, hinge_f, inertial, spinning_bar};
 use super::{Plan, Spawn, Task};
 use crate::sim::{Pose2, SceneParts, Sim, SimError};
 
@@ -39,8 +39,7 @@ impl Task for OpenOven {
         b += "</body>\n";
         b += &format!("<body name=\"oven_door\" pos=\"{} 0 {}\">\n", DOOR.hinge[0], DOOR.hinge[1]);
         b += &inertial([-THICK / 2.0, 0.0, DOOR_H / 2.0], 1.0, [THICK / 2.0, 0.19, DOOR_H / 2.0]);
-        b += r#"<joint name="oven_hinge" type="hinge" axis="0 -1 0" range="0 1.6" damping="0.4" frictionloss="2.5"/>
-"#;
+        b += &hinge_f("oven_hinge", [0.0, -1.0, 0.0], (0.0, 1.6), 0.4, 2.5);
         b += &bx(
             "oven_door_panel",
             [-THICK / 2.0, 0.0, DOOR_H / 2.0],

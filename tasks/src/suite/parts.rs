@@ -50,6 +50,11 @@ pub fn vcyl(name: &str, pos: [f64; 3], radius: f64, half_height: f64, class: &st
     )
 }
 
+/// How stiffly MuJoCo enforces a joint's dry friction ("timeconst dampratio"): its default,
+/// 0.02 s, lets a door held only by friction creep a few degrees a second; at 0.004 s (twice the
+/// time step) it holds.
+pub const FRICTION_SOLREF: &str = "0.004 1";
+
 /// A hinge joint with a little dry friction (0.02 N m).
 pub fn hinge(name: &str, axis: [f64; 3], range: (f64, f64), damping: f64) -> String {
     hinge_f(name, axis, range, damping, 0.02)
@@ -59,7 +64,7 @@ pub fn hinge(name: &str, axis: [f64; 3], range: (f64, f64), damping: f64) -> Str
 /// below it holds its angle when let go.
 pub fn hinge_f(name: &str, axis: [f64; 3], range: (f64, f64), damping: f64, friction: f64) -> String {
     format!(
-        r#"<joint name="{name}" type="hinge" axis="{}" range="{:.4} {:.4}" damping="{damping}" frictionloss="{friction}"/>
+        r#"<joint name="{name}" type="hinge" axis="{}" range="{:.4} {:.4}" damping="{damping}" frictionloss="{friction}" solreffriction="{FRICTION_SOLREF}"/>
 "#,
         v(axis),
         range.0,
