@@ -386,7 +386,8 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             let pool = pool(jobs)?;
             let mut rows = Vec::new();
             for (t, p) in list.iter().flat_map(|t| policy.iter().map(move |p| (*t, p))) {
-                let mut pol = suite::policy::scripted(p, t).map_err(|message| Failure { code: 1, message })?;
+                let mut pol =
+                    suite::policy::scripted(p, t).map_err(|message| Failure { code: 1, message })?;
                 let r = pool
                     .install(|| suite::check(t, episodes, seed, pol.as_mut()))
                     .map_err(|e| Failure { code: 1, message: format!("{}: {e}", t.name()) })?;

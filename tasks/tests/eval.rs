@@ -4,7 +4,7 @@ use std::collections::HashSet;
 
 use tasks::sim::{Action, CloudConfig};
 use tasks::suite::demos::{DemoConfig, collect};
-use tasks::suite::eval::{EvalConfig, EpisodeRecord, evaluate};
+use tasks::suite::eval::{EpisodeRecord, EvalConfig, evaluate};
 use tasks::suite::obs::Observation;
 use tasks::suite::policy::{Expert, Idle, Policy, Query, Random, scripted};
 use tasks::suite::{self, Episode, demo_seed, eval_seed};
@@ -39,7 +39,8 @@ fn evaluation_seeds_and_demo_seeds_do_not_overlap() {
 fn the_evaluator_on_the_expert_reproduces_episodes_run_by_hand() {
     for name in ["close_door", "open_box"] {
         let task = suite::find(name).unwrap();
-        let runs = records(evaluate(task, &seeds(4), &mut Expert::default(), &EvalConfig::default()).unwrap());
+        let runs =
+            records(evaluate(task, &seeds(4), &mut Expert::default(), &EvalConfig::default()).unwrap());
         for (r, &(_, seed)) in runs.iter().zip(&seeds(4)) {
             // The same episode without the evaluator: plan at reset, one action per step.
             let mut ep = Episode::reset(task, seed).unwrap();
@@ -99,7 +100,8 @@ impl Policy for Watching {
 fn a_demo_step_holds_what_the_evaluator_shows_a_policy_in_the_same_state() {
     let task = suite::find("close_door").unwrap();
     let cloud = CloudConfig { resolution: 24, points: 64, ..Default::default() };
-    let set = collect(task, &DemoConfig { n: 1, validation: 0, seed: 4, cloud: cloud.clone() }, &|_| {}).unwrap();
+    let set =
+        collect(task, &DemoConfig { n: 1, validation: 0, seed: 4, cloud: cloud.clone() }, &|_| {}).unwrap();
     let demo = &set.episodes[0];
     // The evaluator, asked by a policy that reads clouds, on the demo's seed: the same
     // states, so exactly the same observations at every step.

@@ -79,8 +79,12 @@ fn experts_succeed_on_a_few_seeds_of_every_task_and_idle_does_not() {
 #[test]
 fn demo_collection_is_deterministic_across_thread_counts() {
     let task = suite::find("close_door").unwrap();
-    let cfg =
-        DemoConfig { n: 2, validation: 1, seed: 9, cloud: CloudConfig { resolution: 24, points: 64, ..Default::default() } };
+    let cfg = DemoConfig {
+        n: 2,
+        validation: 1,
+        seed: 9,
+        cloud: CloudConfig { resolution: 24, points: 64, ..Default::default() },
+    };
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
     let a = one.install(|| collect(task, &cfg, &|_| {})).unwrap();

@@ -138,9 +138,11 @@ fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
     let kept = harness::core::report::frame::uints(&demos, "kept").unwrap();
     assert_eq!(kept, vec![Some(3)]);
     use polars::prelude::SerReader;
-    let episodes = polars::prelude::ParquetReader::new(std::fs::File::open(demo_cell(&sb.path("a")).join("episodes.parquet")).unwrap())
-        .finish()
-        .unwrap();
+    let episodes = polars::prelude::ParquetReader::new(
+        std::fs::File::open(demo_cell(&sb.path("a")).join("episodes.parquet")).unwrap(),
+    )
+    .finish()
+    .unwrap();
     let split = harness::core::report::frame::strs(&episodes, "split").unwrap();
     assert_eq!(split, vec![Some("train".to_string()), Some("train".into()), Some("validation".into())]);
     let cells = archive.read_table("cells").unwrap();

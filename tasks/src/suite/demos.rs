@@ -72,13 +72,16 @@ pub fn record_config(cloud: &CloudConfig) -> EvalConfig {
     EvalConfig { cloud: cloud.clone(), record: true, ..Default::default() }
 }
 
-/// Runs the expert on the attempts `(index, seed)` and returns each attempt's demo steps
-/// (when the expert succeeded) and base pose, in the order given.
+/// An attempt's demo steps (when the expert succeeded) and its base pose.
+pub type Recorded = (Option<Vec<DemoStep>>, Pose2);
+
+/// Runs the expert on the attempts `(index, seed)` and returns each attempt's record, in the
+/// order given.
 pub fn record(
     task: &'static dyn Task,
     attempts: &[(u64, u64)],
     cloud: &CloudConfig,
-) -> Result<Vec<(Option<Vec<DemoStep>>, Pose2)>, SimError> {
+) -> Result<Vec<Recorded>, SimError> {
     let mut expert = Expert::with_clouds();
     let runs = evaluate(task, attempts, &mut expert, &record_config(cloud))?;
     Ok(runs

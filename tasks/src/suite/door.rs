@@ -71,7 +71,13 @@ impl Door {
             s += &format!(
                 "<body name=\"{n}_bar\" pos=\"{x:.5} {y:.5} {:.5}\">\n<inertial pos=\"0 0 0\" mass=\"0.05\" diaginertia=\"1e-4 1e-4 2e-6\"/>\n<joint name=\"{n}_bar_spin\" type=\"hinge\" axis=\"0 0 1\" damping=\"0.001\"/>\n{}</body>\n",
                 0.5 * (b0 + b1),
-                cyl(&format!("{}_bar_sleeve", self.name), [0.0, 0.0, -0.5 * (b1 - b0)], [0.0, 0.0, 0.5 * (b1 - b0)], BAR_R, "handle"),
+                cyl(
+                    &format!("{}_bar_sleeve", self.name),
+                    [0.0, 0.0, -0.5 * (b1 - b0)],
+                    [0.0, 0.0, 0.5 * (b1 - b0)],
+                    BAR_R,
+                    "handle"
+                ),
                 n = self.name,
             );
             for (k, z) in [(0, b0 + 0.008), (1, b1 - 0.008)] {

@@ -45,7 +45,13 @@ pub struct EvalConfig {
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        EvalConfig { obs_horizon: 1, action_horizon: 1, pose_steps: 1, cloud: CloudConfig::default(), record: false }
+        EvalConfig {
+            obs_horizon: 1,
+            action_horizon: 1,
+            pose_steps: 1,
+            cloud: CloudConfig::default(),
+            record: false,
+        }
     }
 }
 
@@ -101,7 +107,8 @@ pub fn evaluate(
 ) -> Result<Vec<EpisodeRun>, SimError> {
     let rig = CameraRig::default();
     let cloud = policy.needs_cloud().then_some(&cfg.cloud);
-    let (obs_h, act_h, pose_steps) = (cfg.obs_horizon.max(1), cfg.action_horizon.max(1), cfg.pose_steps.max(1));
+    let (obs_h, act_h, pose_steps) =
+        (cfg.obs_horizon.max(1), cfg.action_horizon.max(1), cfg.pose_steps.max(1));
     let max = task.max_steps();
     let mut slots: Vec<Slot> = episodes
         .par_iter()

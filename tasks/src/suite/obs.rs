@@ -19,7 +19,13 @@ pub fn cloud_seed(episode: u64, step: usize) -> u64 {
 
 /// The observation of `sim` now, at control step `step` of the episode seeded `episode`.
 /// Deterministic in the state, the episode seed and the step.
-pub fn observe(sim: &mut Sim, rig: &CameraRig, cloud: Option<&CloudConfig>, episode: u64, step: usize) -> Observation {
+pub fn observe(
+    sim: &mut Sim,
+    rig: &CameraRig,
+    cloud: Option<&CloudConfig>,
+    episode: u64,
+    step: usize,
+) -> Observation {
     let cloud = match cloud {
         Some(cfg) => rig.cloud(sim, cfg, cloud_seed(episode, step)).points,
         None => Vec::new(),

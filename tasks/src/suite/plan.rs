@@ -78,7 +78,14 @@ impl Plan {
     /// fixed to the door, [`Plan::arc`]; 0: keeping it, [`Plan::arc_pos`]), at most `step_m`
     /// of travel per control step (carrying a heavy door, the servos' lag at full speed pulls
     /// the fingers off its handle: [`CARRY_STEP_M`]).
-    pub fn arc_with(&mut self, center: Vector3<f64>, axis: Vector3<f64>, angle: f64, spin: f64, step_m: f64) -> &mut Self {
+    pub fn arc_with(
+        &mut self,
+        center: Vector3<f64>,
+        axis: Vector3<f64>,
+        angle: f64,
+        spin: f64,
+        step_m: f64,
+    ) -> &mut Self {
         let from = self.at;
         let radius = (from.pos - center).cross(&axis.normalize()).norm();
         let steps =

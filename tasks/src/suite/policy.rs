@@ -170,14 +170,15 @@ impl Policy for Random {
         false
     }
     fn reset(&mut self, slot: usize, ep: &Episode) -> Result<(), SimError> {
-        *grow(&mut self.rngs, slot) = Some(ChaCha8Rng::seed_from_u64(ep.seed ^ 0x5EED_0F_4A4D));
+        *grow(&mut self.rngs, slot) = Some(ChaCha8Rng::seed_from_u64(ep.seed ^ 0x005E_ED0F_4A4D));
         Ok(())
     }
     fn act(&mut self, queries: &[Query<'_>]) -> Vec<Vec<Action>> {
         queries
             .iter()
             .map(|q| {
-                let rng = grow(&mut self.rngs, q.slot).get_or_insert_with(|| ChaCha8Rng::seed_from_u64(q.slot as u64));
+                let rng = grow(&mut self.rngs, q.slot)
+                    .get_or_insert_with(|| ChaCha8Rng::seed_from_u64(q.slot as u64));
                 let now = proprio_pose(&q.history[q.history.len() - 1].proprio);
                 let mut r = |a: f64| rng.random_range(-a..a);
                 let d = Vector3::new(r(0.02), r(0.02), r(0.02));

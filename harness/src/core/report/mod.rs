@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Once;
 
 use plotters::style::FontStyle;
-use statrs::distribution::{ContinuousCDF, StudentsT};
+use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
 
 use super::archive::{Archive, ArchiveError, atomic_write};
 use super::plan::MethodName;
@@ -57,6 +57,21 @@ fn method_rank(m: &str) -> usize {
 }
 
 /// A model's name in tables: `Expert (a)`, `Velocity λ=0.5`; a data cell by its label.
+/// The Wilson score interval of a success rate at confidence `level` (e.g. 0.95): `(lo, hi)`
+/// in [0, 1]; `(0, 1)` when there are no trials.
+pub fn wilson(successes: usize, trials: usize, level: f64) -> (f64, f64) {
+    if trials == 0 {
+        return (0.0, 1.0);
+    }
+    let z = Normal::standard().inverse_cdf(0.5 + level / 2.0);
+    let (k, n) = (successes as f64, trials as f64);
+    let p = k / n;
+    let d = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / d;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
 pub fn display_name(m: &ModelKey) -> String {
     let Some(method) = m.method_name() else {
         return m.label.clone();
@@ -282,6 +297,16 @@ pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<P
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn wilson_matches_published_values() {
+        // 95% intervals: 0 of 100 is [0, 3.70%], 95 of 100 [88.8%, 97.8%], 50 of 100 [40.4%, 59.6%].
+        let close = |a: (f64, f64), b: (f64, f64)| (a.0 - b.0).abs() < 5e-4 && (a.1 - b.1).abs() < 5e-4;
+        assert!(close(super::wilson(0, 100, 0.95), (0.0, 0.0370)));
+        assert!(close(super::wilson(95, 100, 0.95), (0.8883, 0.9785)));
+        assert!(close(super::wilson(50, 100, 0.95), (0.4038, 0.5962)));
+        assert_eq!(super::wilson(0, 0, 0.95), (0.0, 1.0));
+    }
+
     use super::*;
 
     #[test]

@@ -134,18 +134,22 @@ where
     Ok(())
 }
 
-/// `tasks check`'s table: one line per task and policy.
+/// `tasks check`'s table: one line per task and policy, the rate with its 95% Wilson interval.
 pub fn check_table(rows: &[CheckResult]) -> String {
-    let mut s =
-        format!("{:<38} {:<7} {:>9} {:>8} {:>10}\n", "task", "policy", "successes", "rate", "mean steps");
+    let mut s = format!(
+        "{:<38} {:<7} {:>9} {:>8} {:>15} {:>10}\n",
+        "task", "policy", "successes", "rate", "95% interval", "mean steps"
+    );
     for r in rows {
         let rate = if r.episodes > 0 { 100.0 * r.successes as f64 / r.episodes as f64 } else { 0.0 };
+        let (lo, hi) = crate::core::report::wilson(r.successes, r.episodes, 0.95);
         s += &format!(
-            "{:<38} {:<7} {:>9} {:>7.1}% {:>10.1}\n",
+            "{:<38} {:<7} {:>9} {:>7.1}% {:>15} {:>10.1}\n",
             r.task,
             r.policy,
             format!("{}/{}", r.successes, r.episodes),
             rate,
+            format!("[{:.1}, {:.1}]", 100.0 * lo, 100.0 * hi),
             r.mean_steps
         );
     }

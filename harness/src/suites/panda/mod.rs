@@ -142,12 +142,14 @@ impl Suite for Panda {
         let task = strs(&df, "task").map_err(polars)?;
         let id = strs(&df, "cell").map_err(polars)?;
         let [n, val, seed, kept, failed, steps] =
-            ["n", "validation", "demo_seed", "kept", "failed_attempts", "steps"].map(|c| uints(&df, c).unwrap_or_default());
+            ["n", "validation", "demo_seed", "kept", "failed_attempts", "steps"]
+                .map(|c| uints(&df, c).unwrap_or_default());
         let [mean, secs] = ["mean_steps", "seconds"].map(|c| floats(&df, c).unwrap_or_default());
         let mut md = String::from(
             "| task | train + validation demos | failed attempts | steps | mean steps | seconds |\n|---|---|---|---|---|---|\n",
         );
-        let mut csv = String::from("task,cell,n,validation,demo_seed,kept,failed_attempts,steps,mean_steps,seconds\n");
+        let mut csv =
+            String::from("task,cell,n,validation,demo_seed,kept,failed_attempts,steps,mean_steps,seconds\n");
         let u = |v: &[Option<u64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
         let f = |v: &[Option<f64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
         for i in 0..df.height() {
