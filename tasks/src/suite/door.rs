@@ -17,6 +17,8 @@ pub const HALF_T: f64 = 0.01;
 /// Handle bar: distance of its centre from the front face, and its radius.
 pub const BAR_OFF: f64 = 0.024;
 pub const BAR_R: f64 = 0.009;
+/// How far above a door's top the closed hand passes on its way to push it.
+pub const CLEAR: f64 = 0.12;
 /// The closed fingers' half-thickness along the hand's x axis (pads + finger box).
 pub const FINGER_HALF: f64 = 0.0085;
 
@@ -128,7 +130,7 @@ impl Door {
         let z = self.z.1 - 0.03;
         let rot = Self::facing(base, th, sweep, &self.point(base, th, r, 0.0, z));
         let touch = HALF_T + FINGER_HALF + 0.004;
-        plan.move_to(Pose { pos: self.point(base, th, r, 0.09, self.z.1 + 0.08), rot });
+        plan.move_to(Pose { pos: self.point(base, th, r, 0.09, self.z.1 + CLEAR), rot });
         plan.move_to(Pose { pos: self.point(base, th, r, 0.09, z), rot });
         plan.move_to(Pose { pos: self.point(base, th, r, touch, z), rot });
         let h = base.point([self.hinge[0], self.hinge[1], 0.0]);
