@@ -16,6 +16,8 @@ const THICK: f64 = 0.02;
 /// The handle bar runs along the door's top edge, 2.5 cm above it on two posts.
 const BAR_R: f64 = DOOR_H + 0.025;
 const BAR_OFF: f64 = THICK / 2.0;
+/// Height of the control panel above the cabinet's top.
+const PANEL_H: f64 = 0.065;
 const THRESHOLD: f64 = 80.0 * std::f64::consts::PI / 180.0;
 
 impl Task for OpenOven {
@@ -23,7 +25,7 @@ impl Task for OpenOven {
         "open_oven"
     }
     fn holds(&self) -> &'static str {
-        "an oven (0.30 x 0.40 x 0.28 m) on a plinth, its door hinged at the bottom (2.5 N m of friction against at most 1.5 N m of gravity, so it stays where it is left) and closed, with a bar handle above the door's top edge"
+        "an oven (0.30 x 0.40 x 0.28 m) on a plinth with a control panel on top, its door hinged at the bottom (2.5 N m of friction against at most 1.5 N m of gravity, so it stays where it is left) and closed, with a bar handle above the door's top edge"
     }
     fn success_condition(&self) -> &'static str {
         "the door's hinge has opened more than 80 deg and the gripper holds nothing"
@@ -37,6 +39,19 @@ impl Task for OpenOven {
         b += &format!("<body name=\"oven_cabinet\" pos=\"0 0 {PLINTH}\">\n");
         b += &cabinet("oven", HALF, 0.015);
         b += "</body>\n";
+        // A control panel on the cabinet's top, 5 cm behind the bar's axis: room for the
+        // open fingers of a grasp from above, but not for a hand reaching in behind the bar
+        // from the cabinet's top to hook it. Low enough (6.5 cm) for the hand's body to pass
+        // over it during the grasp.
+        let bar_x = DOOR.hinge[0] - BAR_OFF;
+        let (px0, px1) = (bar_x + 0.05, bar_x + 0.082);
+        let top = PLINTH + 2.0 * HALF[2];
+        b += &bx(
+            "oven_panel",
+            [(px0 + px1) / 2.0, 0.0, top + PANEL_H / 2.0],
+            [(px1 - px0) / 2.0, HALF[1], PANEL_H / 2.0],
+            "fixed",
+        );
         b += &format!("<body name=\"oven_door\" pos=\"{} 0 {}\">\n", DOOR.hinge[0], DOOR.hinge[1]);
         b += &inertial([-THICK / 2.0, 0.0, DOOR_H / 2.0], 1.0, [THICK / 2.0, 0.19, DOOR_H / 2.0]);
         b += &hinge_f("oven_hinge", [0.0, -1.0, 0.0], (0.0, 1.6), 0.4, 2.5);
