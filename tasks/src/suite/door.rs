@@ -8,7 +8,7 @@
 
 use nalgebra::Vector3;
 
-use super::parts::{bx, cyl, hinge, inertial};
+use super::parts::{Axis, bx, hinge, inertial, sleeve};
 use super::plan::{Plan, top_down_for_turn, yaw_of};
 use crate::sim::{Pose, Pose2, geom};
 
@@ -70,17 +70,14 @@ impl Door {
             // axle, so a grip on it stays put while the door swings.
             let y = -w + 0.04;
             let x = -HALF_T - BAR_OFF;
-            s += &format!(
-                "<body name=\"{n}_bar\" pos=\"{x:.5} {y:.5} {:.5}\">\n<inertial pos=\"0 0 0\" mass=\"0.05\" diaginertia=\"1e-4 1e-4 2e-6\"/>\n<joint name=\"{n}_bar_spin\" type=\"hinge\" axis=\"0 0 1\" damping=\"0.001\"/>\n{}</body>\n",
-                0.5 * (b0 + b1),
-                cyl(
-                    &format!("{}_bar_sleeve", self.name),
-                    [0.0, 0.0, -0.5 * (b1 - b0)],
-                    [0.0, 0.0, 0.5 * (b1 - b0)],
-                    BAR_R,
-                    "handle"
-                ),
-                n = self.name,
+            s += &sleeve(
+                &format!("{}_bar", self.name),
+                &format!("{}_bar_sleeve", self.name),
+                [x, y, 0.5 * (b0 + b1)],
+                Axis::Z,
+                0.5 * (b1 - b0),
+                BAR_R,
+                r#"mass="0.05" diaginertia="1e-4 1e-4 2e-6""#,
             );
             for (k, z) in [(0, b0 + 0.008), (1, b1 - 0.008)] {
                 s += &bx(
@@ -90,7 +87,6 @@ impl Door {
                     "handle",
                 );
             }
-            let _ = b1;
         }
         s += "</body>\n";
         s

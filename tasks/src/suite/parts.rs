@@ -111,14 +111,40 @@ pub fn inertial(pos: [f64; 3], mass: f64, half: [f64; 3]) -> String {
 /// parent's posts: a body at `center` with a hinge and a cylinder of `half_len` and `radius`.
 /// A grip on it stays put while the panel it is mounted on swings.
 pub fn spinning_bar(name: &str, center: [f64; 3], half_len: f64, radius: f64) -> String {
+    sleeve(name, name, center, Axis::Y, half_len, radius, r#"mass="0.03" diaginertia="2e-5 2e-6 2e-5""#)
+}
+
+/// The local axis a [`sleeve`] turns about.
+#[derive(Clone, Copy, Debug)]
+pub enum Axis {
+    Y,
+    Z,
+}
+
+/// A sleeve turning freely about its own `axis`: a body `body` at `center` with a hinge
+/// (`<body>_spin`) and a cylinder `geom` of `half_len` and `radius` along that axis;
+/// `inertial` holds the `mass` and `diaginertia` attributes.
+pub fn sleeve(
+    body: &str,
+    geom: &str,
+    center: [f64; 3],
+    axis: Axis,
+    half_len: f64,
+    radius: f64,
+    inertial: &str,
+) -> String {
+    let (dir, from, to) = match axis {
+        Axis::Y => ("0 1 0", [0.0, -half_len, 0.0], [0.0, half_len, 0.0]),
+        Axis::Z => ("0 0 1", [0.0, 0.0, -half_len], [0.0, 0.0, half_len]),
+    };
     format!(
-        r#"<body name="{name}" pos="{}">
-<inertial pos="0 0 0" mass="0.03" diaginertia="2e-5 2e-6 2e-5"/>
-<joint name="{name}_spin" type="hinge" axis="0 1 0" damping="0.001"/>
+        r#"<body name="{body}" pos="{}">
+<inertial pos="0 0 0" {inertial}/>
+<joint name="{body}_spin" type="hinge" axis="{dir}" damping="0.001"/>
 {}</body>
 "#,
         v(center),
-        cyl(name, [0.0, -half_len, 0.0], [0.0, half_len, 0.0], radius, "handle")
+        cyl(geom, from, to, radius, "handle")
     )
 }
 
