@@ -368,12 +368,7 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
         }
         TasksCommand::Check { tasks: names, episodes, seed, policy, json, jobs } => {
             for p in &policy {
-                if !suite::policy::SCRIPTED.contains(&p.as_str()) {
-                    return Err(Failure::input(format!(
-                        "unknown policy '{p}'; known policies: {}",
-                        suite::policy::SCRIPTED.join(", ")
-                    )));
-                }
+                suite::policy::known(p).map_err(Failure::input)?;
             }
             if episodes == 0 {
                 return Err(Failure::input("--episodes must be at least 1"));

@@ -86,15 +86,18 @@ struct Slot {
     /// The last control action given (the tcp pose and an open gripper before the first).
     target: Action,
     steps: usize,
-    done: bool,
     success: bool,
     seconds: f64,
     trace: Vec<(Observation, Action)>,
 }
 
 impl Slot {
-    fn waiting(&self) -> bool {
-        !self.done && self.queue.is_empty()
+    /// Ended: succeeded, or out of control steps.
+    fn done(&self, max: usize) -> bool {
+        self.success || self.steps >= max
+    }
+    fn waiting(&self, max: usize) -> bool {
+        !self.done(max) && self.queue.is_empty()
     }
 }
 
@@ -123,7 +126,6 @@ pub fn evaluate(
                 queue: VecDeque::new(),
                 target,
                 steps: 0,
-                done: false,
                 success: false,
                 seconds: t0.elapsed().as_secs_f64(),
                 trace: Vec::new(),
@@ -133,8 +135,8 @@ pub fn evaluate(
     for (i, s) in slots.iter().enumerate() {
         policy.reset(i, &s.ep)?;
     }
-    while slots.iter().any(|s| !s.done) {
-        slots.par_iter_mut().filter(|s| s.waiting()).for_each(|s| {
+    while slots.iter().any(|s| !s.done(max)) {
+        slots.par_iter_mut().filter(|s| s.waiting(max)).for_each(|s| {
             let t0 = Instant::now();
             let o = observe(&mut s.ep.sim, &rig, cloud, s.ep.seed, s.steps);
             if s.history.is_empty() {
@@ -145,7 +147,7 @@ pub fn evaluate(
             }
             s.seconds += t0.elapsed().as_secs_f64();
         });
-        let waiting: Vec<usize> = (0..slots.len()).filter(|&i| slots[i].waiting()).collect();
+        let waiting: Vec<usize> = (0..slots.len()).filter(|&i| slots[i].waiting(max)).collect();
         if !waiting.is_empty() {
             let queries: Vec<Query<'_>> = waiting
                 .iter()
@@ -173,18 +175,13 @@ pub fn evaluate(
                 }
             }
         }
-        slots.par_iter_mut().filter(|s| !s.done).try_for_each(|s| -> Result<(), SimError> {
+        slots.par_iter_mut().filter(|s| !s.done(max)).try_for_each(|s| -> Result<(), SimError> {
             let t0 = Instant::now();
             let a = s.queue.pop_front().unwrap_or(s.target);
             s.ep.sim.step(&a);
             s.target = a;
             s.steps += 1;
-            if s.ep.success()? {
-                s.done = true;
-                s.success = true;
-            } else if s.steps >= max {
-                s.done = true;
-            }
+            s.success = s.ep.success()?;
             s.seconds += t0.elapsed().as_secs_f64();
             Ok(())
         })?;

@@ -196,13 +196,22 @@ impl Policy for Random {
 /// The scripted policies by name, for `tasks check --policy`.
 pub const SCRIPTED: &[&str] = &["expert", "replay", "idle", "random"];
 
+/// Whether `name` is a scripted policy, or the message that says which are.
+pub fn known(name: &str) -> Result<(), String> {
+    if SCRIPTED.contains(&name) {
+        Ok(())
+    } else {
+        Err(format!("unknown policy '{name}'; known policies: {}", SCRIPTED.join(", ")))
+    }
+}
+
 /// A scripted policy for `task` by name.
 pub fn scripted(name: &str, task: &'static dyn Task) -> Result<Box<dyn Policy>, String> {
+    known(name)?;
     Ok(match name {
         "expert" => Box::new(Expert::default()),
         "replay" => Box::new(Replay::new(task).map_err(|e| format!("{}: {e}", task.name()))?),
         "idle" => Box::new(Idle::default()),
-        "random" => Box::new(Random::default()),
-        _ => return Err(format!("unknown policy '{name}'; known policies: {}", SCRIPTED.join(", "))),
+        _ => Box::new(Random::default()),
     })
 }
