@@ -147,8 +147,8 @@ impl Policy for Idle {
         queries
             .iter()
             .map(|q| {
-                let hold = Action { pose: proprio_pose(&q.history[0].proprio), gripper: 1.0 };
-                vec![self.start.get(q.slot).copied().flatten().unwrap_or(hold)]
+                let hold = || Action { pose: proprio_pose(&q.history[0].proprio), gripper: 1.0 };
+                vec![self.start.get(q.slot).copied().flatten().unwrap_or_else(hold)]
             })
             .collect()
     }
