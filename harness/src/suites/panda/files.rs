@@ -58,6 +58,11 @@ pub fn scene_xml(task: &'static dyn Task, seed: u64) -> Result<String, FilesErro
     Ok(format!("{header}{}{key}\n", &xml[..at]))
 }
 
+/// An axis label in metres, one decimal, with no "-0.0".
+fn tick(v: &f64) -> String {
+    format!("{:.1}", (v * 10.0).round() / 10.0 + 0.0)
+}
+
 fn e<E: std::fmt::Display>(err: E) -> FilesError {
     FilesError::Draw(err.to_string())
 }
@@ -109,6 +114,7 @@ where
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 18))
         .margin(8)
+        .margin_bottom(22)
         .build_cartesian_3d(lo[0]..hi[0], 0.0..zmax, lo[1]..hi[1])
         .map_err(e)?;
     chart.with_projection(|mut p| {
@@ -119,6 +125,11 @@ where
     });
     chart
         .configure_axes()
+        .x_formatter(&tick)
+        .y_formatter(&tick)
+        .z_formatter(&tick)
+        .x_labels(4)
+        .z_labels(5)
         .light_grid_style(BLACK.mix(0.08))
         .max_light_lines(3)
         .label_style(("sans-serif", 11))
