@@ -165,6 +165,9 @@ pub struct TrainedModel {
     #[serde(skip)]
     pub checkpoint: Vec<u8>,
     pub curve: Vec<(usize, f64)>,
+    /// The validation loss at logged steps (empty when the suite has no validation data).
+    #[serde(default)]
+    pub val_curve: Vec<(usize, f64)>,
     pub train_seconds: f64,
 }
 

@@ -124,6 +124,7 @@ pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "warmup_steps", kind: NONNEG, scope: Shared, smoke: I(10), default: I(100), doc: "linear warm-up steps" },
     SettingDef { name: "cosine", kind: Kind::Flag, scope: Shared, smoke: B(true), default: B(true), doc: "cosine decay of the learning rate after warm-up" },
     SettingDef { name: "ema_decay", kind: unit_open(), scope: Shared, smoke: F(0.0), default: F(0.99), doc: "EMA decay of the weights (0: off)" },
+    SettingDef { name: "ema_power", kind: Kind::Number { min: 0.0, max: 10.0, min_open: false, max_open: false }, scope: Shared, smoke: F(0.0), default: F(0.0), doc: "EMA decay warm-up: decay at step s is min(ema_decay, 1 - (1 + s)^-power) (diffusion_policy: 2/3; 0: constant ema_decay)" },
     SettingDef { name: "time_scale", kind: positive(1e4), scope: Shared, smoke: F(20.0), default: F(20.0), doc: "t is multiplied by this before the embedding (PFP: 20)" },
     SettingDef { name: "solver", kind: Kind::Choice(&["euler", "midpoint", "rk4"]), scope: SAMPLER, smoke: S("euler"), default: S("euler"), doc: "ODE solver" },
     SettingDef { name: "time_grid", kind: Kind::Choice(&["uniform", "exp"]), scope: SAMPLER, smoke: S("exp"), default: S("exp"), doc: "step placement (exp: PFP's dt ~ exp(-4t))" },
@@ -133,6 +134,25 @@ pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "target_samples_per_state", kind: POS, scope: Students(&[Target]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
     SettingDef { name: "ka_weight", kind: Kind::Number { min: 0.0, max: 1e6, min_open: false, max_open: false }, scope: Students(&[Amalgamation]), smoke: F(10.0), default: F(10.0), doc: "amalgamation: weight of MMD + reconstruction (reference: 10)" },
     SettingDef { name: "ka_hidden", kind: POS, scope: Students(&[Amalgamation]), smoke: I(32), default: I(32), doc: "amalgamation: width h of the common feature space" },
+];
+
+/// A named set of settings values: a column of the table (`smoke` or `default`) with some
+/// rows set otherwise. Suites name theirs ([`crate::core::suite::Suite::profiles`]); the
+/// first is what a spec without `profile:` gets.
+#[derive(Debug, Clone, Copy)]
+pub struct Profile {
+    pub name: &'static str,
+    /// Starts from the rows' `smoke` column (else `default`).
+    pub smoke: bool,
+    /// Rows set otherwise, by name (each must be a row of the table and valid for it).
+    pub set: &'static [(&'static str, Value)],
+    pub doc: &'static str,
+}
+
+/// The profiles of a suite that names none of its own: `default` and `smoke`.
+pub const PROFILES: &[Profile] = &[
+    Profile { name: "default", smoke: false, set: &[], doc: "the rows' default values" },
+    Profile { name: "smoke", smoke: true, set: &[], doc: "small and fast, for tests" },
 ];
 
 /// The rows of one spec: [`LEARNING`] when its suite trains models, then the suite's own.
@@ -235,6 +255,16 @@ impl Settings {
         Settings { values, table }
     }
 
+    /// The values of a named profile: its column, then its own rows.
+    pub fn of_profile(table: Table, profile: &Profile) -> Self {
+        let mut s = Self::profile(table, profile.smoke);
+        for (name, value) in profile.set {
+            let def = table.def(name).unwrap_or_else(|| panic!("profile {}: {name} is not a row", profile.name));
+            s.set(def.name, *value);
+        }
+        s
+    }
+
     /// Sets a validated value of a setting of this table.
     pub fn set(&mut self, name: &'static str, value: Value) {
         debug_assert!(self.table.def(name).is_some(), "{name} is a row of the table");
@@ -313,6 +343,7 @@ impl Settings {
             warmup_steps: self.count("warmup_steps"),
             cosine: self.flag("cosine"),
             ema_decay: self.number("ema_decay"),
+            ema_power: self.number("ema_power"),
             divergence_threshold: self.number("divergence_threshold"),
         }
     }

@@ -204,16 +204,17 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
         })?,
     };
     let table = Table { learning: !suite.methods().is_empty(), suite: suite.settings() };
-    // profile
-    let (profile, smoke) = match &raw.profile {
-        None => ("default".to_string(), false),
-        Some(p) if p.value == "default" => ("default".into(), false),
-        Some(p) if p.value == "smoke" => ("smoke".into(), true),
-        Some(p) => {
-            return Err(
-                ctx.at(p.referenced, format!("unknown profile {:?}; expected `smoke` or `default`", p.value))
-            );
-        }
+    // profile: one of the suite's, its first when none is named.
+    let profiles = suite.profiles();
+    let profile = match &raw.profile {
+        None => &profiles[0],
+        Some(p) => profiles.iter().find(|q| q.name == p.value).ok_or_else(|| {
+            let names: Vec<String> = profiles.iter().map(|q| format!("`{}`", q.name)).collect();
+            ctx.at(
+                p.referenced,
+                format!("unknown profile {:?}; expected one of {}", p.value, names.join(", ")),
+            )
+        })?,
     };
     // tasks: the suite reads each entry; names are unique.
     let tasks: Vec<TaskDef> =
@@ -395,7 +396,7 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
         }
     }
     // settings: profile, then `settings`, then the axes.
-    let mut base = Settings::profile(table, smoke);
+    let mut base = Settings::of_profile(table, profile);
     for (key, v) in raw.settings.iter().flatten() {
         let def = setting_def(ctx, table, suite.name(), key, v.referenced)?;
         let value = settings::check(def, &v.value).map_err(|m| ctx.at(v.referenced, m))?;
@@ -406,7 +407,7 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
         name: raw.name.value,
         description: raw.description,
         suite: suite.name(),
-        profile,
+        profile: profile.name.to_string(),
         tasks,
         task_sets,
         methods,

@@ -15,7 +15,7 @@ use serde_saphyr::Spanned;
 use super::archive::{ArchiveError, CellDir, Columns, Manifest, TrainedModel};
 use super::plan::{self, Cell, MethodName, PlanBuilder};
 use super::report::{ReportFile, Summary};
-use super::settings::{Scalar, SettingDef};
+use super::settings::{PROFILES, Profile, Scalar, SettingDef};
 use super::spec::{Ctx, SpecError};
 use crate::learn::Compute;
 
@@ -149,6 +149,10 @@ pub trait Suite: Send + Sync {
     fn version(&self) -> &'static str;
     /// The suite's own settings rows (documented in README, hashed like every other).
     fn settings(&self) -> &'static [SettingDef];
+    /// Its profiles (`profile:` in a spec); the first is what a spec without one gets.
+    fn profiles(&self) -> &'static [Profile] {
+        PROFILES
+    }
     /// The methods it trains; empty when it has only data cells so far.
     fn methods(&self) -> &'static [MethodName];
     /// Its tasks when a spec lists none.

@@ -9,7 +9,9 @@
 pub mod amalgam;
 pub mod lambda;
 pub mod loss;
+pub mod methods;
 pub mod net;
+pub mod pfp;
 pub mod sampler;
 pub mod train;
 
@@ -20,6 +22,21 @@ use self::sampler::{Integration, SamplerConfig, integrate};
 use self::train::Batch;
 
 pub use self::net::NetError;
+
+/// A seed for one purpose, derived from a cell's seed: every random stream of a cell is a
+/// function of `(seed, purpose)`, so the same data reaches an expert and its students.
+pub fn derive_seed(seed: u64, purpose: &str) -> u64 {
+    let mut h = blake3::Hasher::new();
+    h.update(&seed.to_le_bytes());
+    h.update(purpose.as_bytes());
+    u64::from_le_bytes(h.finalize().as_bytes()[..8].try_into().expect("8 bytes"))
+}
+
+/// The random stream of `(seed, purpose)`.
+pub fn seeded(seed: u64, purpose: &str) -> rand_chacha::ChaCha8Rng {
+    use rand::SeedableRng;
+    rand_chacha::ChaCha8Rng::seed_from_u64(derive_seed(seed, purpose))
+}
 
 /// Where networks run: the one place the backend is chosen. Today burn's `flex` CPU
 /// backend; training uses the same device with autodiff.

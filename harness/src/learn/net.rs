@@ -34,7 +34,7 @@ pub enum NetError {
 /// [`encode`]: Self::encode
 /// [`velocity`]: Self::velocity
 /// [`velocity_features`]: Self::velocity_features
-pub trait VelocityNet: Module + Clone + Send + std::fmt::Debug {
+pub trait VelocityNet: Module + burn::module::ModuleDisplay + Clone + Send + std::fmt::Debug {
     fn encode(&self, obs: Option<Tensor<2>>) -> Option<Tensor<2>>;
 
     fn velocity_features(

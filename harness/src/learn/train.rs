@@ -30,11 +30,23 @@ pub struct OptimConfig {
     pub cosine: bool,
     /// EMA decay of the weights (0: no EMA; the trained weights are used as they are).
     pub ema_decay: f64,
+    /// Warm-up of the EMA decay (diffusion_policy's `EMAModel`, `inv_gamma` 1): at step `s`
+    /// the decay is `min(ema_decay, 1 - (1 + s)^-ema_power)`; 0 keeps `ema_decay` throughout.
+    #[serde(default)]
+    pub ema_power: f64,
     /// Loss above this (or not finite) stops the cell as diverged.
     pub divergence_threshold: f64,
 }
 
 impl OptimConfig {
+    /// The EMA decay after step `step` (0-based).
+    pub fn ema_decay_at(&self, step: usize) -> f64 {
+        if self.ema_power <= 0.0 {
+            return self.ema_decay;
+        }
+        (1.0 - (1.0 + step as f64).powf(-self.ema_power)).clamp(0.0, self.ema_decay)
+    }
+
     /// Learning rate at `step` (0-based).
     pub fn lr_at(&self, step: usize) -> f64 {
         if step < self.warmup_steps {
@@ -53,6 +65,9 @@ impl OptimConfig {
 /// which routes it to its expert), its flow target `z1` (an action, width `d`), its
 /// observation (width `o`, none when 0) and the task id a student may be given (width `c`,
 /// one-hot, none when 0).
+///
+/// Observations are stored once and referenced by index (`obs_of`): target distillation
+/// adds examples at states already held, and a Panda observation is two point clouds.
 #[derive(Debug, Clone, Default)]
 pub struct TrainSet {
     pub d: usize,
@@ -60,7 +75,10 @@ pub struct TrainSet {
     pub c: usize,
     pub task: Vec<usize>,
     pub action: Vec<f32>,
+    /// Observation rows (`o` wide each), referenced by `obs_of`.
     pub obs: Vec<f32>,
+    /// The observation row of each example.
+    pub obs_of: Vec<usize>,
     pub task_id: Vec<f32>,
 }
 
@@ -74,19 +92,41 @@ impl TrainSet {
     pub fn is_empty(&self) -> bool {
         self.task.is_empty()
     }
-    pub fn push(&mut self, task: usize, action: &[f32], obs: &[f32], task_id: &[f32]) {
-        debug_assert_eq!(action.len(), self.d);
+    /// Observation rows held.
+    pub fn obs_rows(&self) -> usize {
+        if self.o == 0 { 0 } else { self.obs.len() / self.o }
+    }
+    /// Observation row `r`.
+    pub fn obs_row(&self, r: usize) -> &[f32] {
+        &self.obs[r * self.o..(r + 1) * self.o]
+    }
+    /// Adds an observation row; returns its index for [`push_ref`](Self::push_ref).
+    pub fn add_obs(&mut self, obs: &[f32]) -> usize {
         debug_assert_eq!(obs.len(), self.o);
+        let r = self.obs_rows();
+        self.obs.extend_from_slice(obs);
+        r
+    }
+    /// An example with its own observation.
+    pub fn push(&mut self, task: usize, action: &[f32], obs: &[f32], task_id: &[f32]) {
+        let r = if self.o == 0 { 0 } else { self.add_obs(obs) };
+        self.push_ref(task, action, r, task_id);
+    }
+    /// An example at observation row `obs_row`.
+    pub fn push_ref(&mut self, task: usize, action: &[f32], obs_row: usize, task_id: &[f32]) {
+        debug_assert_eq!(action.len(), self.d);
         debug_assert_eq!(task_id.len(), self.c);
         self.task.push(task);
         self.action.extend_from_slice(action);
-        self.obs.extend_from_slice(obs);
+        self.obs_of.push(obs_row);
         self.task_id.extend_from_slice(task_id);
     }
     pub fn extend(&mut self, other: &TrainSet) {
+        let offset = if self.o == 0 { 0 } else { self.obs_rows() };
         self.task.extend_from_slice(&other.task);
         self.action.extend_from_slice(&other.action);
         self.obs.extend_from_slice(&other.obs);
+        self.obs_of.extend(other.obs_of.iter().map(|r| r + offset));
         self.task_id.extend_from_slice(&other.task_id);
     }
 }
@@ -159,7 +199,9 @@ impl<'a> Batcher<'a> {
         let mut task_id = Vec::with_capacity(b * c);
         for &i in &idx {
             z1.extend_from_slice(&self.data.action[i * d..(i + 1) * d]);
-            obs.extend_from_slice(&self.data.obs[i * o..(i + 1) * o]);
+            if o > 0 {
+                obs.extend_from_slice(self.data.obs_row(self.data.obs_of[i]));
+            }
             task_id.extend_from_slice(&self.data.task_id[i * c..(i + 1) * c]);
         }
         let z0: Vec<f32> = (0..b * d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
@@ -193,11 +235,13 @@ pub enum TrainError {
     Diverged { step: usize, loss: f64, threshold: f64 },
 }
 
-/// What training returns: the model to evaluate (the EMA weights when EMA is on) and the
-/// loss curve (`(step, loss)` every `log_every` steps and at the last step).
+/// What training returns: the model to evaluate (the EMA weights when EMA is on), the
+/// loss curve (`(step, loss)` every `log_every` steps and at the last step) and the
+/// validation curve at the same steps (empty without validation).
 pub struct Trained<M> {
     pub model: M,
     pub curve: Vec<(usize, f64)>,
+    pub val_curve: Vec<(usize, f64)>,
 }
 
 /// Trains `model` on `data` with `loss` for `cfg.steps` steps.
@@ -213,13 +257,37 @@ pub fn train<M, L>(
     rng: &mut ChaCha8Rng,
     plain: &Device,
     log_every: usize,
-    mut loss: L,
-    mut on_log: impl FnMut(usize, f64),
+    loss: L,
+    on_log: impl FnMut(usize, f64),
 ) -> Result<Trained<M>, TrainError>
 where
     M: Module + Clone,
     L: FnMut(&M, &Batch) -> Tensor<1>,
 {
+    train_validated(model, cfg, data, rng, plain, log_every, loss, on_log, |_: &M| None)
+}
+
+/// [`train`], and at every logged step `validate` is given the model as it would be
+/// evaluated then (the EMA weights when EMA is on, on the plain device); what it returns
+/// goes into the validation curve.
+#[allow(clippy::too_many_arguments)] // as `train`, and the validation
+pub fn train_validated<M, L, V>(
+    model: M,
+    cfg: &OptimConfig,
+    data: &TrainSet,
+    rng: &mut ChaCha8Rng,
+    plain: &Device,
+    log_every: usize,
+    mut loss: L,
+    mut on_log: impl FnMut(usize, f64),
+    mut validate: V,
+) -> Result<Trained<M>, TrainError>
+where
+    M: Module + Clone,
+    L: FnMut(&M, &Batch) -> Tensor<1>,
+    V: FnMut(&M) -> Option<f64>,
+{
+    let mut val_curve = Vec::new();
     let mut optim = AdamWConfig::new()
         .with_beta_1(cfg.beta1 as f32)
         .with_beta_2(cfg.beta2 as f32)
@@ -247,17 +315,27 @@ where
                 on_log(step, v);
             }
         }
+        let logged = step % log_every == 0 || step + 1 == cfg.steps;
         let grads = GradientsParams::from_grads(l.backward(), &model);
         model = optim.step(cfg.lr_at(step), model, grads);
         if let Some(e) = ema.take() {
-            ema = Some(ema_update(e, &model, cfg.ema_decay));
+            ema = Some(ema_update(e, &model, cfg.ema_decay_at(step)));
+        }
+        if logged {
+            let current = match &ema {
+                Some(e) => e.clone(),
+                None => model.valid(),
+            };
+            if let Some(v) = validate(&current) {
+                val_curve.push((step, v));
+            }
         }
     }
     let model = match ema {
         Some(e) => e,
         None => model.valid(),
     };
-    Ok(Trained { model, curve })
+    Ok(Trained { model, curve, val_curve })
 }
 
 struct Flatten(Vec<Tensor<1>>);
@@ -311,6 +389,7 @@ mod tests {
             warmup_steps: 10,
             cosine: true,
             ema_decay: 0.0,
+            ema_power: 0.0,
             divergence_threshold: 1e6,
         }
     }

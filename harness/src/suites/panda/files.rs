@@ -263,3 +263,74 @@ pub fn write_demos(dir: &Path, set: &DemoSet) -> Result<(), ArchiveError> {
     bytes.push(b'\n');
     atomic_write(&dir.join("demos.json"), &bytes)
 }
+
+/// One demo read back from a demo folder: its split and, per control step, the
+/// proprioception, the action and the cloud (flat `x0 y0 z0 x1 ...`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DemoRows {
+    pub seed: u64,
+    pub validation: bool,
+    pub proprio: Vec<[f32; 10]>,
+    pub action: Vec<[f32; 10]>,
+    pub cloud: Vec<Vec<f32>>,
+}
+
+fn read_parquet(path: &Path) -> Result<DataFrame, ArchiveError> {
+    let f = std::fs::File::open(path).map_err(|e| ArchiveError::Io { path: path.to_path_buf(), source: e })?;
+    ParquetReader::new(f).finish().map_err(|source| ArchiveError::Polars { path: path.to_path_buf(), source })
+}
+
+fn f32_lists(df: &DataFrame, name: &str) -> PolarsResult<Vec<Vec<f32>>> {
+    let list = df.column(name)?.list()?;
+    (0..list.len())
+        .map(|i| {
+            let s = list.get_as_series(i).ok_or_else(|| polars_err!(ComputeError: "null in {name}"))?;
+            s.f32()?.iter().map(|x| x.ok_or_else(|| polars_err!(ComputeError: "null value in {name}"))).collect()
+        })
+        .collect()
+}
+
+fn ten(v: &[f32], name: &str) -> PolarsResult<[f32; 10]> {
+    v.try_into().map_err(|_| polars_err!(ComputeError: "{name} has {} values, not 10", v.len()))
+}
+
+/// Reads the demos of a folder written by [`write_demos`], in episode order.
+pub fn read_demos(dir: &Path) -> Result<Vec<DemoRows>, ArchiveError> {
+    let episodes = read_parquet(&dir.join("episodes.parquet"))?;
+    let steps = read_parquet(&dir.join("steps.parquet"))?;
+    let polars = |source| ArchiveError::Polars { path: dir.to_path_buf(), source };
+    let read = || -> PolarsResult<Vec<DemoRows>> {
+        let seeds: Vec<u64> = episodes.column("seed")?.u64()?.iter().map(Option::unwrap_or_default).collect();
+        let split: Vec<bool> =
+            episodes.column("split")?.str()?.iter().map(|s| s == Some("validation")).collect();
+        let mut out: Vec<DemoRows> = seeds
+            .iter()
+            .zip(&split)
+            .map(|(&seed, &validation)| DemoRows {
+                seed,
+                validation,
+                proprio: Vec::new(),
+                action: Vec::new(),
+                cloud: Vec::new(),
+            })
+            .collect();
+        let ep: Vec<u32> = steps.column("episode")?.u32()?.iter().map(Option::unwrap_or_default).collect();
+        let step: Vec<u32> = steps.column("step")?.u32()?.iter().map(Option::unwrap_or_default).collect();
+        let proprio = f32_lists(&steps, "proprio")?;
+        let action = f32_lists(&steps, "action")?;
+        let mut cloud = f32_lists(&steps, "cloud")?;
+        for i in 0..ep.len() {
+            let e = out
+                .get_mut(ep[i] as usize)
+                .ok_or_else(|| polars_err!(ComputeError: "step row {i} names episode {} of {}", ep[i], seeds.len()))?;
+            if step[i] as usize != e.action.len() {
+                return Err(polars_err!(ComputeError: "episode {}: step {} out of order", ep[i], step[i]));
+            }
+            e.proprio.push(ten(&proprio[i], "proprio")?);
+            e.action.push(ten(&action[i], "action")?);
+            e.cloud.push(std::mem::take(&mut cloud[i]));
+        }
+        Ok(out)
+    };
+    read().map_err(polars)
+}

@@ -1,12 +1,15 @@
 //! The MuJoCo Franka Panda suite (`suite: panda`): 16 RLBench-like tasks on
 //! [`tasks::suite`]. Its data cells collect a task's expert demos (one cell per task and
-//! demo settings, shared by every model of the task); training policies on them is later
-//! work, so it offers no method yet and a spec of it plans its demo cells only.
+//! demo settings, shared by every model of the task); its model cells train PointFlowMatch
+//! policies on them by every method and evaluate them in the suite ([`model`]).
 //!
 //! A demo cell's folder holds the demo files of [`files::write_demos`] (`demos.json`,
 //! `episodes.parquet`, `steps.parquet`); its own table, `panda_demos`, has one row per cell.
+//! A model cell adds rows to `episodes` (one per evaluation episode) and `panda_curves`
+//! (training and validation loss), and a `success_rate` metric per task.
 
 pub mod files;
+pub mod model;
 
 use serde_saphyr::Spanned;
 use tasks::sim::CloudConfig;
@@ -17,7 +20,7 @@ use crate::core::archive::{ArchiveError, ColumnData, Columns};
 use crate::core::plan::{Job, MethodName};
 use crate::core::report::frame::{floats, strs, uints};
 use crate::core::report::{ReportFile, csv_field};
-use crate::core::settings::{Kind, Scope, SettingDef, Settings, Value};
+use crate::core::settings::{Kind, Profile, Scope, SettingDef, Settings, Value};
 use crate::core::spec::{Ctx, SpecError};
 use crate::core::suite::{
     CellContext, CellError, CellOutput, DataKind, ReportView, Suite, TaskDef, TaskEntry,
@@ -30,7 +33,12 @@ pub static PANDA: Panda = Panda;
 /// Bumped when demo collection changes what it records.
 pub const VERSION: &str = "panda-demos-3";
 
-use Value::Int as I;
+use Value::{Float as F, Int as I};
+const EVAL: Scope = Scope::Eval { trains: &[] };
+const STUDENTS: Scope = Scope::Students(&[MethodName::Naive, MethodName::Amalgamation, MethodName::Target, MethodName::Velocity]);
+const fn count(min: i64, max: i64) -> Kind {
+    Kind::CountIn { min, max }
+}
 #[rustfmt::skip] // a table: one setting a line
 const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "demos", kind: Kind::CountIn { min: 1, max: 100_000 }, scope: Scope::Data, smoke: I(4), default: I(100), doc: "panda: training demos kept per task (paper: 100)" },
@@ -38,6 +46,39 @@ const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "demo_seed", kind: Kind::Count { min: 0 }, scope: Scope::Data, smoke: I(0), default: I(0), doc: "panda: seed of the demo episodes (attempt i is episode_seed(seed, i))" },
     SettingDef { name: "cloud_points", kind: Kind::CountIn { min: 1, max: 65_536 }, scope: Scope::Data, smoke: I(512), default: I(4096), doc: "panda: points per observation cloud (PFP: 4096)" },
     SettingDef { name: "camera_resolution", kind: Kind::CountIn { min: 8, max: 1024 }, scope: Scope::Data, smoke: I(48), default: I(128), doc: "panda: pixels per side of each of the five cameras (PFP: 128)" },
+    SettingDef { name: "pointnet_width", kind: count(1, 4096), scope: Scope::Shared, smoke: I(8), default: I(64), doc: "panda: PointNet's first 1x1 conv width c (its convs: c, 2c, pointnet_out; PFP: 64)" },
+    SettingDef { name: "pointnet_out", kind: count(1, 8192), scope: Scope::Shared, smoke: I(32), default: I(1024), doc: "panda: PointNet's last conv width, max-pooled (PFP: 1024)" },
+    SettingDef { name: "feature_dim", kind: count(1, 8192), scope: Scope::Shared, smoke: I(16), default: I(256), doc: "panda: cloud feature F after Mish-Linear 2F, Mish-Linear F (PFP: 256)" },
+    SettingDef { name: "unet_width", kind: count(1, 8192), scope: Scope::Shared, smoke: I(16), default: I(256), doc: "panda: U-Net down dims [w, 2w, 4w] (PFP: 256)" },
+    SettingDef { name: "time_dim", kind: Kind::Count { min: 4 }, scope: Scope::Shared, smoke: I(16), default: I(256), doc: "panda: sinusoidal time embedding width d, MLP d -> 4d -> d (PFP: 256)" },
+    SettingDef { name: "groups", kind: count(1, 1024), scope: Scope::Shared, smoke: I(8), default: I(8), doc: "panda: GroupNorm groups of the U-Net (PFP: 8)" },
+    SettingDef { name: "obs_steps", kind: count(1, 16), scope: Scope::Shared, smoke: I(2), default: I(2), doc: "panda: observations per query (PFP: 2)" },
+    SettingDef { name: "horizon", kind: count(4, 256), scope: Scope::Shared, smoke: I(32), default: I(32), doc: "panda: predicted poses, a multiple of 4 (PFP: 32)" },
+    SettingDef { name: "stride", kind: count(1, 32), scope: Scope::Shared, smoke: I(3), default: I(3), doc: "panda: demo steps between observations and between poses; each pose is reached in this many control steps (PFP: 3)" },
+    SettingDef { name: "epochs", kind: Kind::Count { min: 0 }, scope: Scope::Shared, smoke: I(0), default: I(0), doc: "panda: when > 0, steps = epochs x windows / batch_size (PFP: 1500)" },
+    SettingDef { name: "student_scale", kind: count(1, 16), scope: STUDENTS, smoke: I(1), default: I(1), doc: "panda: students' U-Net is this many times wider (the paper's larger student at K = 16)" },
+    SettingDef { name: "eval_episodes", kind: count(1, 100_000), scope: EVAL, smoke: I(2), default: I(100), doc: "panda: evaluation episodes per model and task (paper: 100)" },
+    SettingDef { name: "eval_seed", kind: Kind::Count { min: 0 }, scope: EVAL, smoke: I(0), default: I(0), doc: "panda: evaluation seed stream (episode i is eval_seed(seed, i))" },
+    SettingDef { name: "action_horizon", kind: count(1, 256), scope: EVAL, smoke: I(1), default: I(1), doc: "panda: poses executed per query (PFP: 1, replanning every pose)" },
+];
+
+/// The Panda suite's profiles: the paper's values (`paper`, the default), a size that runs
+/// Table I on a 2-core CPU in the time the README gives (`cpu`), and `smoke` for tests.
+#[rustfmt::skip]
+const PROFILES: &[Profile] = &[
+    Profile { name: "paper", smoke: false, doc: "PointFlowMatch's values: 4096 points, 128 px, PointNet 64-128-1024, U-Net [256, 512, 1024], batch 128, lr 3e-5, 5000 warm-up steps, 1500 epochs, 50 Euler steps (a GPU's work)", set: &[
+        ("epochs", I(1500)), ("batch_size", I(128)), ("lr", F(3e-5)), ("beta1", F(0.95)), ("warmup_steps", I(5000)),
+        ("ema_decay", F(0.9999)), ("ema_power", F(0.75)), ("sample_steps", I(50)),
+    ]},
+    Profile { name: "cpu", smoke: false, doc: "sized for a 2-core CPU: 256 points, 64 px, PointNet 32-64-128, feature 64, U-Net [32, 64, 128], batch 32", set: &[
+        ("cloud_points", I(256)), ("camera_resolution", I(64)),
+        ("pointnet_width", I(32)), ("pointnet_out", I(128)), ("feature_dim", I(64)), ("unet_width", I(32)), ("time_dim", I(64)),
+        ("steps", I(3000)), ("batch_size", I(32)), ("lr", F(3e-4)), ("beta1", F(0.95)), ("warmup_steps", I(200)),
+        ("ema_decay", F(0.999)), ("ema_power", F(0.75)), ("sample_steps", I(4)), ("ka_hidden", I(64)),
+    ]},
+    Profile { name: "smoke", smoke: true, doc: "the whole chain in seconds: 5 demos, 512 points from 48 px, a tiny net, 30 steps, 2 episodes", set: &[
+        ("steps", I(30)), ("batch_size", I(8)), ("lr", F(1e-3)), ("warmup_steps", I(5)), ("sample_steps", I(2)), ("ka_hidden", I(8)),
+    ]},
 ];
 
 /// The demo settings of a cell.
@@ -79,8 +120,11 @@ impl Suite for Panda {
     fn settings(&self) -> &'static [SettingDef] {
         SETTINGS
     }
+    fn profiles(&self) -> &'static [Profile] {
+        PROFILES
+    }
     fn methods(&self) -> &'static [MethodName] {
-        &[]
+        &MethodName::ALL
     }
     fn default_tasks(&self) -> Vec<TaskDef> {
         suite::TASKS.iter().map(|t| definition(*t)).collect()
@@ -99,7 +143,7 @@ impl Suite for Panda {
     }
     fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
         let Job::Data { task, .. } = &cx.cell.job else {
-            return Err(CellError::Other("the panda suite trains no method yet".into()));
+            return model::run_model(cx);
         };
         let t = suite::find(task).map_err(CellError::Other)?;
         let config = demo_config(&cx.cell.full_settings);
@@ -131,7 +175,7 @@ impl Suite for Panda {
         })
     }
     fn tables(&self) -> &'static [&'static str] {
-        &["panda_demos"]
+        &["panda_demos", "episodes", "panda_curves"]
     }
     fn report(&self, view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
         if !view.manifest.tables.contains_key("panda_demos") {

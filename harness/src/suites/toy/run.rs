@@ -17,13 +17,19 @@ use crate::core::archive::{ColumnData, Columns, TrainedModel};
 use crate::core::plan::{Cell, Job};
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
-use crate::learn::amalgam::{AmalgamStudent, CommonFeatureBlock, FeatureSite, amalgam_loss};
+use crate::learn::amalgam::FeatureSite;
+#[cfg(test)]
 use crate::learn::lambda::LambdaSchedule;
-use crate::learn::loss::{DimWeights, cfm_loss, combined_loss};
+use crate::learn::loss::DimWeights;
+#[cfg(test)]
+use crate::learn::methods;
+use crate::learn::methods::{Method, Run, train_method};
 use crate::learn::net::{NetError, ToyMlp, ToyMlpConfig, VelocityNet};
 use crate::learn::sampler::SamplerConfig;
-use crate::learn::train::{Batch, TrainSet, Trained, train};
-use crate::learn::{Compute, sample_flow, teacher_velocity};
+#[cfg(test)]
+use crate::learn::train::Batch;
+use crate::learn::train::{TrainSet, Trained};
+use crate::learn::{Compute, sample_flow};
 
 /// The toy's own tables.
 pub const TABLES: [&str; 3] = ["toy_field", "toy_samples", "toy_density"];
@@ -71,14 +77,7 @@ pub struct FieldPoint {
     pub v: f64,
 }
 
-/// A seed for one purpose, derived from the cell's seed: every random stream of a cell is
-/// a function of `(seed, purpose)`, so the same data reaches an expert and its students.
-pub fn derive_seed(seed: u64, purpose: &str) -> u64 {
-    let mut h = blake3::Hasher::new();
-    h.update(&seed.to_le_bytes());
-    h.update(purpose.as_bytes());
-    u64::from_le_bytes(h.finalize().as_bytes()[..8].try_into().expect("8 bytes"))
-}
+pub use crate::learn::derive_seed;
 
 fn rng(seed: u64, purpose: &str) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(derive_seed(seed, purpose))
@@ -146,12 +145,13 @@ fn cond_row(conditioned: bool, k: usize, n: usize) -> Vec<f32> {
 }
 
 /// Eq. 4 on a batch: what experts, naive and target distillation minimise.
+#[cfg(test)]
 fn cfm_objective(m: &ToyMlp, b: &Batch) -> Tensor<1> {
-    cfm_loss(m.velocity(b.zt.clone(), b.t.clone(), b.condition(m)), b.z0.clone(), b.z1.clone(), &WEIGHTS)
+    methods::cfm_objective(m, b, &WEIGHTS)
 }
 
-/// Eq. 6 on a batch, what velocity distillation minimises: `(1 - lambda(t))` times the CFM
-/// error plus `lambda(t)` times the error to each row's expert.
+/// Eq. 6 on a batch, what velocity distillation minimises (the toy's weights).
+#[cfg(test)]
 pub fn velocity_objective(
     m: &ToyMlp,
     teachers: &[ToyMlp],
@@ -159,16 +159,9 @@ pub fn velocity_objective(
     lambda: &LambdaSchedule,
     plain: &Device,
 ) -> Tensor<1> {
-    let vt = teacher_velocity(teachers, b);
-    let lam: Vec<f32> = b.t_values.iter().map(|&t| lambda.at(t as f64) as f32).collect();
-    let lam = Tensor::<2>::from_data(TensorData::new(lam, [b.t_values.len(), 1]), plain);
-    let v = m.velocity(b.zt.clone(), b.t.clone(), b.condition(m));
-    combined_loss(v, b.z0.clone(), b.z1.clone(), vt, lam, &WEIGHTS)
+    methods::velocity_objective(m, teachers, b, lambda, plain, &WEIGHTS)
 }
 
-fn step_line(step: usize, loss: f64) -> String {
-    format!("step {step:>6} loss {loss:.5}")
-}
 
 /// Whether `cell`'s students see the task id, and the conditioning width.
 fn conditioning(cell: &Cell) -> (bool, usize) {
@@ -290,7 +283,7 @@ pub fn evaluate_cell(
         None => checkpoint_bytes(&model)?,
     };
     let result = ToyResult { curve: curve.clone(), eval_seconds, ..result };
-    Ok((result, TrainedModel { checkpoint, curve, train_seconds }, log))
+    Ok((result, TrainedModel { checkpoint, curve, val_curve: Vec::new(), train_seconds }, log))
 }
 
 /// Trains `cell`'s method; training notes go to `log`.
@@ -330,74 +323,32 @@ fn train_cell(
 
     let mut init_rng = rng(seed, &format!("init/{}", cell.job.label()));
     let mut train_rng = rng(seed, &format!("train/{}", cell.job.label()));
-    let log_every = (optim.steps / 20).max(1);
+    let mut gen_rng = rng(seed, "target/noise");
     let net = net_config(s, d_cond).init(&mut init_rng, &ad);
-    let trained: Trained<ToyMlp> = match &cell.job {
+    let method = match &cell.job {
         Job::Data { .. } => return Err(CellError::Other("the toy has no data cells".into())),
-        Job::Expert { .. } | Job::Naive => {
-            train(net, &optim, &data, &mut train_rng, plain, log_every, cfm_objective, |st, l| {
-                log.push(step_line(st, l))
-            })?
-        }
-        Job::Velocity { lambda } => {
-            let lambda = *lambda;
-            train(
-                net,
-                &optim,
-                &data,
-                &mut train_rng,
-                plain,
-                log_every,
-                |m: &ToyMlp, b: &Batch| velocity_objective(m, &teachers, b, &lambda, plain),
-                |st, l| log.push(step_line(st, l)),
-            )?
-        }
-        Job::Target => {
-            // Eq. 7: per training example of task k, `target_samples_per_state` expert samples
-            // from fresh noise, added to task k's data.
-            let per = s.count("target_samples_per_state");
-            let mut gen_rng = rng(seed, "target/noise");
-            let mut extra = TrainSet::new(1, 0, d_cond);
-            for (i, teacher) in teachers.iter().enumerate() {
-                let n = s.count("n_data") * per;
-                // The experts' condition is their encoding of the observation: none here.
-                let out = sample_flow(teacher, &sampler, normals(n, &mut gen_rng), 1, None, plain, false);
-                let c = cond_row(conditioned, i, k);
-                for x in out.last {
-                    extra.push(i, &[x], &[], &c);
-                }
-            }
-            log.push(format!(
-                "target distillation: {} expert samples added to {} examples",
-                extra.len(),
-                data.len()
-            ));
-            data.extend(&extra);
-            train(net, &optim, &data, &mut train_rng, plain, log_every, cfm_objective, |st, l| {
-                log.push(step_line(st, l))
-            })?
-        }
-        Job::Amalgamation => {
-            let dims: Vec<usize> = teachers.iter().map(|t| t.feature_dim()).collect();
-            let block =
-                CommonFeatureBlock::new(&mut init_rng, net.feature_dim(), &dims, s.count("ka_hidden"), &ad);
-            let student = AmalgamStudent { net, block };
-            let w = s.number("ka_weight");
-            let t = train(
-                student,
-                &optim,
-                &data,
-                &mut train_rng,
-                plain,
-                log_every,
-                |m: &AmalgamStudent<ToyMlp>, b: &Batch| {
-                    amalgam_loss(m, &teachers, b, FeatureSite::Hidden, &WEIGHTS).total(w)
-                },
-                |st, l| log.push(step_line(st, l)),
-            )?;
-            Trained { model: t.model.net, curve: t.curve }
-        }
+        Job::Expert { .. } | Job::Naive => Method::Cfm,
+        Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
+        // Eq. 7: per training example of task k, `target_samples_per_state` expert samples
+        // from fresh noise, added to task k's data.
+        Job::Target => Method::Target { per_state: s.count("target_samples_per_state") },
+        Job::Amalgamation => Method::Amalgamation {
+            weight: s.number("ka_weight"),
+            hidden: s.count("ka_hidden"),
+            site: FeatureSite::Hidden,
+        },
     };
+    let run = Run {
+        teachers: &teachers,
+        optim: &optim,
+        sampler: &sampler,
+        weights: &WEIGHTS,
+        log_every: (optim.steps / 20).max(1),
+        plain,
+        autodiff: &ad,
+        validation: &[],
+    };
+    let trained = train_method(&method, net, data, &run, &mut init_rng, &mut train_rng, &mut gen_rng, log)?;
     Ok(trained)
 }
 

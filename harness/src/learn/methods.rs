@@ -1,0 +1,248 @@
+//! The methods of the paper as training runs, the same code for every suite and network:
+//! a CFM model (an expert on one task's data, the naive student on the pooled data), target
+//! distillation (Eq. 7: each expert's samples at its task's states added to the data),
+//! velocity distillation (Eq. 6 with lambda or lambda(t), each row's teacher its own task's
+//! expert) and knowledge amalgamation (common feature learning on the net's hidden features
+//! or its condition vector).
+
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use super::amalgam::{AmalgamStudent, CommonFeatureBlock, FeatureSite, amalgam_loss};
+use super::lambda::LambdaSchedule;
+use super::loss::{DimWeights, cfm_loss, combined_loss};
+use super::net::VelocityNet;
+use super::sampler::SamplerConfig;
+use super::train::{Batch, Batcher, OptimConfig, TrainError, TrainSet, Trained, train_validated};
+use super::{sample_flow, teacher_velocity};
+
+/// What a model is trained by.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Method {
+    /// Eq. 4 on the data as given (experts, naive multi-task).
+    Cfm,
+    /// Eq. 7: `per_state` expert samples per training example added to its task's data,
+    /// then Eq. 4.
+    Target { per_state: usize },
+    /// Eq. 6 with `lambda(t)`.
+    Velocity { lambda: LambdaSchedule },
+    /// Common feature learning: output distillation + `weight` (MMD + reconstruction), the
+    /// block `hidden` wide on `site`.
+    Amalgamation { weight: f64, hidden: usize, site: FeatureSite },
+}
+
+/// Eq. 4 on a batch (the net's condition: its encoding of the batch's observation, then the
+/// task id when given).
+pub fn cfm_objective<N: VelocityNet>(m: &N, b: &Batch, w: &DimWeights) -> Tensor<1> {
+    cfm_loss(m.velocity(b.zt.clone(), b.t.clone(), b.condition(m)), b.z0.clone(), b.z1.clone(), w)
+}
+
+/// Eq. 6 on a batch: `(1 - lambda(t))` times the CFM error plus `lambda(t)` times the error
+/// to each row's expert.
+pub fn velocity_objective<N: VelocityNet>(
+    m: &N,
+    teachers: &[N],
+    b: &Batch,
+    lambda: &LambdaSchedule,
+    plain: &Device,
+    w: &DimWeights,
+) -> Tensor<1> {
+    let vt = teacher_velocity(teachers, b);
+    let lam: Vec<f32> = b.t_values.iter().map(|&t| lambda.at(t as f64) as f32).collect();
+    let lam = Tensor::<2>::from_data(TensorData::new(lam, [b.t_values.len(), 1]), plain);
+    let v = m.velocity(b.zt.clone(), b.t.clone(), b.condition(m));
+    combined_loss(v, b.z0.clone(), b.z1.clone(), vt, lam, w)
+}
+
+/// Rows of `x0` sampled per call of the flow when the data has observations (the
+/// conditions of a chunk are encoded at once).
+pub const TARGET_CHUNK: usize = 256;
+
+/// Eq. 7's extra examples: for every example of task `k`, `per_state` samples of expert
+/// `k` from fresh noise, at the example's observation (the experts see the observation,
+/// never the task id) and with its task id. Noise is drawn from `rng` in example order.
+/// The examples' `obs_of` index `data`'s observation rows.
+pub fn target_examples<N: VelocityNet>(
+    teachers: &[N],
+    data: &TrainSet,
+    per_state: usize,
+    sampler: &SamplerConfig,
+    rng: &mut ChaCha8Rng,
+    plain: &Device,
+) -> TrainSet {
+    let d = data.d;
+    // Its examples reference `data`'s observation rows (it holds none of its own).
+    let mut extra = TrainSet::new(d, data.o, data.c);
+    for (k, teacher) in teachers.iter().enumerate() {
+        // Every example of task k, `per_state` times each.
+        let rows: Vec<usize> =
+            (0..data.len()).filter(|&i| data.task[i] == k).flat_map(|i| std::iter::repeat_n(i, per_state)).collect();
+        let chunk = if data.o == 0 { rows.len().max(1) } else { TARGET_CHUNK };
+        for part in rows.chunks(chunk) {
+            let x0: Vec<f32> = (0..part.len() * d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+            let obs = (data.o > 0).then(|| {
+                let flat: Vec<f32> = part.iter().flat_map(|&i| data.obs_row(data.obs_of[i]).to_vec()).collect();
+                Tensor::<2>::from_data(TensorData::new(flat, [part.len(), data.o]), plain)
+            });
+            let out = sample_flow(teacher, sampler, x0, d, teacher.encode(obs), plain, false);
+            for (j, &i) in part.iter().enumerate() {
+                let task_id = &data.task_id[i * data.c..(i + 1) * data.c];
+                extra.push_ref(k, &out.last[j * d..(j + 1) * d], data.obs_of[i], task_id);
+            }
+        }
+    }
+    extra
+}
+
+/// Everything a method's training run reads besides the data and the net.
+pub struct Run<'a, N> {
+    /// The task set's experts in task order (students), on the plain device.
+    pub teachers: &'a [N],
+    pub optim: &'a OptimConfig,
+    pub sampler: &'a SamplerConfig,
+    pub weights: &'a DimWeights,
+    pub log_every: usize,
+    pub plain: &'a Device,
+    /// The device the net was built on (autodiff).
+    pub autodiff: &'a Device,
+    /// Fixed validation batches: their mean CFM loss is logged with the training loss.
+    pub validation: &'a [Batch],
+}
+
+/// Fixed validation batches: `n` batches of `batch_size` drawn from `data` with `rng`.
+pub fn validation_batches(data: &TrainSet, n: usize, batch_size: usize, rng: &mut ChaCha8Rng, plain: &Device) -> Vec<Batch> {
+    if data.is_empty() {
+        return Vec::new();
+    }
+    let mut b = Batcher::new(data, batch_size.min(data.len()));
+    (0..n).map(|_| b.next(rng, plain)).collect()
+}
+
+fn mean_cfm<N: VelocityNet>(m: &N, batches: &[Batch], w: &DimWeights) -> Option<f64> {
+    if batches.is_empty() {
+        return None;
+    }
+    let total: f64 = batches.iter().map(|b| cfm_objective(m, b, w).into_scalar::<f32>() as f64).sum();
+    Some(total / batches.len() as f64)
+}
+
+/// Trains `net` (built on `run.autodiff` from the cell's init stream) by `method` on
+/// `data`. `init` continues the init stream (amalgamation's block), `train` draws the
+/// batches, `generate` the target samples. Training notes and the loss curve go to `log`.
+#[allow(clippy::too_many_arguments)] // the three seeded streams are distinct by design
+pub fn train_method<N: VelocityNet>(
+    method: &Method,
+    net: N,
+    mut data: TrainSet,
+    run: &Run<'_, N>,
+    init: &mut ChaCha8Rng,
+    train: &mut ChaCha8Rng,
+    generate: &mut ChaCha8Rng,
+    log: &mut Vec<String>,
+) -> Result<Trained<N>, TrainError> {
+    let (w, plain) = (run.weights, run.plain);
+    let line = |step: usize, loss: f64| format!("step {step:>6} loss {loss:.5}");
+    let val = |m: &N| mean_cfm(m, run.validation, w);
+    match method {
+        Method::Cfm => {
+            let mut lines = Vec::new();
+            let t = train_validated(
+                net,
+                run.optim,
+                &data,
+                train,
+                plain,
+                run.log_every,
+                |m: &N, b: &Batch| cfm_objective(m, b, w),
+                |s, l| lines.push(line(s, l)),
+                val,
+            );
+            log.extend(lines);
+            t
+        }
+        Method::Velocity { lambda } => {
+            let mut lines = Vec::new();
+            let t = train_validated(
+                net,
+                run.optim,
+                &data,
+                train,
+                plain,
+                run.log_every,
+                |m: &N, b: &Batch| velocity_objective(m, run.teachers, b, lambda, plain, w),
+                |s, l| lines.push(line(s, l)),
+                val,
+            );
+            log.extend(lines);
+            t
+        }
+        Method::Target { per_state } => {
+            let extra = target_examples(run.teachers, &data, *per_state, run.sampler, generate, plain);
+            log.push(format!(
+                "target distillation: {} expert samples added to {} examples",
+                extra.len(),
+                data.len()
+            ));
+            // The extra examples sit at the data's own observation rows.
+            for i in 0..extra.len() {
+                let (d, c) = (extra.d, extra.c);
+                data.push_ref(extra.task[i], &extra.action[i * d..(i + 1) * d], extra.obs_of[i], &extra.task_id[i * c..(i + 1) * c]);
+            }
+            let mut lines = Vec::new();
+            let t = train_validated(
+                net,
+                run.optim,
+                &data,
+                train,
+                plain,
+                run.log_every,
+                |m: &N, b: &Batch| cfm_objective(m, b, w),
+                |s, l| lines.push(line(s, l)),
+                val,
+            );
+            log.extend(lines);
+            t
+        }
+        Method::Amalgamation { weight, hidden, site } => {
+            let dims: Vec<usize> = run
+                .teachers
+                .iter()
+                .map(|t| match site {
+                    FeatureSite::Hidden => t.feature_dim(),
+                    FeatureSite::Condition => condition_width(t, &data, plain) - data.c,
+                })
+                .collect();
+            let student_dim = match site {
+                FeatureSite::Hidden => net.feature_dim(),
+                FeatureSite::Condition => condition_width(&net.valid(), &data, plain),
+            };
+            let block = CommonFeatureBlock::new(init, student_dim, &dims, *hidden, run.autodiff);
+            let student = AmalgamStudent { net, block };
+            let mut lines = Vec::new();
+            let t = train_validated(
+                student,
+                run.optim,
+                &data,
+                train,
+                plain,
+                run.log_every,
+                |m: &AmalgamStudent<N>, b: &Batch| amalgam_loss(m, run.teachers, b, *site, w).total(*weight),
+                |s, l| lines.push(line(s, l)),
+                |m: &AmalgamStudent<N>| val(&m.net),
+            )?;
+            log.extend(lines);
+            Ok(Trained { model: t.model.net, curve: t.curve, val_curve: t.val_curve })
+        }
+    }
+}
+
+/// The width of `net`'s condition vector on `data` (its encoding of one observation, then
+/// the task id), from a plain-device copy; `device` is the copy's.
+fn condition_width<N: VelocityNet>(net: &N, data: &TrainSet, device: &Device) -> usize {
+    let obs = (data.o > 0 && !data.is_empty())
+        .then(|| Tensor::<2>::from_data(TensorData::new(data.obs_row(data.obs_of[0]).to_vec(), [1, data.o]), device));
+    let enc = net.encode(obs).map_or(0, |e| e.dims()[1]);
+    enc + data.c
+}

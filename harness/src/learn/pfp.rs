@@ -1,0 +1,583 @@
+//! PointFlowMatch's policy network (Chisari et al. 2024), in burn: a PointNet encoder
+//! without T-nets and diffusion_policy's `ConditionalUnet1D` with FiLM, as the velocity field
+//! of conditional flow matching over a sequence of future poses.
+//!
+//! Layer order and widths follow `pfp/backbones/pointnet.py` (`PointNetBackbone`) and
+//! `diffusion_policy/model/diffusion/conditional_unet1d.py`; every width is a field of
+//! [`PfpConfig`], so profiles can size the net ([`PfpConfig::paper`] is PFP's).
+//!
+//! Shapes. An observation row is `obs_steps` blocks of `[cloud: points x 3, proprio: 10]`,
+//! flattened (`[B, S (3 N + 10)]`); [`VelocityNet::encode`] makes the condition
+//! `[B, S (F + 10)]` (per step the cloud feature, then the proprioception, as PFP). The flow
+//! variable is a pose sequence `[B, T x A]`, row-major over (time, action dimension); the
+//! U-Net sees it as `[B, A, T]`. Inputs are expected already centred (PFP subtracts a fixed
+//! point from every xyz and 0.5 from the gripper); that is the caller's.
+//!
+//! Checkpoints: [`checkpoint_bytes`] writes safetensors under PFP's PyTorch names
+//! (`obs_encoder.backbone.0.conv1.weight`, `diffusion_net.down_modules.0.0.blocks.0.block.0.weight`,
+//! ...) with PyTorch's layouts (Linear `[out, in]`, norms `weight`/`bias`), so a PyTorch
+//! user can load them into PFP's `FMPolicy` (`strict=False`: BatchNorm's
+//! `num_batches_tracked` is not written); [`load_checkpoint`] reads them back.
+
+use burn::module::{Module, Param};
+use burn::nn::conv::{Conv1d, ConvTranspose1d};
+use burn::nn::{BatchNorm, BatchNormConfig, GroupNorm, GroupNormConfig, Linear, PaddingConfig1d};
+use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::tensor::activation::{mish, relu};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::net::{NetError, VelocityNet, seeded_linear, sinusoidal_embedding};
+
+/// Widths and shapes of a PFP net.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PfpConfig {
+    /// Points per cloud `N`.
+    pub points: usize,
+    /// Observation steps `S` (PFP: 2).
+    pub obs_steps: usize,
+    /// Width of the proprioception (PFP: 10).
+    pub proprio_dim: usize,
+    /// Predicted poses `T` (PFP: 32; divisible by 4).
+    pub horizon: usize,
+    /// Width of a pose `A` (PFP: 10).
+    pub action_dim: usize,
+    /// PointNet's shared 1x1 convolutions (PFP: 64, 128, 1024).
+    pub pointnet: [usize; 3],
+    /// PointNet's head: Mish-Linear to `head[0]`, Mish-Linear to `head[1]` = the cloud
+    /// feature `F` (PFP: 512, 256).
+    pub head: [usize; 2],
+    /// The U-Net's down dims (PFP: 256, 512, 1024).
+    pub down_dims: Vec<usize>,
+    pub kernel: usize,
+    pub groups: usize,
+    /// Width of the sinusoidal time embedding (PFP: 256; its MLP is `d -> 4d -> d`).
+    pub time_dim: usize,
+    /// `t` is multiplied by this before the embedding (PFP: 20).
+    pub time_scale: f32,
+    /// Extra condition width after the encoding (a student's one-hot task id; 0 otherwise).
+    pub extra_cond: usize,
+}
+
+impl PfpConfig {
+    /// PointFlowMatch's own sizes (73.7 M parameters at 4096 points).
+    pub fn paper(points: usize) -> Self {
+        PfpConfig {
+            points,
+            obs_steps: 2,
+            proprio_dim: 10,
+            horizon: 32,
+            action_dim: 10,
+            pointnet: [64, 128, 1024],
+            head: [512, 256],
+            down_dims: vec![256, 512, 1024],
+            kernel: 5,
+            groups: 8,
+            time_dim: 256,
+            time_scale: 20.0,
+            extra_cond: 0,
+        }
+    }
+
+    /// Width of one observation row.
+    pub fn obs_width(&self) -> usize {
+        self.obs_steps * (3 * self.points + self.proprio_dim)
+    }
+    /// Width of the encoded observation.
+    pub fn encoded_width(&self) -> usize {
+        self.obs_steps * (self.head[1] + self.proprio_dim)
+    }
+    /// Width of the flow variable.
+    pub fn flow_width(&self) -> usize {
+        self.horizon * self.action_dim
+    }
+
+    /// A net with PyTorch's default initialisation (uniform in `+-1/sqrt(fan_in)` for conv
+    /// and linear weights and biases; norms at 1 and 0), drawn from `rng`.
+    pub fn init<R: Rng + ?Sized>(&self, rng: &mut R, device: &Device) -> PfpNet {
+        let [c1, c2, c3] = self.pointnet;
+        let obs_encoder = PointNet {
+            conv1: seeded_conv(rng, 3, c1, 1, 1, 0, device),
+            conv2: seeded_conv(rng, c1, c2, 1, 1, 0, device),
+            conv3: seeded_conv(rng, c2, c3, 1, 1, 0, device),
+            bn1: BatchNormConfig::new(c1).init(device),
+            bn2: BatchNormConfig::new(c2).init(device),
+            bn3: BatchNormConfig::new(c3).init(device),
+            fc1: seeded_linear(rng, c3, self.head[0], device),
+            fc2: seeded_linear(rng, self.head[0], self.head[1], device),
+        };
+        let cond_dim = self.time_dim + self.encoded_width() + self.extra_cond;
+        let (k, g) = (self.kernel, self.groups);
+        let mut all = vec![self.action_dim];
+        all.extend(&self.down_dims);
+        let in_out: Vec<(usize, usize)> = all.windows(2).map(|w| (w[0], w[1])).collect();
+        let res = |rng: &mut R, i: usize, o: usize| ResBlock::new(rng, i, o, cond_dim, k, g, device);
+        let down_modules = in_out
+            .iter()
+            .enumerate()
+            .map(|(i, &(di, dout))| DownStage {
+                res1: res(rng, di, dout),
+                res2: res(rng, dout, dout),
+                down: (i + 1 < in_out.len()).then(|| Resample { conv: seeded_conv(rng, dout, dout, 3, 2, 1, device) }),
+            })
+            .collect();
+        let mid = *all.last().expect("down dims");
+        let mid_modules = vec![res(rng, mid, mid), res(rng, mid, mid)];
+        // diffusion_policy: `for ind, (dim_in, dim_out) in enumerate(reversed(in_out[1:]))`,
+        // each stage upsampling (its `is_last` never holds for 3 stages).
+        let up_modules = in_out[1..]
+            .iter()
+            .rev()
+            .enumerate()
+            .map(|(ind, &(di, dout))| UpStage {
+                res1: res(rng, dout * 2, di),
+                res2: res(rng, di, di),
+                up: (ind < in_out.len() - 1).then(|| UpResample { conv: seeded_conv_transpose(rng, di, device) }),
+            })
+            .collect();
+        let start = self.down_dims[0];
+        let diffusion_net = Unet {
+            time_fc1: seeded_linear(rng, self.time_dim, self.time_dim * 4, device),
+            time_fc2: seeded_linear(rng, self.time_dim * 4, self.time_dim, device),
+            down_modules,
+            mid_modules,
+            up_modules,
+            final_block: ConvBlock::new(rng, start, start, k, g, device),
+            final_out: seeded_conv(rng, start, self.action_dim, 1, 1, 0, device),
+        };
+        PfpNet { obs_encoder, diffusion_net, cfg: self.clone() }
+    }
+}
+
+fn uniform<R: Rng + ?Sized>(rng: &mut R, n: usize, fan_in: usize) -> Vec<f32> {
+    let bound = 1.0 / (fan_in as f32).sqrt();
+    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+}
+
+fn seeded_conv<R: Rng + ?Sized>(
+    rng: &mut R,
+    c_in: usize,
+    c_out: usize,
+    kernel: usize,
+    stride: usize,
+    pad: usize,
+    device: &Device,
+) -> Conv1d {
+    let fan_in = c_in * kernel;
+    let w = uniform(rng, c_out * c_in * kernel, fan_in);
+    let b = uniform(rng, c_out, fan_in);
+    Conv1d {
+        weight: Param::from_tensor(Tensor::from_data(TensorData::new(w, [c_out, c_in, kernel]), device)),
+        bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(b, [c_out]), device))),
+        stride,
+        kernel_size: kernel,
+        dilation: 1,
+        groups: 1,
+        padding: PaddingConfig1d::Explicit(pad, pad),
+    }
+}
+
+/// diffusion_policy's `Upsample1d`: `ConvTranspose1d(dim, dim, 4, 2, 1)`.
+fn seeded_conv_transpose<R: Rng + ?Sized>(rng: &mut R, dim: usize, device: &Device) -> ConvTranspose1d {
+    // PyTorch's fan-in of a transposed conv's weight `[in, out, k]` is `out * k`.
+    let fan_in = dim * 4;
+    let w = uniform(rng, dim * dim * 4, fan_in);
+    let b = uniform(rng, dim, fan_in);
+    ConvTranspose1d {
+        weight: Param::from_tensor(Tensor::from_data(TensorData::new(w, [dim, dim, 4]), device)),
+        bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(b, [dim]), device))),
+        stride: 2,
+        kernel_size: 4,
+        dilation: 1,
+        groups: 1,
+        padding: 1,
+        padding_out: 0,
+        channels: [dim, dim],
+    }
+}
+
+/// PointNet without T-nets (`PointNetfeat` + Mish-Linear-Mish-Linear).
+#[derive(Module, Debug)]
+pub struct PointNet {
+    conv1: Conv1d,
+    conv2: Conv1d,
+    conv3: Conv1d,
+    bn1: BatchNorm,
+    bn2: BatchNorm,
+    bn3: BatchNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl PointNet {
+    /// `[M, 3, N]` clouds -> `[M, F]` features.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<2> {
+        let x = relu(self.bn1.forward(self.conv1.forward(x)));
+        let x = relu(self.bn2.forward(self.conv2.forward(x)));
+        let x = self.bn3.forward(self.conv3.forward(x));
+        let x: Tensor<2> = x.max_dim(2).squeeze_dim(2);
+        self.fc2.forward(mish(self.fc1.forward(mish(x))))
+    }
+}
+
+/// `Conv1dBlock`: Conv1d (same padding) -> GroupNorm -> Mish.
+#[derive(Module, Debug)]
+pub struct ConvBlock {
+    block0: Conv1d,
+    block1: GroupNorm,
+}
+
+impl ConvBlock {
+    fn new<R: Rng + ?Sized>(rng: &mut R, c_in: usize, c_out: usize, k: usize, g: usize, device: &Device) -> Self {
+        ConvBlock {
+            block0: seeded_conv(rng, c_in, c_out, k, 1, k / 2, device),
+            block1: GroupNormConfig::new(g, c_out).init(device),
+        }
+    }
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        mish(self.block1.forward(self.block0.forward(x)))
+    }
+}
+
+/// `ConditionalResidualBlock1D` with `cond_predict_scale`: FiLM scale and bias from the
+/// global condition between its two conv blocks, and a 1x1 residual conv when the widths
+/// differ.
+#[derive(Module, Debug)]
+pub struct ResBlock {
+    blocks: Vec<ConvBlock>,
+    cond_encoder: Linear,
+    residual_conv: Option<Conv1d>,
+    #[module(skip)]
+    out_channels: usize,
+}
+
+impl ResBlock {
+    fn new<R: Rng + ?Sized>(
+        rng: &mut R,
+        c_in: usize,
+        c_out: usize,
+        cond_dim: usize,
+        k: usize,
+        g: usize,
+        device: &Device,
+    ) -> Self {
+        ResBlock {
+            blocks: vec![ConvBlock::new(rng, c_in, c_out, k, g, device), ConvBlock::new(rng, c_out, c_out, k, g, device)],
+            cond_encoder: seeded_linear(rng, cond_dim, 2 * c_out, device),
+            residual_conv: (c_in != c_out).then(|| seeded_conv(rng, c_in, c_out, 1, 1, 0, device)),
+            out_channels: c_out,
+        }
+    }
+
+    /// `x` `[B, C_in, L]`, `cond` `[B, cond_dim]` (already through nothing: the Mish is here).
+    fn forward(&self, x: Tensor<3>, cond: &Tensor<2>) -> Tensor<3> {
+        let out = self.blocks[0].forward(x.clone());
+        let [b, _] = cond.dims();
+        let embed = self.cond_encoder.forward(mish(cond.clone())).reshape([b, 2, self.out_channels, 1]);
+        let scale: Tensor<3> = embed.clone().narrow(1, 0, 1).squeeze_dim(1);
+        let bias: Tensor<3> = embed.narrow(1, 1, 1).squeeze_dim(1);
+        let out = self.blocks[1].forward(out * scale + bias);
+        let res = match &self.residual_conv {
+            Some(c) => c.forward(x),
+            None => x,
+        };
+        out + res
+    }
+}
+
+/// `Downsample1d`: `Conv1d(dim, dim, 3, 2, 1)`.
+#[derive(Module, Debug)]
+pub struct Resample {
+    conv: Conv1d,
+}
+
+/// `Upsample1d`: `ConvTranspose1d(dim, dim, 4, 2, 1)`.
+#[derive(Module, Debug)]
+pub struct UpResample {
+    conv: ConvTranspose1d,
+}
+
+#[derive(Module, Debug)]
+pub struct DownStage {
+    res1: ResBlock,
+    res2: ResBlock,
+    down: Option<Resample>,
+}
+
+#[derive(Module, Debug)]
+pub struct UpStage {
+    res1: ResBlock,
+    res2: ResBlock,
+    up: Option<UpResample>,
+}
+
+/// diffusion_policy's `ConditionalUnet1D` (global condition only).
+#[derive(Module, Debug)]
+pub struct Unet {
+    time_fc1: Linear,
+    time_fc2: Linear,
+    down_modules: Vec<DownStage>,
+    mid_modules: Vec<ResBlock>,
+    up_modules: Vec<UpStage>,
+    final_block: ConvBlock,
+    final_out: Conv1d,
+}
+
+impl Unet {
+    /// `x` `[B, A, T]`, `temb` the sinusoidal embedding `[B, time_dim]`, `cond` `[B, C]`:
+    /// the velocity `[B, A, T]` and the features after the final conv block, averaged over
+    /// time (`[B, down_dims[0]]`).
+    fn forward(&self, x: Tensor<3>, temb: Tensor<2>, cond: Option<Tensor<2>>) -> (Tensor<3>, Tensor<2>) {
+        let t = self.time_fc2.forward(mish(self.time_fc1.forward(temb)));
+        let global = match cond {
+            Some(c) => Tensor::cat(vec![t, c], 1),
+            None => t,
+        };
+        let mut x = x;
+        let mut h = Vec::new();
+        for stage in &self.down_modules {
+            x = stage.res1.forward(x, &global);
+            x = stage.res2.forward(x, &global);
+            h.push(x.clone());
+            if let Some(d) = &stage.down {
+                x = d.conv.forward(x);
+            }
+        }
+        for m in &self.mid_modules {
+            x = m.forward(x, &global);
+        }
+        for stage in &self.up_modules {
+            let skip = h.pop().expect("a skip per up stage");
+            x = Tensor::cat(vec![x, skip], 1);
+            x = stage.res1.forward(x, &global);
+            x = stage.res2.forward(x, &global);
+            if let Some(u) = &stage.up {
+                x = u.conv.forward(x);
+            }
+        }
+        let feats = self.final_block.forward(x);
+        let pooled: Tensor<2> = feats.clone().mean_dim(2).squeeze_dim(2);
+        (self.final_out.forward(feats), pooled)
+    }
+}
+
+/// PointFlowMatch's policy: the observation encoder and the velocity U-Net.
+#[derive(Module, Debug)]
+pub struct PfpNet {
+    obs_encoder: PointNet,
+    diffusion_net: Unet,
+    #[module(skip)]
+    cfg: PfpConfig,
+}
+
+impl PfpNet {
+    pub fn config(&self) -> &PfpConfig {
+        &self.cfg
+    }
+
+    /// The encoder's condition for observation rows `[B, S (3 N + 10)]`: `[B, S (F + 10)]`.
+    pub fn encode_obs(&self, obs: Tensor<2>) -> Tensor<2> {
+        let c = &self.cfg;
+        let [b, _] = obs.dims();
+        let per = 3 * c.points + c.proprio_dim;
+        let steps = obs.reshape([b * c.obs_steps, per]);
+        let cloud = steps.clone().narrow(1, 0, 3 * c.points).reshape([b * c.obs_steps, c.points, 3]);
+        let proprio = steps.narrow(1, 3 * c.points, c.proprio_dim);
+        let feat = self.obs_encoder.forward(cloud.swap_dims(1, 2));
+        Tensor::cat(vec![feat, proprio], 1).reshape([b, c.obs_steps * (c.head[1] + c.proprio_dim)])
+    }
+}
+
+impl VelocityNet for PfpNet {
+    fn encode(&self, obs: Option<Tensor<2>>) -> Option<Tensor<2>> {
+        obs.map(|o| self.encode_obs(o))
+    }
+
+    fn velocity_features(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> (Tensor<2>, Tensor<2>) {
+        let c = &self.cfg;
+        let [b, _] = z.dims();
+        let x = z.reshape([b, c.horizon, c.action_dim]).swap_dims(1, 2);
+        let temb = sinusoidal_embedding(t, c.time_dim, c.time_scale);
+        let (v, feats) = self.diffusion_net.forward(x, temb, cond);
+        (v.swap_dims(1, 2).reshape([b, c.horizon * c.action_dim]), feats)
+    }
+
+    fn feature_dim(&self) -> usize {
+        self.cfg.down_dims[0]
+    }
+}
+
+/// Burn's module paths -> PFP's PyTorch names (applied in order on save; their inverses on
+/// load).
+const TO_TORCH: &[(&str, &str)] = &[
+    (r"^obs_encoder\.(conv|bn)", "obs_encoder.backbone.0.$1"),
+    (r"^obs_encoder\.fc1\.", "obs_encoder.backbone.2."),
+    (r"^obs_encoder\.fc2\.", "obs_encoder.backbone.4."),
+    (r"^diffusion_net\.time_fc1\.", "diffusion_net.diffusion_step_encoder.1."),
+    (r"^diffusion_net\.time_fc2\.", "diffusion_net.diffusion_step_encoder.3."),
+    (r"\.res1\.", ".0."),
+    (r"\.res2\.", ".1."),
+    (r"\.(down|up)\.conv\.", ".2.conv."),
+    (r"\.block0\.", ".block.0."),
+    (r"\.block1\.", ".block.1."),
+    (r"\.cond_encoder\.", ".cond_encoder.1."),
+    (r"^diffusion_net\.final_block\.", "diffusion_net.final_conv.0."),
+    (r"^diffusion_net\.final_out\.", "diffusion_net.final_conv.1."),
+];
+
+/// The reverse of [`TO_TORCH`], for loading.
+const FROM_TORCH: &[(&str, &str)] = &[
+    (r"^obs_encoder\.backbone\.0\.", "obs_encoder."),
+    (r"^obs_encoder\.backbone\.2\.", "obs_encoder.fc1."),
+    (r"^obs_encoder\.backbone\.4\.", "obs_encoder.fc2."),
+    (r"^diffusion_net\.diffusion_step_encoder\.1\.", "diffusion_net.time_fc1."),
+    (r"^diffusion_net\.diffusion_step_encoder\.3\.", "diffusion_net.time_fc2."),
+    (r"^diffusion_net\.final_conv\.0\.", "diffusion_net.final_block."),
+    (r"^diffusion_net\.final_conv\.1\.", "diffusion_net.final_out."),
+    (r"\.block\.0\.", ".block0."),
+    (r"\.block\.1\.", ".block1."),
+    (r"\.cond_encoder\.1\.", ".cond_encoder."),
+    (r"(down_modules\.\d+)\.2\.conv\.", "$1.down.conv."),
+    (r"(up_modules\.\d+)\.2\.conv\.", "$1.up.conv."),
+    (r"((?:down|up)_modules\.\d+)\.0\.", "$1.res1."),
+    (r"((?:down|up)_modules\.\d+)\.1\.", "$1.res2."),
+];
+
+/// Module paths burn saves that PyTorch's state dict does not have (BatchNorm's training
+/// flag).
+fn keep_for_torch(path: &str, _container: &str) -> bool {
+    !path.ends_with(".training")
+}
+
+/// A PFP net's weights as safetensors under PFP's PyTorch names and layouts.
+pub fn checkpoint_bytes(net: &PfpNet) -> Result<Vec<u8>, NetError> {
+    let mut store =
+        SafetensorsStore::from_bytes(None).with_predicate(keep_for_torch).with_to_adapter(BurnToPyTorchAdapter);
+    for (from, to) in TO_TORCH {
+        store = store.with_key_remapping(*from, *to);
+    }
+    net.save_into(&mut store).map_err(|e| NetError::Save(e.to_string()))?;
+    store.get_bytes().map_err(|e| NetError::Save(e.to_string()))
+}
+
+/// Restores a net of `cfg` from [`checkpoint_bytes`]; every tensor must be there.
+pub fn load_checkpoint(cfg: &PfpConfig, bytes: &[u8], device: &Device) -> Result<PfpNet, NetError> {
+    let mut net = cfg.init(&mut rand_chacha::ChaCha8Rng::seed_from_u64(0), device);
+    let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec()))
+        .with_predicate(keep_for_torch)
+        .with_from_adapter(PyTorchToBurnAdapter);
+    for (from, to) in FROM_TORCH {
+        store = store.with_key_remapping(*from, *to);
+    }
+    let applied = net.load_from(&mut store).map_err(|e| NetError::Load(e.to_string()))?;
+    let missing: Vec<_> = applied.missing.iter().filter(|(p, _)| !p.ends_with(".training")).collect();
+    if !applied.errors.is_empty() || !missing.is_empty() || !applied.unused.is_empty() {
+        return Err(NetError::Mismatch(format!(
+            "errors {:?}, missing {missing:?}, unused {:?}",
+            applied.errors, applied.unused
+        )));
+    }
+    Ok(net)
+}
+
+use rand::SeedableRng;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_chacha::ChaCha8Rng;
+
+    /// A small net: 16 points, widths 8-16-32, feature 16, U-Net [16, 32, 64], 4 groups.
+    pub fn tiny() -> PfpConfig {
+        PfpConfig {
+            points: 16,
+            pointnet: [8, 16, 32],
+            head: [32, 16],
+            down_dims: vec![16, 32, 64],
+            groups: 4,
+            time_dim: 16,
+            ..PfpConfig::paper(16)
+        }
+    }
+
+    fn rows(n: usize, w: usize, seed: u64, device: &Device) -> Tensor<2> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..n * w).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_data(TensorData::new(v, [n, w]), device)
+    }
+
+    fn values(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn shapes_and_film_dependence() {
+        let dev = Device::flex();
+        let cfg = tiny();
+        let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(1), &dev);
+        let obs = rows(3, cfg.obs_width(), 2, &dev);
+        let cond = net.encode(Some(obs)).unwrap();
+        assert_eq!(cond.dims(), [3, cfg.encoded_width()]);
+        let z = rows(3, cfg.flow_width(), 3, &dev);
+        let t = Tensor::<2>::full([3, 1], 0.3, &dev);
+        let (v, h) = net.velocity_features(z.clone(), t.clone(), Some(cond.clone()));
+        assert_eq!(v.dims(), [3, 320]);
+        assert_eq!(h.dims(), [3, 16]);
+        // Another condition, another velocity (FiLM reads it); another t too.
+        let other = net.encode(Some(rows(3, cfg.obs_width(), 4, &dev))).unwrap();
+        let a = values(v);
+        assert_ne!(a, values(net.velocity(z.clone(), t.clone(), Some(other))));
+        assert_ne!(a, values(net.velocity(z.clone(), t.mul_scalar(2.0), Some(cond.clone()))));
+        // Rows do not mix (inference: BatchNorm on running statistics).
+        let first = values(net.velocity(z.narrow(0, 0, 1), Tensor::full([1, 1], 0.3, &dev), Some(cond.narrow(0, 0, 1))));
+        for (x, y) in first.iter().zip(&a[..320]) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn checkpoints_carry_pfp_names_and_load_back() {
+        let dev = Device::flex();
+        let cfg = tiny();
+        let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(5), &dev);
+        let bytes = checkpoint_bytes(&net).unwrap();
+        let names = safetensors_names(&bytes);
+        for want in [
+            "obs_encoder.backbone.0.conv1.weight",
+            "obs_encoder.backbone.0.bn3.running_var",
+            "obs_encoder.backbone.0.bn1.weight",
+            "obs_encoder.backbone.2.weight",
+            "obs_encoder.backbone.4.bias",
+            "diffusion_net.diffusion_step_encoder.1.weight",
+            "diffusion_net.diffusion_step_encoder.3.weight",
+            "diffusion_net.down_modules.0.0.blocks.0.block.0.weight",
+            "diffusion_net.down_modules.0.0.blocks.1.block.1.bias",
+            "diffusion_net.down_modules.0.0.cond_encoder.1.weight",
+            "diffusion_net.down_modules.0.0.residual_conv.weight",
+            "diffusion_net.down_modules.1.2.conv.weight",
+            "diffusion_net.mid_modules.1.blocks.1.block.0.bias",
+            "diffusion_net.up_modules.0.0.residual_conv.weight",
+            "diffusion_net.up_modules.1.2.conv.weight",
+            "diffusion_net.final_conv.0.block.0.weight",
+            "diffusion_net.final_conv.1.weight",
+        ] {
+            assert!(names.iter().any(|n| n == want), "{want} missing from {names:?}");
+        }
+        assert!(!names.iter().any(|n| n.contains("down_modules.2.2")), "the last down stage keeps its length");
+        assert!(!names.iter().any(|n| n.contains("gamma") || n.contains("training")), "{names:?}");
+        let back = load_checkpoint(&cfg, &bytes, &dev).unwrap();
+        let obs = rows(2, cfg.obs_width(), 2, &dev);
+        let z = rows(2, cfg.flow_width(), 3, &dev);
+        let t = Tensor::<2>::full([2, 1], 0.7, &dev);
+        let run = |n: &PfpNet| values(n.velocity(z.clone(), t.clone(), n.encode(Some(obs.clone()))));
+        assert_eq!(run(&net), run(&back));
+    }
+
+    /// Tensor names of a safetensors file (its JSON header).
+    pub fn safetensors_names(bytes: &[u8]) -> Vec<String> {
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+        header.as_object().unwrap().keys().filter(|k| *k != "__metadata__").cloned().collect()
+    }
+}

@@ -1,0 +1,490 @@
+//! The Panda suite's model cells: PointFlowMatch policies trained on demo cells by every
+//! method of [`crate::learn::methods`], and evaluated in the suite's lock-step evaluator.
+//!
+//! Data (PFP's `RobotDatasetPcd` with `subs_factor` = `stride`): at every step `c` of a demo
+//! but its last, a window of `obs_steps` observations at `c - (S - 1 - j) stride` (clamped
+//! at the start: PFP's padding repeats the first frame) and `horizon` target poses at
+//! `c + (i + 1) stride` (clamped at the end: the last frame repeated). A target pose is the
+//! action the expert commanded at that step (PFP predicts its robot state; here the
+//! commanded pose, which the evaluator's execution rule then replays step for step). xyz of
+//! clouds, proprioception and poses are centred on [`CENTER`] and the gripper shifted by
+//! -0.5 (PFP's normalisation, not scaled).
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use tasks::sim::{Action, CloudConfig};
+use tasks::suite::eval::{EvalConfig, evaluate};
+use tasks::suite::obs::Observation;
+use tasks::suite::policy::{Policy, Query, proprio_pose};
+use tasks::suite::{self, Episode};
+
+use super::files::{DemoRows, read_demos};
+use crate::core::archive::{ColumnData, Columns, TrainedModel};
+use crate::core::plan::{Cell, Job};
+use crate::core::settings::Settings;
+use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
+use crate::learn::amalgam::FeatureSite;
+use crate::learn::loss::DimWeights;
+use crate::learn::methods::{Method, Run, train_method, validation_batches};
+use crate::learn::net::NetError;
+use crate::learn::pfp::{PfpConfig, PfpNet, checkpoint_bytes, load_checkpoint};
+use crate::learn::sampler::SamplerConfig;
+use crate::learn::train::{TrainSet, Trained};
+use crate::learn::{sample_flow, seeded};
+
+/// The point every xyz is centred on (PFP: `norm_pcd_center`, [0.4, 0, 1.4] in RLBench's
+/// frame; here the middle of the workspace in front of the robot, the table top at z = 0).
+pub const CENTER: [f32; 3] = [0.5, 0.0, 0.2];
+
+/// Validation batches whose mean CFM loss is logged beside the training loss.
+pub const VALIDATION_BATCHES: usize = 4;
+
+/// A Panda action has PFP's 10 dimensions.
+const A: usize = 10;
+
+/// PFP's loss weights (`xyz` 10, `rot6d` 10, `grip` 1 on the means of their dimensions),
+/// as weights of the mean over the flattened pose sequence: each xyz dimension weighs
+/// 10 x 10 / 3, each rot6d one 10 x 10 / 6, the gripper 10 x 1, so the mean over 10
+/// dimensions equals PFP's `10 mse_xyz + 10 mse_rot6d + mse_grip`.
+pub fn pfp_weights(horizon: usize) -> DimWeights {
+    let mut per = vec![100.0 / 3.0; 3];
+    per.extend([100.0 / 6.0; 6]);
+    per.push(10.0);
+    DimWeights::PerDim((0..horizon).flat_map(|_| per.iter().copied()).collect())
+}
+
+/// The network of a model cell: the profile's widths (a student's U-Net `student_scale`
+/// times wider), the demo clouds' points, and `extra_cond` (a student's task id).
+pub fn net_config(s: &Settings, student: bool, extra_cond: usize) -> PfpConfig {
+    let scale = if student { s.count("student_scale") } else { 1 };
+    let w = s.count("unet_width") * scale;
+    let c1 = s.count("pointnet_width");
+    let f = s.count("feature_dim");
+    PfpConfig {
+        points: s.count("cloud_points"),
+        obs_steps: s.count("obs_steps"),
+        proprio_dim: 10,
+        horizon: s.count("horizon"),
+        action_dim: A,
+        pointnet: [c1, 2 * c1, s.count("pointnet_out")],
+        head: [2 * f, f],
+        down_dims: vec![w, 2 * w, 4 * w],
+        kernel: 5,
+        groups: s.count("groups"),
+        time_dim: s.count("time_dim"),
+        time_scale: s.number("time_scale") as f32,
+        extra_cond,
+    }
+}
+
+fn center_xyz(v: &mut [f32]) {
+    for p in v.chunks_exact_mut(3) {
+        for (x, c) in p.iter_mut().zip(CENTER) {
+            *x -= c;
+        }
+    }
+}
+
+/// A proprioception or pose vector, normalised.
+pub fn normalize_pose(p: &[f32; 10]) -> [f32; 10] {
+    let mut v = *p;
+    center_xyz(&mut v[..3]);
+    v[9] -= 0.5;
+    v
+}
+
+/// One observation row: per step the centred cloud, then the normalised proprioception.
+pub fn obs_row<'a>(steps: impl Iterator<Item = (&'a [f32], &'a [f32; 10])>) -> Vec<f32> {
+    let mut row = Vec::new();
+    for (cloud, proprio) in steps {
+        let start = row.len();
+        row.extend_from_slice(cloud);
+        center_xyz(&mut row[start..]);
+        row.extend_from_slice(&normalize_pose(proprio));
+    }
+    row
+}
+
+/// The shape of a window.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WindowShape {
+    pub obs_steps: usize,
+    pub horizon: usize,
+    pub stride: usize,
+}
+
+impl WindowShape {
+    pub fn of(s: &Settings) -> Self {
+        WindowShape { obs_steps: s.count("obs_steps"), horizon: s.count("horizon"), stride: s.count("stride") }
+    }
+    /// The frames a window at current step `c` of an `len`-step demo observes and predicts.
+    pub fn frames(&self, c: usize, len: usize) -> (Vec<usize>, Vec<usize>) {
+        let obs = (0..self.obs_steps).map(|j| c.saturating_sub((self.obs_steps - 1 - j) * self.stride)).collect();
+        let pred = (0..self.horizon).map(|i| (c + (i + 1) * self.stride).min(len - 1)).collect();
+        (obs, pred)
+    }
+}
+
+/// Adds every window of `demo` to `set` as task `task` with `task_id`.
+pub fn add_windows(set: &mut TrainSet, task: usize, demo: &DemoRows, shape: WindowShape, task_id: &[f32]) {
+    let len = demo.action.len();
+    for c in 0..len.saturating_sub(1) {
+        let (obs, pred) = shape.frames(c, len);
+        let row = obs_row(obs.iter().map(|&f| (demo.cloud[f].as_slice(), &demo.proprio[f])));
+        let target: Vec<f32> = pred.iter().flat_map(|&f| normalize_pose(&demo.action[f])).collect();
+        let r = set.add_obs(&row);
+        set.push_ref(task, &target, r, task_id);
+    }
+}
+
+/// One-hot row of task `k` of `n`, or empty when the model is not given the task id.
+fn task_row(given: bool, k: usize, n: usize) -> Vec<f32> {
+    if !given {
+        return Vec::new();
+    }
+    let mut r = vec![0.0; n];
+    r[k] = 1.0;
+    r
+}
+
+/// Whether the cell's model is given the task id, and its width.
+fn conditioning(cell: &Cell) -> (bool, usize) {
+    let given = !cell.is_expert() && cell.full_settings.choice("condition") == "task_id";
+    (given, if given { cell.tasks.len() } else { 0 })
+}
+
+/// A learned PFP policy in the evaluator: each query's history becomes an observation row;
+/// the rows of a batch are encoded and integrated at once. The noise of a query is drawn
+/// from its episode's seed and step, so an episode's trajectory does not depend on the
+/// batch it ran in.
+pub struct Learned<'a> {
+    pub net: &'a PfpNet,
+    pub sampler: SamplerConfig,
+    /// The task id appended to the encoding (students given it), one-hot.
+    pub task_id: Vec<f32>,
+    pub device: Device,
+    pub name: String,
+    seeds: Vec<u64>,
+}
+
+impl<'a> Learned<'a> {
+    pub fn new(net: &'a PfpNet, sampler: SamplerConfig, task_id: Vec<f32>, device: Device, name: String) -> Self {
+        Learned { net, sampler, task_id, device, name, seeds: Vec::new() }
+    }
+}
+
+/// The noise stream of a query: a function of the episode's seed and step alone.
+pub fn query_rng(episode_seed: u64, step: usize) -> ChaCha8Rng {
+    seeded(episode_seed, &format!("policy/noise/{step}"))
+}
+
+impl Policy for Learned<'_> {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn reset(&mut self, slot: usize, episode: &Episode) -> Result<(), tasks::sim::SimError> {
+        if self.seeds.len() <= slot {
+            self.seeds.resize(slot + 1, 0);
+        }
+        // The seed only (for the noise); a learned policy reads nothing else of the state.
+        self.seeds[slot] = episode.seed;
+        Ok(())
+    }
+    fn act(&mut self, queries: &[Query<'_>]) -> Vec<Vec<Action>> {
+        let cfg = self.net.config();
+        let (n, d) = (queries.len(), cfg.flow_width());
+        let mut rows = Vec::with_capacity(n * cfg.obs_width());
+        let mut x0 = Vec::with_capacity(n * d);
+        for q in queries {
+            let h: &[Observation] = q.history;
+            let start = h.len().saturating_sub(cfg.obs_steps);
+            let steps = &h[start..];
+            rows.extend(obs_row(steps.iter().map(|o| (flatten(&o.cloud), &o.proprio))));
+            let mut rng = query_rng(self.seeds[q.slot], q.step);
+            x0.extend((0..d).map(|_| rng.sample::<f32, _>(StandardNormal)));
+        }
+        let obs = Tensor::<2>::from_data(TensorData::new(rows, [n, cfg.obs_width()]), &self.device);
+        let mut cond = self.net.encode_obs(obs);
+        if !self.task_id.is_empty() {
+            let ids: Vec<f32> = (0..n).flat_map(|_| self.task_id.iter().copied()).collect();
+            let ids = Tensor::<2>::from_data(TensorData::new(ids, [n, self.task_id.len()]), &self.device);
+            cond = Tensor::cat(vec![cond, ids], 1);
+        }
+        let out = sample_flow(self.net, &self.sampler, x0, d, Some(cond), &self.device, false);
+        queries
+            .iter()
+            .enumerate()
+            .map(|(i, q)| {
+                let here = proprio_pose(&q.history[q.history.len() - 1].proprio);
+                out.last[i * d..(i + 1) * d]
+                    .chunks_exact(A)
+                    .map(|p| {
+                        let mut v: Vec<f64> = p.iter().map(|&x| x as f64).collect();
+                        for (x, c) in v.iter_mut().zip(CENTER) {
+                            *x += c as f64;
+                        }
+                        v[9] += 0.5;
+                        Action::from_slice(&v, &here)
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+}
+
+fn flatten(cloud: &[[f32; 3]]) -> &[f32] {
+    cloud.as_flattened()
+}
+
+/// The evaluator's settings for a PFP policy of these settings: `obs_steps` observations a
+/// query, the first pose of each answer executed (PFP), each in `stride` control steps.
+pub fn eval_config(s: &Settings) -> EvalConfig {
+    EvalConfig {
+        obs_horizon: s.count("obs_steps"),
+        action_horizon: s.count("action_horizon"),
+        pose_steps: s.count("stride"),
+        cloud: CloudConfig {
+            points: s.count("cloud_points"),
+            resolution: s.count("camera_resolution"),
+            ..Default::default()
+        },
+        record: false,
+    }
+}
+
+/// One model on one task: `eval_episodes` episodes from the evaluation seed stream
+/// `eval_seed`, in one lock-step batch.
+pub fn evaluate_on(
+    net: &PfpNet,
+    s: &Settings,
+    task: &'static dyn suite::Task,
+    task_id: Vec<f32>,
+    name: String,
+    device: &Device,
+) -> Result<Vec<suite::eval::EpisodeRecord>, CellError> {
+    let seed = s.count("eval_seed") as u64;
+    let episodes: Vec<(u64, u64)> =
+        (0..s.count("eval_episodes") as u64).map(|i| (i, suite::eval_seed(seed, i))).collect();
+    let mut policy = Learned::new(net, s.sampler(), task_id, device.clone(), name);
+    let runs = evaluate(task, &episodes, &mut policy, &eval_config(s)).map_err(|e| CellError::Other(e.to_string()))?;
+    Ok(runs.into_iter().map(|r| r.record).collect())
+}
+
+/// The demos of each of the cell's tasks, from its data dependencies, in task order.
+fn demos_of(cx: &CellContext<'_>) -> Result<Vec<Vec<DemoRows>>, CellError> {
+    let mut by_task: BTreeMap<&str, &crate::core::archive::CellDir> = BTreeMap::new();
+    for (c, d) in cx.deps.cells.iter().zip(&cx.deps.dirs) {
+        if let Job::Data { task, .. } = &c.job {
+            by_task.insert(task.as_str(), d);
+        }
+    }
+    cx.cell
+        .tasks
+        .iter()
+        .map(|t| {
+            let dir = by_task
+                .get(t.name.as_str())
+                .ok_or_else(|| CellError::Other(format!("no demo cell for task {}", t.name)))?;
+            Ok(read_demos(&dir.0)?)
+        })
+        .collect()
+}
+
+/// The experts of a student, in the order of its tasks.
+fn experts_of(cx: &CellContext<'_>, cfg: &PfpConfig, device: &Device) -> Result<Vec<PfpNet>, CellError> {
+    let mut by_task: BTreeMap<&str, &crate::core::archive::CellDir> = BTreeMap::new();
+    for (c, d) in cx.deps.cells.iter().zip(&cx.deps.dirs) {
+        if let Job::Expert { task } = &c.job {
+            by_task.insert(task.as_str(), d);
+        }
+    }
+    if by_task.is_empty() {
+        return Ok(Vec::new()); // experts and naive students train on data alone
+    }
+    cx.cell
+        .tasks
+        .iter()
+        .map(|t| {
+            let dir = by_task
+                .get(t.name.as_str())
+                .ok_or_else(|| CellError::Other(format!("no expert for task {}", t.name)))?;
+            Ok(load_checkpoint(cfg, &dir.read_checkpoint()?, device)?)
+        })
+        .collect()
+}
+
+/// Loss curves as rows of `panda_curves`.
+fn curve_rows(curve: &[(usize, f64)], val: &[(usize, f64)]) -> Columns {
+    let rows: Vec<(&str, usize, f64)> =
+        curve.iter().map(|&(s, l)| ("train", s, l)).chain(val.iter().map(|&(s, l)| ("validation", s, l))).collect();
+    Columns::default()
+        .with("split", ColumnData::Str(rows.iter().map(|r| Some(r.0.to_string())).collect()))
+        .with("step", ColumnData::U64(rows.iter().map(|r| Some(r.1 as u64)).collect()))
+        .with("loss", ColumnData::F64(rows.iter().map(|r| Some(r.2)).collect()))
+}
+
+/// Runs one model cell: trains it (or reloads the weights trained for its training id) and
+/// evaluates it on each of its tasks.
+pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
+    let cell = cx.cell;
+    let s = &cell.full_settings;
+    let plain = cx.compute.plain();
+    let (given, k_id) = conditioning(cell);
+    let cfg = net_config(s, !cell.is_expert(), k_id);
+    let mut log = Vec::new();
+    let (net, trained) = match &cx.reuse {
+        Some(m) => {
+            log.push(format!("weights reused from training {} (trained in {:.1} s)", cell.train_id, m.train_seconds));
+            (load_checkpoint(&cfg, &m.checkpoint, plain)?, m.clone())
+        }
+        None => {
+            let started = Instant::now();
+            let t = train_model(cx, &cfg, given, &mut log)?;
+            let checkpoint = checkpoint_bytes(&t.model)?;
+            let seconds = started.elapsed().as_secs_f64();
+            log.push(format!("trained in {seconds:.1} s"));
+            let trained =
+                TrainedModel { checkpoint, curve: t.curve, val_curve: t.val_curve, train_seconds: seconds };
+            (t.model, trained)
+        }
+    };
+    let started = Instant::now();
+    let mut metrics = Vec::new();
+    let mut ep = Episodes::default();
+    for (k, t) in cell.tasks.iter().enumerate() {
+        let task = suite::find(&t.name).map_err(CellError::Other)?;
+        let records = evaluate_on(&net, s, task, task_row(given, k, cell.tasks.len()), cell.job.label(), plain)?;
+        let wins = records.iter().filter(|r| r.success).count();
+        log.push(format!("{}: {wins}/{} episodes succeeded", t.name, records.len()));
+        metrics.push(Metric {
+            task: Some(t.name.clone()),
+            metric: "success_rate".into(),
+            value: wins as f64 / records.len().max(1) as f64,
+            n: records.len() as u64,
+        });
+        ep.add(&records);
+    }
+    let eval_seconds = started.elapsed().as_secs_f64();
+    log.push(format!("evaluated in {eval_seconds:.1} s"));
+    let mut tables = BTreeMap::new();
+    tables.insert("episodes".to_string(), ep.columns());
+    tables.insert("panda_curves".to_string(), curve_rows(&trained.curve, &trained.val_curve));
+    Ok(CellOutput {
+        metrics,
+        tables,
+        train_seconds: trained.train_seconds,
+        trained: Some(trained),
+        eval_seconds,
+        log,
+    })
+}
+
+/// Per-episode rows of `episodes`.
+#[derive(Default)]
+struct Episodes {
+    task: Vec<Option<String>>,
+    episode: Vec<Option<u64>>,
+    seed: Vec<Option<u64>>,
+    success: Vec<Option<bool>>,
+    steps: Vec<Option<u64>>,
+    seconds: Vec<Option<f64>>,
+}
+
+impl Episodes {
+    fn add(&mut self, records: &[suite::eval::EpisodeRecord]) {
+        for r in records {
+            self.task.push(Some(r.task.clone()));
+            self.episode.push(Some(r.index));
+            self.seed.push(Some(r.seed));
+            self.success.push(Some(r.success));
+            self.steps.push(Some(r.steps as u64));
+            self.seconds.push(Some(r.seconds));
+        }
+    }
+    fn columns(self) -> Columns {
+        Columns::default()
+            .with("task", ColumnData::Str(self.task))
+            .with("episode", ColumnData::U64(self.episode))
+            .with("episode_seed", ColumnData::U64(self.seed))
+            .with("success", ColumnData::Bool(self.success))
+            .with("steps", ColumnData::U64(self.steps))
+            .with("seconds", ColumnData::F64(self.seconds))
+    }
+}
+
+/// Trains the cell's method on its demos.
+fn train_model(cx: &CellContext<'_>, cfg: &PfpConfig, given: bool, log: &mut Vec<String>) -> Result<Trained<PfpNet>, CellError> {
+    let cell = cx.cell;
+    let s = &cell.full_settings;
+    let plain = cx.compute.plain();
+    let ad = cx.compute.autodiff();
+    let seed = cell.seed.ok_or_else(|| CellError::Other("a panda model needs a training seed".into()))?;
+    let shape = WindowShape::of(s);
+    let demos = demos_of(cx)?;
+    let k = cell.tasks.len();
+    let (mut data, mut val) = (TrainSet::new(cfg.flow_width(), cfg.obs_width(), cfg.extra_cond), TrainSet::new(cfg.flow_width(), cfg.obs_width(), cfg.extra_cond));
+    for (i, task_demos) in demos.iter().enumerate() {
+        let id = task_row(given, i, k);
+        for d in task_demos {
+            if d.cloud.first().is_some_and(|c| c.len() != 3 * cfg.points) {
+                return Err(CellError::Other(format!(
+                    "{}: demo clouds have {} points, the net expects {}",
+                    cell.tasks[i].name,
+                    d.cloud[0].len() / 3,
+                    cfg.points
+                )));
+            }
+            add_windows(if d.validation { &mut val } else { &mut data }, i, d, shape, &id);
+        }
+    }
+    log.push(format!("{} training windows, {} validation windows", data.len(), val.len()));
+    let expert_cfg = PfpConfig { extra_cond: 0, ..net_config(s, false, 0) };
+    let teachers = experts_of(cx, &expert_cfg, plain)?;
+    let mut optim = s.optim();
+    let epochs = s.count("epochs");
+    if epochs > 0 {
+        optim.steps = (epochs * data.len()).div_ceil(optim.batch_size).max(1);
+        log.push(format!("{epochs} epochs of {} windows at batch {}: {} steps", data.len(), optim.batch_size, optim.steps));
+    }
+    let sampler = s.sampler();
+    let weights = pfp_weights(cfg.horizon);
+    let label = cell.job.label();
+    let mut init = seeded(seed, &format!("init/{label}"));
+    let mut train = seeded(seed, &format!("train/{label}"));
+    let mut generate = seeded(seed, "target/noise");
+    let validation = validation_batches(&val, VALIDATION_BATCHES, optim.batch_size, &mut seeded(seed, "validation"), plain);
+    let method = match &cell.job {
+        Job::Data { .. } => return Err(CellError::Other("not a model cell".into())),
+        Job::Expert { .. } | Job::Naive => Method::Cfm,
+        Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
+        Job::Target => Method::Target { per_state: s.count("target_samples_per_state") },
+        Job::Amalgamation => Method::Amalgamation {
+            weight: s.number("ka_weight"),
+            hidden: s.count("ka_hidden"),
+            site: FeatureSite::Condition,
+        },
+    };
+    let run = Run {
+        teachers: &teachers,
+        optim: &optim,
+        sampler: &sampler,
+        weights: &weights,
+        log_every: (optim.steps / 50).max(1),
+        plain,
+        autodiff: &ad,
+        validation: &validation,
+    };
+    let net = cfg.init(&mut init, &ad);
+    Ok(train_method(&method, net, data, &run, &mut init, &mut train, &mut generate, log)?)
+}
+
+/// Rebuilds a net from a checkpoint for these settings (an expert's: no task id).
+pub fn load_expert(s: &Settings, bytes: &[u8], device: &Device) -> Result<PfpNet, NetError> {
+    load_checkpoint(&net_config(s, false, 0), bytes, device)
+}
+
