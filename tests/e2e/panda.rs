@@ -203,3 +203,83 @@ fn panda_demo_cells_run_at_most_jobs_at_once() {
     });
     assert!((1..=2).contains(&most), "{most} cells were in flight at once with --jobs 2");
 }
+
+/// The spec as written: every method on 2 tasks at the smoke profile.
+const EVERY_METHOD: &str = "{name: x, suite: panda, profile: smoke, task_sets: [[close_door, open_box]], methods: [expert, naive, amalgamation, target, velocity], lambda: [0.5], seeds: [0]}\n";
+
+/// Demos -> experts -> students -> evaluation on 2 tasks: one episode row per evaluation
+/// episode, success rates equal to their episodes' mean, the students' experts shared, and
+/// a rerun that recomputes nothing.
+#[test]
+fn panda_smoke_sweep_runs_every_method_end_to_end() {
+    use harness::core::report::frame::{floats, strs, uints};
+    let sb = Sandbox::new();
+    sb.write("x.yaml", EVERY_METHOD);
+    let p = sb.run(&["plan", "x.yaml", "--json"]);
+    assert_eq!(p.status.code(), Some(0), "{}", stderr(&p));
+    let plan: serde_json::Value = serde_json::from_str(&stdout(&p)).unwrap();
+    let cells = plan["cells"].as_array().unwrap();
+    let of = |m: &str| cells.iter().filter(|c| c["method"] == m).collect::<Vec<_>>();
+    let experts = of("expert");
+    assert_eq!(experts.len(), 2, "each expert once");
+    let expert_ids: std::collections::BTreeSet<&str> = experts.iter().map(|c| c["id"].as_str().unwrap()).collect();
+    for m in ["amalgamation", "target", "velocity"] {
+        let s = of(m);
+        assert_eq!(s.len(), 1, "{m}");
+        let deps: std::collections::BTreeSet<&str> =
+            s[0]["deps"].as_array().unwrap().iter().filter_map(|d| d.as_str()).filter(|d| expert_ids.contains(d)).collect();
+        assert_eq!(deps, expert_ids, "{m} distils from the two shared experts");
+    }
+    assert!(of("naive")[0]["deps"].as_array().unwrap().iter().all(|d| !expert_ids.contains(d.as_str().unwrap())));
+    let a = sb.run(&["run", "x.yaml", "--out", "a"]);
+    assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
+    let archive = harness::core::archive::Archive::new(sb.path("a"));
+    let eps = archive.read_table("episodes").unwrap();
+    // Experts: 1 task x 2 episodes each; students: 2 tasks x 2 episodes each.
+    assert_eq!(eps.height(), 2 * 2 + 4 * 2 * 2);
+    let ecell = strs(&eps, "cell").unwrap();
+    let etask = strs(&eps, "task").unwrap();
+    let seeds = uints(&eps, "episode_seed").unwrap();
+    let success: Vec<Option<bool>> = eps.column("success").unwrap().bool().unwrap().iter().collect();
+    assert!(success.iter().all(Option::is_some));
+    for c in ["method", "steps", "seconds"] {
+        assert!(eps.column(c).is_ok(), "episodes has {c}");
+    }
+    // The same evaluation episodes for every model of a task.
+    let seeds_of = |task: &str, cell: &str| -> Vec<u64> {
+        (0..eps.height())
+            .filter(|&i| etask[i].as_deref() == Some(task) && ecell[i].as_deref() == Some(cell))
+            .map(|i| seeds[i].unwrap())
+            .collect()
+    };
+    let metrics = archive.read_table("metrics").unwrap();
+    let (mcell, mtask, mname) =
+        (strs(&metrics, "cell").unwrap(), strs(&metrics, "task").unwrap(), strs(&metrics, "metric").unwrap());
+    let value = floats(&metrics, "value").unwrap();
+    let mut rates = 0;
+    let mut seen_seeds: std::collections::BTreeMap<String, Vec<u64>> = Default::default();
+    for i in 0..metrics.height() {
+        if mname[i].as_deref() != Some("success_rate") {
+            continue;
+        }
+        rates += 1;
+        let (cell, task) = (mcell[i].clone().unwrap(), mtask[i].clone().unwrap());
+        let rows: Vec<bool> = (0..eps.height())
+            .filter(|&j| ecell[j].as_deref() == Some(&*cell) && etask[j].as_deref() == Some(&*task))
+            .map(|j| success[j].unwrap())
+            .collect();
+        assert_eq!(rows.len(), 2, "{cell} {task}");
+        let mean = rows.iter().filter(|&&s| s).count() as f64 / rows.len() as f64;
+        assert_eq!(value[i], Some(mean), "{cell} {task}");
+        let s = seeds_of(&task, &cell);
+        let first = seen_seeds.entry(task.clone()).or_insert_with(|| s.clone());
+        assert_eq!(*first, s, "{task}: every model meets the same episodes");
+    }
+    assert_eq!(rates, 2 + 4 * 2, "a success rate per (model, task)");
+    let curves = archive.read_table("panda_curves").unwrap();
+    let split = strs(&curves, "split").unwrap();
+    assert!(split.iter().any(|s| s.as_deref() == Some("validation")), "validation loss is logged");
+    let again = sb.run(&["run", "x.yaml", "--out", "a"]);
+    assert_eq!(again.status.code(), Some(0), "{}", stderr(&again));
+    assert!(stderr(&again).contains("8 of 8 cells already finished"), "{}", stderr(&again));
+}

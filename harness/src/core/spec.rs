@@ -325,7 +325,8 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
             }
             methods.push(name);
         }
-    } else if !offered.is_empty() {
+    } else if !offered.is_empty() && suite.data().is_none() {
+        // (A suite with data cells plans just those when no method is named.)
         return Err(ctx.top(format!("missing `methods`; expected a list of {}", offered.join(", "))));
     }
     // lambdas

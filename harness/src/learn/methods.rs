@@ -246,3 +246,139 @@ fn condition_width<N: VelocityNet>(net: &N, data: &TrainSet, device: &Device) ->
     let enc = net.encode(obs).map_or(0, |e| e.dims()[1]);
     enc + data.c
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::pfp::PfpNet;
+    use crate::learn::pfp::tests::tiny;
+    use crate::learn::sampler::{Solver, TimeGrid};
+    use rand::SeedableRng;
+
+    fn values(t: Tensor<2>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().unwrap()
+    }
+
+    /// Two tasks' examples with PFP-shaped observations; rows of task 1 have other clouds.
+    fn data(c: usize) -> TrainSet {
+        let cfg = tiny();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut set = TrainSet::new(cfg.flow_width(), cfg.obs_width(), c);
+        for i in 0..10 {
+            let k = i % 2;
+            let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-1.0..1.0) + k as f32).collect();
+            let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let id: Vec<f32> = (0..c).map(|j| (j == k) as u8 as f32).collect();
+            set.push(k, &act, &obs, &id);
+        }
+        set
+    }
+
+    fn net(seed: u64, extra: usize) -> PfpNet {
+        crate::learn::pfp::PfpConfig { extra_cond: extra, ..tiny() }.init(&mut ChaCha8Rng::seed_from_u64(seed), &Device::flex())
+    }
+
+    fn batch(set: &TrainSet) -> Batch {
+        Batcher::new(set, set.len()).next(&mut ChaCha8Rng::seed_from_u64(3), &Device::flex())
+    }
+
+    /// Eq. 6 by its ends on the PFP net: with lambda = 1 a student equal to both experts pays
+    /// nothing; with lambda = 0 it is Eq. 4; each row's teacher is its own task's expert.
+    #[test]
+    fn velocity_distillation_routes_each_row_to_its_expert() {
+        let dev = Device::flex();
+        let set = data(0);
+        let b = batch(&set);
+        let w = DimWeights::Uniform;
+        let student = net(1, 0);
+        let same = [student.clone(), student.clone()];
+        let at = |teachers: &[PfpNet], l: f64| {
+            velocity_objective(&student, teachers, &b, &LambdaSchedule::Constant { value: l }, &dev, &w).into_scalar::<f32>()
+        };
+        assert!(at(&same, 1.0).abs() < 1e-9);
+        let cfm = cfm_objective(&student, &b, &w).into_scalar::<f32>();
+        assert!((at(&same, 0.0) - cfm).abs() < 1e-5 * cfm);
+        // Two different experts: the distillation term is the error to each row's own.
+        let experts = [net(2, 0), net(3, 0)];
+        let v = values(student.velocity(b.zt.clone(), b.t.clone(), b.condition(&student)));
+        let mut want = 0.0f64;
+        for &(k, start, len) in &b.segments {
+            let obs = Batch::rows(b.obs.as_ref().unwrap(), start, len);
+            let e = &experts[k];
+            let vt = values(e.velocity(Batch::rows(&b.zt, start, len), Batch::rows(&b.t, start, len), e.encode(Some(obs))));
+            let d = set.d;
+            for (r, row) in vt.chunks(d).enumerate() {
+                let s = &v[(start + r) * d..(start + r + 1) * d];
+                want += row.iter().zip(s).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>() / d as f64;
+            }
+        }
+        want /= b.segments.iter().map(|s| s.2).sum::<usize>() as f64;
+        let got = at(&experts, 1.0) as f64;
+        assert!((got - want).abs() < 1e-4 * want, "{got} vs {want}");
+        let swapped = [experts[1].clone(), experts[0].clone()];
+        assert!((at(&swapped, 1.0) as f64 - want).abs() > 1e-3 * want, "routing ignored the task");
+    }
+
+    /// Eq. 7 on the PFP net: each example gets `per_state` samples of its own task's expert at
+    /// its own observation (and task id), sharing the observation row.
+    #[test]
+    fn target_samples_come_from_each_examples_expert() {
+        let dev = Device::flex();
+        let set = data(2);
+        let experts = [net(2, 0), net(3, 0)];
+        let sampler = SamplerConfig { solver: Solver::Euler, grid: TimeGrid::Exp, steps: 2 };
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let extra = target_examples(&experts, &set, 2, &sampler, &mut rng, &dev);
+        assert_eq!(extra.len(), 2 * set.len());
+        assert!(extra.obs.is_empty(), "no observation is copied");
+        // Redo the first sample of task 1 by hand: the same noise order (task 0's first).
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let d = set.d;
+        let n0 = 2 * set.task.iter().filter(|&&k| k == 0).count();
+        let skip: Vec<f32> = (0..n0 * d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+        assert_eq!(skip.len(), n0 * d);
+        let x0: Vec<f32> = (0..d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+        let i = set.task.iter().position(|&k| k == 1).unwrap();
+        let obs = Tensor::<2>::from_data(TensorData::new(set.obs_row(set.obs_of[i]).to_vec(), [1, set.o]), &dev);
+        let want = sample_flow(&experts[1], &sampler, x0, d, experts[1].encode(Some(obs)), &dev, false).last;
+        let j = extra.task.iter().position(|&k| k == 1).unwrap();
+        assert_eq!(extra.obs_of[j], set.obs_of[i]);
+        assert_eq!(&extra.task_id[j * 2..j * 2 + 2], &[0.0, 1.0]);
+        let got = &extra.action[j * d..(j + 1) * d];
+        let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{worst}");
+    }
+
+    /// Amalgamation on the condition vector of PFP nets, with the task id given: the output
+    /// term is the distillation error to each row's expert; the other terms are finite.
+    #[test]
+    fn amalgamation_on_the_condition_of_pfp_nets() {
+        let dev = Device::flex();
+        let set = data(2);
+        let b = batch(&set);
+        let experts = [net(2, 0), net(3, 0)];
+        let student_net = net(4, 2);
+        let cw = condition_width(&student_net, &set, &dev);
+        assert_eq!(cw, tiny().encoded_width() + 2);
+        let ew = condition_width(&experts[0], &set, &dev) - set.c;
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let student = AmalgamStudent {
+            net: student_net.clone(),
+            block: CommonFeatureBlock::new(&mut rng, cw, &[ew, ew], 8, &dev),
+        };
+        let l = amalgam_loss(&student, &experts, &b, FeatureSite::Condition, &DimWeights::Uniform);
+        let velo = velocity_objective(
+            &student_net,
+            &experts,
+            &b,
+            &LambdaSchedule::Constant { value: 1.0 },
+            &dev,
+            &DimWeights::Uniform,
+        );
+        let (o, v) = (l.output.into_scalar::<f32>(), velo.into_scalar::<f32>());
+        assert!((o - v).abs() < 1e-5 * v, "{o} vs {v}");
+        for x in [l.mmd.into_scalar::<f32>(), l.recon.into_scalar::<f32>()] {
+            assert!(x.is_finite() && x >= 0.0);
+        }
+    }
+}

@@ -484,7 +484,7 @@ pub fn load_checkpoint(cfg: &PfpConfig, bytes: &[u8], device: &Device) -> Result
 use rand::SeedableRng;
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand_chacha::ChaCha8Rng;
 
@@ -572,6 +572,73 @@ mod tests {
         let t = Tensor::<2>::full([2, 1], 0.7, &dev);
         let run = |n: &PfpNet| values(n.velocity(z.clone(), t.clone(), n.encode(Some(obs.clone()))));
         assert_eq!(run(&net), run(&back));
+    }
+
+    /// The NumPy reference forward (`scripts/pfp_reference.py`, PFP's modules written out in
+    /// NumPy) reads the checkpoint under its PyTorch names and gives the same velocity to
+    /// 1e-4. Needs the interpreter `./flowdistill test` makes (`FLOWDISTILL_PYTHON`).
+    #[test]
+    fn numpy_reference_forward_matches() {
+        let python = std::env::var("FLOWDISTILL_PYTHON").unwrap_or_else(|_| {
+            let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../.cache/py/bin/python");
+            assert!(std::path::Path::new(p).exists(), "no NumPy venv: run the tests with `./flowdistill test` (it makes .cache/py)");
+            p.to_string()
+        });
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/pfp_reference.py");
+        let dev = Device::flex();
+        // Non-trivial BatchNorm statistics and odd widths: a 2-stage U-Net, 5 groups.
+        let cfg = PfpConfig {
+            points: 24,
+            pointnet: [8, 16, 40],
+            head: [24, 12],
+            down_dims: vec![10, 20],
+            groups: 5,
+            time_dim: 12,
+            horizon: 8,
+            ..PfpConfig::paper(24)
+        };
+        let mut net = cfg.init(&mut ChaCha8Rng::seed_from_u64(8), &dev);
+        // One training-mode pass on the autodiff device moves the running statistics.
+        {
+            let ad = dev.clone().autodiff();
+            let trained = net.clone().fork(&ad);
+            let _ = trained.encode(Some(rows(6, cfg.obs_width(), 11, &ad).mul_scalar(3.0)));
+            net = trained.valid();
+        }
+        let b = 3;
+        let obs = rows(b, cfg.obs_width(), 12, &dev);
+        let z = rows(b, cfg.flow_width(), 13, &dev);
+        let tv = vec![0.05f32, 0.5, 0.93];
+        let t = Tensor::<2>::from_data(TensorData::new(tv.clone(), [b, 1]), &dev);
+        let want = values(net.velocity(z.clone(), t, net.encode(Some(obs.clone()))));
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("m.safetensors"), checkpoint_bytes(&net).unwrap()).unwrap();
+        let config = serde_json::json!({
+            "batch": b, "points": cfg.points, "obs_steps": cfg.obs_steps, "proprio_dim": cfg.proprio_dim,
+            "horizon": cfg.horizon, "action_dim": cfg.action_dim, "time_dim": cfg.time_dim,
+            "time_scale": cfg.time_scale, "groups": cfg.groups, "kernel": cfg.kernel,
+        });
+        std::fs::write(dir.path().join("c.json"), config.to_string()).unwrap();
+        let mut input: Vec<f32> = values(obs);
+        input.extend(values(z));
+        input.extend(&tv);
+        let bytes: Vec<u8> = input.iter().flat_map(|x| x.to_le_bytes()).collect();
+        std::fs::write(dir.path().join("in.bin"), bytes).unwrap();
+        let out = std::process::Command::new(&python)
+            .arg(script)
+            .args(["m.safetensors", "c.json", "in.bin", "out.bin"].map(|f| dir.path().join(f)))
+            .output()
+            .unwrap_or_else(|e| panic!("cannot run {python}: {e}"));
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let got: Vec<f32> = std::fs::read(dir.path().join("out.bin"))
+            .unwrap()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        assert_eq!(got.len(), want.len());
+        let worst = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "NumPy and burn differ by {worst}");
+        assert!(want.iter().any(|v| v.abs() > 1e-2), "a degenerate output proves nothing");
     }
 
     /// Tensor names of a safetensors file (its JSON header).

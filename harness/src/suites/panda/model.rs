@@ -488,3 +488,71 @@ pub fn load_expert(s: &Settings, bytes: &[u8], device: &Device) -> Result<PfpNet
     load_checkpoint(&net_config(s, false, 0), bytes, device)
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::pfp::tests::tiny;
+    use crate::learn::sampler::{Solver, TimeGrid};
+    use rand::SeedableRng;
+
+    #[test]
+    fn windows_follow_pfp_padding() {
+        let w = WindowShape { obs_steps: 2, horizon: 4, stride: 3 };
+        // First step: the first frame repeated; predictions 3 steps apart.
+        assert_eq!(w.frames(0, 20), (vec![0, 0], vec![3, 6, 9, 12]));
+        assert_eq!(w.frames(4, 20), (vec![1, 4], vec![7, 10, 13, 16]));
+        // Near the end the last frame repeats.
+        assert_eq!(w.frames(15, 20), (vec![12, 15], vec![18, 19, 19, 19]));
+        // Every step but the last is a window's current step.
+        let demo = DemoRows {
+            seed: 1,
+            validation: false,
+            proprio: vec![[0.5; 10]; 6],
+            action: (0..6).map(|i| [i as f32; 10]).collect(),
+            cloud: vec![vec![0.5, 0.0, 0.2]; 6],
+        };
+        let mut set = TrainSet::new(40, 2 * (3 + 10), 0);
+        add_windows(&mut set, 0, &demo, w, &[]);
+        assert_eq!(set.len(), 5);
+        // Centred: the cloud's point at CENTER is 0; the gripper shifted by -0.5.
+        assert!(set.obs_row(0)[..3].iter().all(|&x| x.abs() < 1e-6));
+        assert_eq!(set.obs_row(0)[12], 0.0);
+        // The target of the first window starts at frame 3's action, centred.
+        assert!((set.action[0] - (3.0 - CENTER[0])).abs() < 1e-6);
+        assert!((set.action[9] - 2.5).abs() < 1e-6);
+    }
+
+    /// The learned policy gives the same trajectories in one lock-step batch as one episode at
+    /// a time: each query's noise is its episode's, and the net's rows do not mix.
+    #[test]
+    fn learned_policy_lock_step_equals_one_at_a_time() {
+        let dev = Device::flex();
+        let cfg = PfpConfig { points: 64, ..tiny() };
+        let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(3), &dev);
+        let sampler = SamplerConfig { solver: Solver::Euler, grid: TimeGrid::Exp, steps: 2 };
+        let task = suite::find("open_box").unwrap();
+        let ecfg = EvalConfig {
+            obs_horizon: 2,
+            action_horizon: 1,
+            pose_steps: 3,
+            cloud: CloudConfig { points: 64, resolution: 24, ..Default::default() },
+            record: true,
+        };
+        let eps: Vec<(u64, u64)> = (0..3).map(|i| (i, suite::eval_seed(5, i))).collect();
+        let mut p = Learned::new(&net, sampler.clone(), Vec::new(), dev.clone(), "t".into());
+        let together = evaluate(task, &eps, &mut p, &ecfg).unwrap();
+        for (i, e) in eps.iter().enumerate() {
+            let mut p = Learned::new(&net, sampler.clone(), Vec::new(), dev.clone(), "t".into());
+            let alone = evaluate(task, &[*e], &mut p, &ecfg).unwrap().remove(0);
+            assert_eq!(alone.record.steps, together[i].record.steps);
+            assert_eq!(alone.record.success, together[i].record.success);
+            let acts = |r: &suite::eval::EpisodeRun| r.trace.iter().map(|(_, a)| a.to_array()).collect::<Vec<_>>();
+            assert_eq!(acts(&alone), acts(&together[i]), "episode {i}");
+            assert!(alone.trace.len() > 10);
+        }
+        // The policy moves the arm (an untrained net's poses are not the start pose).
+        let a = &together[0].trace;
+        assert_ne!(a[0].1.to_array(), a[a.len() - 1].1.to_array());
+    }
+}
