@@ -313,7 +313,8 @@ fn task_lists_are_checked_alike_in_every_suite() {
         check_rejected(&case("unknown key"), &format!("{base}taskz: []\n"), next, "taskz");
     }
     // The panda's own: a task it does not have, a task defined instead of named, a method
-    // it does not train yet, a setting out of range, training seeds with nothing to train.
+    // without seeds, a lambda without velocity, settings out of range, training seeds with
+    // nothing to train, a profile it does not have.
     let p = SUITES[1].head;
     check_rejected(
         "panda: unknown task",
@@ -327,12 +328,20 @@ fn task_lists_are_checked_alike_in_every_suite() {
         4,
         "a panda task is named",
     );
+    check_rejected("panda: a method without seeds", &format!("{p}methods: [naive]\n"), 1, "missing `seeds`");
     check_rejected(
-        "panda: a method",
-        &format!("{p}methods: [naive]\n"),
-        3,
-        "does not run on the panda suite",
+        "panda: a lambda without velocity",
+        &format!("{p}methods: [naive]\nseeds: [0]\nlambda: [0.5]\n"),
+        5,
+        "`velocity` is not among the methods",
     );
+    check_rejected(
+        "panda: a zero-wide U-Net",
+        &format!("{p}methods: [expert]\nseeds: [0]\nsettings:\n  unet_width: 0\n"),
+        6,
+        "`unet_width` must be an integer from 1 to 8192, got 0",
+    );
+    check_rejected("panda: unknown profile", &format!("{p}profile: default\n"), 3, "expected one of `paper`, `cpu`, `smoke`");
     check_rejected(
         "panda: demos 0",
         &format!("{p}settings:\n  demos: 0\n"),

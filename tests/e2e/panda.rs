@@ -222,15 +222,23 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     let of = |m: &str| cells.iter().filter(|c| c["method"] == m).collect::<Vec<_>>();
     let experts = of("expert");
     assert_eq!(experts.len(), 2, "each expert once");
-    let expert_ids: std::collections::BTreeSet<&str> = experts.iter().map(|c| c["id"].as_str().unwrap()).collect();
+    let expert_ids: std::collections::BTreeSet<&str> =
+        experts.iter().map(|c| c["id"].as_str().unwrap()).collect();
     for m in ["amalgamation", "target", "velocity"] {
         let s = of(m);
         assert_eq!(s.len(), 1, "{m}");
-        let deps: std::collections::BTreeSet<&str> =
-            s[0]["deps"].as_array().unwrap().iter().filter_map(|d| d.as_str()).filter(|d| expert_ids.contains(d)).collect();
+        let deps: std::collections::BTreeSet<&str> = s[0]["deps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|d| d.as_str())
+            .filter(|d| expert_ids.contains(d))
+            .collect();
         assert_eq!(deps, expert_ids, "{m} distils from the two shared experts");
     }
-    assert!(of("naive")[0]["deps"].as_array().unwrap().iter().all(|d| !expert_ids.contains(d.as_str().unwrap())));
+    assert!(
+        of("naive")[0]["deps"].as_array().unwrap().iter().all(|d| !expert_ids.contains(d.as_str().unwrap()))
+    );
     let a = sb.run(&["run", "x.yaml", "--out", "a"]);
     assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
     let archive = harness::core::archive::Archive::new(sb.path("a"));

@@ -259,7 +259,8 @@ impl Settings {
     pub fn of_profile(table: Table, profile: &Profile) -> Self {
         let mut s = Self::profile(table, profile.smoke);
         for (name, value) in profile.set {
-            let def = table.def(name).unwrap_or_else(|| panic!("profile {}: {name} is not a row", profile.name));
+            let def =
+                table.def(name).unwrap_or_else(|| panic!("profile {}: {name} is not a row", profile.name));
             s.set(def.name, *value);
         }
         s

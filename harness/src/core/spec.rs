@@ -614,8 +614,10 @@ mod tests {
 
     #[test]
     fn suites_keep_their_settings_apart() {
-        let e = err("name: x\nsuite: panda\nsettings:\n  lr: 3\n");
-        assert!(e.message.contains("unknown setting `lr` for the panda suite"), "{e}");
+        let e = err("name: x\nsuite: panda\nsettings:\n  hidden: 3\n");
+        assert!(e.message.contains("unknown setting `hidden` for the panda suite"), "{e}");
+        let e = err("name: x\nsuite: panda\nprofile: default\n");
+        assert!(e.message.contains("expected one of `paper`, `cpu`, `smoke`"), "{e}");
         let e = err("name: x\nmethods: [naive]\nseeds: [0]\nsettings:\n  demos: 3\n");
         assert!(e.message.contains("unknown setting `demos` for the toy suite"), "{e}");
     }

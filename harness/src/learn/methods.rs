@@ -77,13 +77,16 @@ pub fn target_examples<N: VelocityNet>(
     let mut extra = TrainSet::new(d, data.o, data.c);
     for (k, teacher) in teachers.iter().enumerate() {
         // Every example of task k, `per_state` times each.
-        let rows: Vec<usize> =
-            (0..data.len()).filter(|&i| data.task[i] == k).flat_map(|i| std::iter::repeat_n(i, per_state)).collect();
+        let rows: Vec<usize> = (0..data.len())
+            .filter(|&i| data.task[i] == k)
+            .flat_map(|i| std::iter::repeat_n(i, per_state))
+            .collect();
         let chunk = if data.o == 0 { rows.len().max(1) } else { TARGET_CHUNK };
         for part in rows.chunks(chunk) {
             let x0: Vec<f32> = (0..part.len() * d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
             let obs = (data.o > 0).then(|| {
-                let flat: Vec<f32> = part.iter().flat_map(|&i| data.obs_row(data.obs_of[i]).to_vec()).collect();
+                let flat: Vec<f32> =
+                    part.iter().flat_map(|&i| data.obs_row(data.obs_of[i]).to_vec()).collect();
                 Tensor::<2>::from_data(TensorData::new(flat, [part.len(), data.o]), plain)
             });
             let out = sample_flow(teacher, sampler, x0, d, teacher.encode(obs), plain, false);
@@ -112,7 +115,13 @@ pub struct Run<'a, N> {
 }
 
 /// Fixed validation batches: `n` batches of `batch_size` drawn from `data` with `rng`.
-pub fn validation_batches(data: &TrainSet, n: usize, batch_size: usize, rng: &mut ChaCha8Rng, plain: &Device) -> Vec<Batch> {
+pub fn validation_batches(
+    data: &TrainSet,
+    n: usize,
+    batch_size: usize,
+    rng: &mut ChaCha8Rng,
+    plain: &Device,
+) -> Vec<Batch> {
     if data.is_empty() {
         return Vec::new();
     }
@@ -188,7 +197,12 @@ pub fn train_method<N: VelocityNet>(
             // The extra examples sit at the data's own observation rows.
             for i in 0..extra.len() {
                 let (d, c) = (extra.d, extra.c);
-                data.push_ref(extra.task[i], &extra.action[i * d..(i + 1) * d], extra.obs_of[i], &extra.task_id[i * c..(i + 1) * c]);
+                data.push_ref(
+                    extra.task[i],
+                    &extra.action[i * d..(i + 1) * d],
+                    extra.obs_of[i],
+                    &extra.task_id[i * c..(i + 1) * c],
+                );
             }
             let mut lines = Vec::new();
             let t = train_validated(
@@ -241,8 +255,9 @@ pub fn train_method<N: VelocityNet>(
 /// The width of `net`'s condition vector on `data` (its encoding of one observation, then
 /// the task id), from a plain-device copy; `device` is the copy's.
 fn condition_width<N: VelocityNet>(net: &N, data: &TrainSet, device: &Device) -> usize {
-    let obs = (data.o > 0 && !data.is_empty())
-        .then(|| Tensor::<2>::from_data(TensorData::new(data.obs_row(data.obs_of[0]).to_vec(), [1, data.o]), device));
+    let obs = (data.o > 0 && !data.is_empty()).then(|| {
+        Tensor::<2>::from_data(TensorData::new(data.obs_row(data.obs_of[0]).to_vec(), [1, data.o]), device)
+    });
     let enc = net.encode(obs).map_or(0, |e| e.dims()[1]);
     enc + data.c
 }
@@ -266,7 +281,8 @@ mod tests {
         let mut set = TrainSet::new(cfg.flow_width(), cfg.obs_width(), c);
         for i in 0..10 {
             let k = i % 2;
-            let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-1.0..1.0) + k as f32).collect();
+            let obs: Vec<f32> =
+                (0..cfg.obs_width()).map(|_| rng.random_range(-1.0..1.0) + k as f32).collect();
             let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-1.0..1.0)).collect();
             let id: Vec<f32> = (0..c).map(|j| (j == k) as u8 as f32).collect();
             set.push(k, &act, &obs, &id);
@@ -275,7 +291,8 @@ mod tests {
     }
 
     fn net(seed: u64, extra: usize) -> PfpNet {
-        crate::learn::pfp::PfpConfig { extra_cond: extra, ..tiny() }.init(&mut ChaCha8Rng::seed_from_u64(seed), &Device::flex())
+        crate::learn::pfp::PfpConfig { extra_cond: extra, ..tiny() }
+            .init(&mut ChaCha8Rng::seed_from_u64(seed), &Device::flex())
     }
 
     fn batch(set: &TrainSet) -> Batch {
@@ -293,7 +310,8 @@ mod tests {
         let student = net(1, 0);
         let same = [student.clone(), student.clone()];
         let at = |teachers: &[PfpNet], l: f64| {
-            velocity_objective(&student, teachers, &b, &LambdaSchedule::Constant { value: l }, &dev, &w).into_scalar::<f32>()
+            velocity_objective(&student, teachers, &b, &LambdaSchedule::Constant { value: l }, &dev, &w)
+                .into_scalar::<f32>()
         };
         assert!(at(&same, 1.0).abs() < 1e-9);
         let cfm = cfm_objective(&student, &b, &w).into_scalar::<f32>();
@@ -305,7 +323,11 @@ mod tests {
         for &(k, start, len) in &b.segments {
             let obs = Batch::rows(b.obs.as_ref().unwrap(), start, len);
             let e = &experts[k];
-            let vt = values(e.velocity(Batch::rows(&b.zt, start, len), Batch::rows(&b.t, start, len), e.encode(Some(obs))));
+            let vt = values(e.velocity(
+                Batch::rows(&b.zt, start, len),
+                Batch::rows(&b.t, start, len),
+                e.encode(Some(obs)),
+            ));
             let d = set.d;
             for (r, row) in vt.chunks(d).enumerate() {
                 let s = &v[(start + r) * d..(start + r + 1) * d];
@@ -339,7 +361,8 @@ mod tests {
         assert_eq!(skip.len(), n0 * d);
         let x0: Vec<f32> = (0..d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
         let i = set.task.iter().position(|&k| k == 1).unwrap();
-        let obs = Tensor::<2>::from_data(TensorData::new(set.obs_row(set.obs_of[i]).to_vec(), [1, set.o]), &dev);
+        let obs =
+            Tensor::<2>::from_data(TensorData::new(set.obs_row(set.obs_of[i]).to_vec(), [1, set.o]), &dev);
         let want = sample_flow(&experts[1], &sampler, x0, d, experts[1].encode(Some(obs)), &dev, false).last;
         let j = extra.task.iter().position(|&k| k == 1).unwrap();
         assert_eq!(extra.obs_of[j], set.obs_of[i]);

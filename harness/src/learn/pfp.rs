@@ -119,7 +119,8 @@ impl PfpConfig {
             .map(|(i, &(di, dout))| DownStage {
                 res1: res(rng, di, dout),
                 res2: res(rng, dout, dout),
-                down: (i + 1 < in_out.len()).then(|| Resample { conv: seeded_conv(rng, dout, dout, 3, 2, 1, device) }),
+                down: (i + 1 < in_out.len())
+                    .then(|| Resample { conv: seeded_conv(rng, dout, dout, 3, 2, 1, device) }),
             })
             .collect();
         let mid = *all.last().expect("down dims");
@@ -133,7 +134,8 @@ impl PfpConfig {
             .map(|(ind, &(di, dout))| UpStage {
                 res1: res(rng, dout * 2, di),
                 res2: res(rng, di, di),
-                up: (ind < in_out.len() - 1).then(|| UpResample { conv: seeded_conv_transpose(rng, di, device) }),
+                up: (ind < in_out.len() - 1)
+                    .then(|| UpResample { conv: seeded_conv_transpose(rng, di, device) }),
             })
             .collect();
         let start = self.down_dims[0];
@@ -229,7 +231,14 @@ pub struct ConvBlock {
 }
 
 impl ConvBlock {
-    fn new<R: Rng + ?Sized>(rng: &mut R, c_in: usize, c_out: usize, k: usize, g: usize, device: &Device) -> Self {
+    fn new<R: Rng + ?Sized>(
+        rng: &mut R,
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        g: usize,
+        device: &Device,
+    ) -> Self {
         ConvBlock {
             block0: seeded_conv(rng, c_in, c_out, k, 1, k / 2, device),
             block1: GroupNormConfig::new(g, c_out).init(device),
@@ -263,7 +272,10 @@ impl ResBlock {
         device: &Device,
     ) -> Self {
         ResBlock {
-            blocks: vec![ConvBlock::new(rng, c_in, c_out, k, g, device), ConvBlock::new(rng, c_out, c_out, k, g, device)],
+            blocks: vec![
+                ConvBlock::new(rng, c_in, c_out, k, g, device),
+                ConvBlock::new(rng, c_out, c_out, k, g, device),
+            ],
             cond_encoder: seeded_linear(rng, cond_dim, 2 * c_out, device),
             residual_conv: (c_in != c_out).then(|| seeded_conv(rng, c_in, c_out, 1, 1, 0, device)),
             out_channels: c_out,
@@ -394,7 +406,12 @@ impl VelocityNet for PfpNet {
         obs.map(|o| self.encode_obs(o))
     }
 
-    fn velocity_features(&self, z: Tensor<2>, t: Tensor<2>, cond: Option<Tensor<2>>) -> (Tensor<2>, Tensor<2>) {
+    fn velocity_features(
+        &self,
+        z: Tensor<2>,
+        t: Tensor<2>,
+        cond: Option<Tensor<2>>,
+    ) -> (Tensor<2>, Tensor<2>) {
         let c = &self.cfg;
         let [b, _] = z.dims();
         let x = z.reshape([b, c.horizon, c.action_dim]).swap_dims(1, 2);
@@ -452,8 +469,9 @@ fn keep_for_torch(path: &str, _container: &str) -> bool {
 
 /// A PFP net's weights as safetensors under PFP's PyTorch names and layouts.
 pub fn checkpoint_bytes(net: &PfpNet) -> Result<Vec<u8>, NetError> {
-    let mut store =
-        SafetensorsStore::from_bytes(None).with_predicate(keep_for_torch).with_to_adapter(BurnToPyTorchAdapter);
+    let mut store = SafetensorsStore::from_bytes(None)
+        .with_predicate(keep_for_torch)
+        .with_to_adapter(BurnToPyTorchAdapter);
     for (from, to) in TO_TORCH {
         store = store.with_key_remapping(*from, *to);
     }
@@ -530,7 +548,11 @@ pub(crate) mod tests {
         assert_ne!(a, values(net.velocity(z.clone(), t.clone(), Some(other))));
         assert_ne!(a, values(net.velocity(z.clone(), t.mul_scalar(2.0), Some(cond.clone()))));
         // Rows do not mix (inference: BatchNorm on running statistics).
-        let first = values(net.velocity(z.narrow(0, 0, 1), Tensor::full([1, 1], 0.3, &dev), Some(cond.narrow(0, 0, 1))));
+        let first = values(net.velocity(
+            z.narrow(0, 0, 1),
+            Tensor::full([1, 1], 0.3, &dev),
+            Some(cond.narrow(0, 0, 1)),
+        ));
         for (x, y) in first.iter().zip(&a[..320]) {
             assert!((x - y).abs() < 1e-5, "{x} vs {y}");
         }
@@ -564,7 +586,10 @@ pub(crate) mod tests {
         ] {
             assert!(names.iter().any(|n| n == want), "{want} missing from {names:?}");
         }
-        assert!(!names.iter().any(|n| n.contains("down_modules.2.2")), "the last down stage keeps its length");
+        assert!(
+            !names.iter().any(|n| n.contains("down_modules.2.2")),
+            "the last down stage keeps its length"
+        );
         assert!(!names.iter().any(|n| n.contains("gamma") || n.contains("training")), "{names:?}");
         let back = load_checkpoint(&cfg, &bytes, &dev).unwrap();
         let obs = rows(2, cfg.obs_width(), 2, &dev);
@@ -581,7 +606,10 @@ pub(crate) mod tests {
     fn numpy_reference_forward_matches() {
         let python = std::env::var("FLOWDISTILL_PYTHON").unwrap_or_else(|_| {
             let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../.cache/py/bin/python");
-            assert!(std::path::Path::new(p).exists(), "no NumPy venv: run the tests with `./flowdistill test` (it makes .cache/py)");
+            assert!(
+                std::path::Path::new(p).exists(),
+                "no NumPy venv: run the tests with `./flowdistill test` (it makes .cache/py)"
+            );
             p.to_string()
         });
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/pfp_reference.py");

@@ -107,7 +107,12 @@ impl Suite for Fake {
                     return Err(CellError::Other("this expert always fails".into()));
                 }
                 let checkpoint = format!("expert of {task} on {} demo bytes", demos.len()).into_bytes();
-                out.trained = Some(TrainedModel { checkpoint, curve: vec![(0, 1.0)], val_curve: Vec::new(), train_seconds: 0.0 });
+                out.trained = Some(TrainedModel {
+                    checkpoint,
+                    curve: vec![(0, 1.0)],
+                    val_curve: Vec::new(),
+                    train_seconds: 0.0,
+                });
             }
             _ => {
                 std::thread::sleep(delay);

@@ -276,7 +276,8 @@ pub struct DemoRows {
 }
 
 fn read_parquet(path: &Path) -> Result<DataFrame, ArchiveError> {
-    let f = std::fs::File::open(path).map_err(|e| ArchiveError::Io { path: path.to_path_buf(), source: e })?;
+    let f =
+        std::fs::File::open(path).map_err(|e| ArchiveError::Io { path: path.to_path_buf(), source: e })?;
     ParquetReader::new(f).finish().map_err(|source| ArchiveError::Polars { path: path.to_path_buf(), source })
 }
 
@@ -285,7 +286,10 @@ fn f32_lists(df: &DataFrame, name: &str) -> PolarsResult<Vec<Vec<f32>>> {
     (0..list.len())
         .map(|i| {
             let s = list.get_as_series(i).ok_or_else(|| polars_err!(ComputeError: "null in {name}"))?;
-            s.f32()?.iter().map(|x| x.ok_or_else(|| polars_err!(ComputeError: "null value in {name}"))).collect()
+            s.f32()?
+                .iter()
+                .map(|x| x.ok_or_else(|| polars_err!(ComputeError: "null value in {name}")))
+                .collect()
         })
         .collect()
 }
@@ -320,9 +324,9 @@ pub fn read_demos(dir: &Path) -> Result<Vec<DemoRows>, ArchiveError> {
         let action = f32_lists(&steps, "action")?;
         let mut cloud = f32_lists(&steps, "cloud")?;
         for i in 0..ep.len() {
-            let e = out
-                .get_mut(ep[i] as usize)
-                .ok_or_else(|| polars_err!(ComputeError: "step row {i} names episode {} of {}", ep[i], seeds.len()))?;
+            let e = out.get_mut(ep[i] as usize).ok_or_else(
+                || polars_err!(ComputeError: "step row {i} names episode {} of {}", ep[i], seeds.len()),
+            )?;
             if step[i] as usize != e.action.len() {
                 return Err(polars_err!(ComputeError: "episode {}: step {} out of order", ep[i], step[i]));
             }

@@ -35,7 +35,8 @@ pub const VERSION: &str = "panda-demos-3";
 
 use Value::{Float as F, Int as I};
 const EVAL: Scope = Scope::Eval { trains: &[] };
-const STUDENTS: Scope = Scope::Students(&[MethodName::Naive, MethodName::Amalgamation, MethodName::Target, MethodName::Velocity]);
+const STUDENTS: Scope =
+    Scope::Students(&[MethodName::Naive, MethodName::Amalgamation, MethodName::Target, MethodName::Velocity]);
 const fn count(min: i64, max: i64) -> Kind {
     Kind::CountIn { min, max }
 }
@@ -178,49 +179,111 @@ impl Suite for Panda {
         &["panda_demos", "episodes", "panda_curves"]
     }
     fn report(&self, view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
-        if !view.manifest.tables.contains_key("panda_demos") {
-            return Ok(Vec::new());
-        }
-        let df = view.archive.read_table("panda_demos")?;
-        let polars = |source| ArchiveError::Polars { path: view.archive.table_path("panda_demos"), source };
-        let task = strs(&df, "task").map_err(polars)?;
-        let id = strs(&df, "cell").map_err(polars)?;
-        let [n, val, seed, kept, failed, steps] =
-            ["n", "validation", "demo_seed", "kept", "failed_attempts", "steps"]
-                .map(|c| uints(&df, c).unwrap_or_default());
-        let [mean, secs] = ["mean_steps", "seconds"].map(|c| floats(&df, c).unwrap_or_default());
-        let mut md = String::from(
-            "| task | train + validation demos | failed attempts | steps | mean steps | seconds |\n|---|---|---|---|---|---|\n",
-        );
-        let mut csv =
-            String::from("task,cell,n,validation,demo_seed,kept,failed_attempts,steps,mean_steps,seconds\n");
-        let u = |v: &[Option<u64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
-        let f = |v: &[Option<f64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
-        for i in 0..df.height() {
-            let name = task[i].clone().unwrap_or_default();
-            md += &format!(
-                "| {name} | {} + {} | {} | {} | {:.1} | {:.1} |\n",
-                u(&n, i),
-                u(&val, i),
-                u(&failed, i),
-                u(&steps, i),
-                f(&mean, i),
-                f(&secs, i)
-            );
-            csv += &format!(
-                "{},{},{},{},{},{},{},{},{:.3},{:.3}\n",
-                csv_field(&name),
-                id[i].clone().unwrap_or_default(),
-                u(&n, i),
-                u(&val, i),
-                u(&seed, i),
-                u(&kept, i),
-                u(&failed, i),
-                u(&steps, i),
-                f(&mean, i),
-                f(&secs, i)
-            );
-        }
-        Ok(vec![("demos.md".into(), md.into_bytes()), ("demos.csv".into(), csv.into_bytes())])
+        let mut out = success_report(view)?;
+        out.extend(demos_report(view)?);
+        Ok(out)
     }
+}
+
+/// `success.md` and `success.csv`: per model and task the success rate over its
+/// evaluation episodes with a 95% Wilson interval (nothing when no model was evaluated).
+fn success_report(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
+    if !view.manifest.tables.contains_key("episodes") {
+        return Ok(Vec::new());
+    }
+    let df = view.archive.read_table("episodes")?;
+    let polars = |source| ArchiveError::Polars { path: view.archive.table_path("episodes"), source };
+    let [label, set, task, variant] =
+        ["label", "task_set", "task", "variant"].map(|c| strs(&df, c).unwrap_or_default());
+    let seed = uints(&df, "seed").map_err(polars)?;
+    let success: Vec<Option<bool>> =
+        df.column("success").and_then(|c| Ok(c.bool()?.iter().collect())).map_err(polars)?;
+    // (label, task set, variant, seed, task) -> (successes, episodes), in first-seen order.
+    let mut order: Vec<(String, String, String, u64, String)> = Vec::new();
+    let mut counts: std::collections::HashMap<(String, String, String, u64, String), (usize, usize)> =
+        Default::default();
+    let get = |v: &[Option<String>], i: usize| v.get(i).cloned().flatten().unwrap_or_default();
+    for i in 0..df.height() {
+        let key =
+            (get(&label, i), get(&set, i), get(&variant, i), seed[i].unwrap_or_default(), get(&task, i));
+        let c = counts.entry(key.clone()).or_insert_with(|| {
+            order.push(key);
+            (0, 0)
+        });
+        c.0 += usize::from(success[i] == Some(true));
+        c.1 += 1;
+    }
+    let mut md = String::from(
+        "| model | task set | seed | task | success | 95% interval | episodes |\n|---|---|---|---|---|---|---|\n",
+    );
+    let mut csv = String::from("model,task_set,variant,seed,task,successes,episodes,rate,lo95,hi95\n");
+    for key in &order {
+        let (label, set, variant, seed, task) = key;
+        let (k, n) = counts[key];
+        let (lo, hi) = crate::core::report::wilson(k, n, 0.95);
+        let rate = k as f64 / n.max(1) as f64;
+        let model = if variant.is_empty() { label.clone() } else { format!("{label} ({variant})") };
+        md += &format!(
+            "| {model} | {set} | {seed} | {task} | {:.0}% | {:.0}-{:.0}% | {n} |\n",
+            100.0 * rate,
+            100.0 * lo,
+            100.0 * hi
+        );
+        csv += &format!(
+            "{},{},{},{seed},{},{k},{n},{rate:.4},{lo:.4},{hi:.4}\n",
+            csv_field(label),
+            csv_field(set),
+            csv_field(variant),
+            csv_field(task)
+        );
+    }
+    Ok(vec![("success.md".into(), md.into_bytes()), ("success.csv".into(), csv.into_bytes())])
+}
+
+/// `demos.md` and `demos.csv`: one row per demo cell.
+fn demos_report(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
+    if !view.manifest.tables.contains_key("panda_demos") {
+        return Ok(Vec::new());
+    }
+    let df = view.archive.read_table("panda_demos")?;
+    let polars = |source| ArchiveError::Polars { path: view.archive.table_path("panda_demos"), source };
+    let task = strs(&df, "task").map_err(polars)?;
+    let id = strs(&df, "cell").map_err(polars)?;
+    let [n, val, seed, kept, failed, steps] =
+        ["n", "validation", "demo_seed", "kept", "failed_attempts", "steps"]
+            .map(|c| uints(&df, c).unwrap_or_default());
+    let [mean, secs] = ["mean_steps", "seconds"].map(|c| floats(&df, c).unwrap_or_default());
+    let mut md = String::from(
+        "| task | train + validation demos | failed attempts | steps | mean steps | seconds |\n|---|---|---|---|---|---|\n",
+    );
+    let mut csv =
+        String::from("task,cell,n,validation,demo_seed,kept,failed_attempts,steps,mean_steps,seconds\n");
+    let u = |v: &[Option<u64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
+    let f = |v: &[Option<f64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
+    for i in 0..df.height() {
+        let name = task[i].clone().unwrap_or_default();
+        md += &format!(
+            "| {name} | {} + {} | {} | {} | {:.1} | {:.1} |\n",
+            u(&n, i),
+            u(&val, i),
+            u(&failed, i),
+            u(&steps, i),
+            f(&mean, i),
+            f(&secs, i)
+        );
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{:.3},{:.3}\n",
+            csv_field(&name),
+            id[i].clone().unwrap_or_default(),
+            u(&n, i),
+            u(&val, i),
+            u(&seed, i),
+            u(&kept, i),
+            u(&failed, i),
+            u(&steps, i),
+            f(&mean, i),
+            f(&secs, i)
+        );
+    }
+    Ok(vec![("demos.md".into(), md.into_bytes()), ("demos.csv".into(), csv.into_bytes())])
 }

@@ -120,11 +120,16 @@ pub struct WindowShape {
 
 impl WindowShape {
     pub fn of(s: &Settings) -> Self {
-        WindowShape { obs_steps: s.count("obs_steps"), horizon: s.count("horizon"), stride: s.count("stride") }
+        WindowShape {
+            obs_steps: s.count("obs_steps"),
+            horizon: s.count("horizon"),
+            stride: s.count("stride"),
+        }
     }
     /// The frames a window at current step `c` of an `len`-step demo observes and predicts.
     pub fn frames(&self, c: usize, len: usize) -> (Vec<usize>, Vec<usize>) {
-        let obs = (0..self.obs_steps).map(|j| c.saturating_sub((self.obs_steps - 1 - j) * self.stride)).collect();
+        let obs =
+            (0..self.obs_steps).map(|j| c.saturating_sub((self.obs_steps - 1 - j) * self.stride)).collect();
         let pred = (0..self.horizon).map(|i| (c + (i + 1) * self.stride).min(len - 1)).collect();
         (obs, pred)
     }
@@ -173,8 +178,24 @@ pub struct Learned<'a> {
 }
 
 impl<'a> Learned<'a> {
-    pub fn new(net: &'a PfpNet, sampler: SamplerConfig, task_id: Vec<f32>, device: Device, name: String) -> Self {
+    pub fn new(
+        net: &'a PfpNet,
+        sampler: SamplerConfig,
+        task_id: Vec<f32>,
+        device: Device,
+        name: String,
+    ) -> Self {
         Learned { net, sampler, task_id, device, name, seeds: Vec::new() }
+    }
+}
+
+impl Learned<'_> {
+    /// The episode in `slot` has seed `seed` (what `reset` records).
+    pub fn seed_slot(&mut self, slot: usize, seed: u64) {
+        if self.seeds.len() <= slot {
+            self.seeds.resize(slot + 1, 0);
+        }
+        self.seeds[slot] = seed;
     }
 }
 
@@ -188,11 +209,8 @@ impl Policy for Learned<'_> {
         self.name.clone()
     }
     fn reset(&mut self, slot: usize, episode: &Episode) -> Result<(), tasks::sim::SimError> {
-        if self.seeds.len() <= slot {
-            self.seeds.resize(slot + 1, 0);
-        }
         // The seed only (for the noise); a learned policy reads nothing else of the state.
-        self.seeds[slot] = episode.seed;
+        self.seed_slot(slot, episode.seed);
         Ok(())
     }
     fn act(&mut self, queries: &[Query<'_>]) -> Vec<Vec<Action>> {
@@ -271,7 +289,8 @@ pub fn evaluate_on(
     let episodes: Vec<(u64, u64)> =
         (0..s.count("eval_episodes") as u64).map(|i| (i, suite::eval_seed(seed, i))).collect();
     let mut policy = Learned::new(net, s.sampler(), task_id, device.clone(), name);
-    let runs = evaluate(task, &episodes, &mut policy, &eval_config(s)).map_err(|e| CellError::Other(e.to_string()))?;
+    let runs = evaluate(task, &episodes, &mut policy, &eval_config(s))
+        .map_err(|e| CellError::Other(e.to_string()))?;
     Ok(runs.into_iter().map(|r| r.record).collect())
 }
 
@@ -320,8 +339,11 @@ fn experts_of(cx: &CellContext<'_>, cfg: &PfpConfig, device: &Device) -> Result<
 
 /// Loss curves as rows of `panda_curves`.
 fn curve_rows(curve: &[(usize, f64)], val: &[(usize, f64)]) -> Columns {
-    let rows: Vec<(&str, usize, f64)> =
-        curve.iter().map(|&(s, l)| ("train", s, l)).chain(val.iter().map(|&(s, l)| ("validation", s, l))).collect();
+    let rows: Vec<(&str, usize, f64)> = curve
+        .iter()
+        .map(|&(s, l)| ("train", s, l))
+        .chain(val.iter().map(|&(s, l)| ("validation", s, l)))
+        .collect();
     Columns::default()
         .with("split", ColumnData::Str(rows.iter().map(|r| Some(r.0.to_string())).collect()))
         .with("step", ColumnData::U64(rows.iter().map(|r| Some(r.1 as u64)).collect()))
@@ -339,7 +361,10 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let mut log = Vec::new();
     let (net, trained) = match &cx.reuse {
         Some(m) => {
-            log.push(format!("weights reused from training {} (trained in {:.1} s)", cell.train_id, m.train_seconds));
+            log.push(format!(
+                "weights reused from training {} (trained in {:.1} s)",
+                cell.train_id, m.train_seconds
+            ));
             (load_checkpoint(&cfg, &m.checkpoint, plain)?, m.clone())
         }
         None => {
@@ -358,7 +383,8 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let mut ep = Episodes::default();
     for (k, t) in cell.tasks.iter().enumerate() {
         let task = suite::find(&t.name).map_err(CellError::Other)?;
-        let records = evaluate_on(&net, s, task, task_row(given, k, cell.tasks.len()), cell.job.label(), plain)?;
+        let records =
+            evaluate_on(&net, s, task, task_row(given, k, cell.tasks.len()), cell.job.label(), plain)?;
         let wins = records.iter().filter(|r| r.success).count();
         log.push(format!("{}: {wins}/{} episodes succeeded", t.name, records.len()));
         metrics.push(Metric {
@@ -418,7 +444,12 @@ impl Episodes {
 }
 
 /// Trains the cell's method on its demos.
-fn train_model(cx: &CellContext<'_>, cfg: &PfpConfig, given: bool, log: &mut Vec<String>) -> Result<Trained<PfpNet>, CellError> {
+fn train_model(
+    cx: &CellContext<'_>,
+    cfg: &PfpConfig,
+    given: bool,
+    log: &mut Vec<String>,
+) -> Result<Trained<PfpNet>, CellError> {
     let cell = cx.cell;
     let s = &cell.full_settings;
     let plain = cx.compute.plain();
@@ -427,7 +458,10 @@ fn train_model(cx: &CellContext<'_>, cfg: &PfpConfig, given: bool, log: &mut Vec
     let shape = WindowShape::of(s);
     let demos = demos_of(cx)?;
     let k = cell.tasks.len();
-    let (mut data, mut val) = (TrainSet::new(cfg.flow_width(), cfg.obs_width(), cfg.extra_cond), TrainSet::new(cfg.flow_width(), cfg.obs_width(), cfg.extra_cond));
+    let (mut data, mut val) = (
+        TrainSet::new(cfg.flow_width(), cfg.obs_width(), cfg.extra_cond),
+        TrainSet::new(cfg.flow_width(), cfg.obs_width(), cfg.extra_cond),
+    );
     for (i, task_demos) in demos.iter().enumerate() {
         let id = task_row(given, i, k);
         for d in task_demos {
@@ -449,7 +483,12 @@ fn train_model(cx: &CellContext<'_>, cfg: &PfpConfig, given: bool, log: &mut Vec
     let epochs = s.count("epochs");
     if epochs > 0 {
         optim.steps = (epochs * data.len()).div_ceil(optim.batch_size).max(1);
-        log.push(format!("{epochs} epochs of {} windows at batch {}: {} steps", data.len(), optim.batch_size, optim.steps));
+        log.push(format!(
+            "{epochs} epochs of {} windows at batch {}: {} steps",
+            data.len(),
+            optim.batch_size,
+            optim.steps
+        ));
     }
     let sampler = s.sampler();
     let weights = pfp_weights(cfg.horizon);
@@ -457,7 +496,13 @@ fn train_model(cx: &CellContext<'_>, cfg: &PfpConfig, given: bool, log: &mut Vec
     let mut init = seeded(seed, &format!("init/{label}"));
     let mut train = seeded(seed, &format!("train/{label}"));
     let mut generate = seeded(seed, "target/noise");
-    let validation = validation_batches(&val, VALIDATION_BATCHES, optim.batch_size, &mut seeded(seed, "validation"), plain);
+    let validation = validation_batches(
+        &val,
+        VALIDATION_BATCHES,
+        optim.batch_size,
+        &mut seeded(seed, "validation"),
+        plain,
+    );
     let method = match &cell.job {
         Job::Data { .. } => return Err(CellError::Other("not a model cell".into())),
         Job::Expert { .. } | Job::Naive => Method::Cfm,
@@ -487,7 +532,6 @@ fn train_model(cx: &CellContext<'_>, cfg: &PfpConfig, given: bool, log: &mut Vec
 pub fn load_expert(s: &Settings, bytes: &[u8], device: &Device) -> Result<PfpNet, NetError> {
     load_checkpoint(&net_config(s, false, 0), bytes, device)
 }
-
 
 #[cfg(test)]
 mod tests {
@@ -547,7 +591,8 @@ mod tests {
             let alone = evaluate(task, &[*e], &mut p, &ecfg).unwrap().remove(0);
             assert_eq!(alone.record.steps, together[i].record.steps);
             assert_eq!(alone.record.success, together[i].record.success);
-            let acts = |r: &suite::eval::EpisodeRun| r.trace.iter().map(|(_, a)| a.to_array()).collect::<Vec<_>>();
+            let acts =
+                |r: &suite::eval::EpisodeRun| r.trace.iter().map(|(_, a)| a.to_array()).collect::<Vec<_>>();
             assert_eq!(acts(&alone), acts(&together[i]), "episode {i}");
             assert!(alone.trace.len() > 10);
         }

@@ -162,7 +162,6 @@ pub fn velocity_objective(
     methods::velocity_objective(m, teachers, b, lambda, plain, &WEIGHTS)
 }
 
-
 /// Whether `cell`'s students see the task id, and the conditioning width.
 fn conditioning(cell: &Cell) -> (bool, usize) {
     let conditioned = !cell.is_expert() && cell.full_settings.choice("condition") == "task_id";
