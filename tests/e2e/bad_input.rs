@@ -341,7 +341,12 @@ fn task_lists_are_checked_alike_in_every_suite() {
         6,
         "`unet_width` must be an integer from 1 to 8192, got 0",
     );
-    check_rejected("panda: unknown profile", &format!("{p}profile: default\n"), 3, "expected one of `paper`, `cpu`, `smoke`");
+    check_rejected(
+        "panda: unknown profile",
+        &format!("{p}profile: default\n"),
+        3,
+        "expected one of `paper`, `cpu`, `smoke`",
+    );
     check_rejected(
         "panda: demos 0",
         &format!("{p}settings:\n  demos: 0\n"),

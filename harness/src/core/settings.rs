@@ -124,7 +124,7 @@ pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "warmup_steps", kind: NONNEG, scope: Shared, smoke: I(10), default: I(100), doc: "linear warm-up steps" },
     SettingDef { name: "cosine", kind: Kind::Flag, scope: Shared, smoke: B(true), default: B(true), doc: "cosine decay of the learning rate after warm-up" },
     SettingDef { name: "ema_decay", kind: unit_open(), scope: Shared, smoke: F(0.0), default: F(0.99), doc: "EMA decay of the weights (0: off)" },
-    SettingDef { name: "ema_power", kind: Kind::Number { min: 0.0, max: 10.0, min_open: false, max_open: false }, scope: Shared, smoke: F(0.0), default: F(0.0), doc: "EMA decay warm-up: decay at step s is min(ema_decay, 1 - (1 + s)^-power) (diffusion_policy: 2/3; 0: constant ema_decay)" },
+    SettingDef { name: "ema_power", kind: Kind::Number { min: 0.0, max: 10.0, min_open: false, max_open: false }, scope: Shared, smoke: F(0.0), default: F(0.0), doc: "EMA decay warm-up: decay at step s is min(ema_decay, 1 - (1 + s)^-power) (diffusion_policy's configs: 0.75; 0: constant ema_decay)" },
     SettingDef { name: "time_scale", kind: positive(1e4), scope: Shared, smoke: F(20.0), default: F(20.0), doc: "t is multiplied by this before the embedding (PFP: 20)" },
     SettingDef { name: "solver", kind: Kind::Choice(&["euler", "midpoint", "rk4"]), scope: SAMPLER, smoke: S("euler"), default: S("euler"), doc: "ODE solver" },
     SettingDef { name: "time_grid", kind: Kind::Choice(&["uniform", "exp"]), scope: SAMPLER, smoke: S("exp"), default: S("exp"), doc: "step placement (exp: PFP's dt ~ exp(-4t))" },

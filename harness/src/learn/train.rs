@@ -407,6 +407,15 @@ mod tests {
     }
 
     #[test]
+    fn ema_decay_warms_up_to_its_cap() {
+        let c = OptimConfig { ema_decay: 0.999, ema_power: 0.75, ..cfg() };
+        assert_eq!(c.ema_decay_at(0), 0.0, "the first step copies the model");
+        assert!((c.ema_decay_at(99) - (1.0 - 100f64.powf(-0.75))).abs() < 1e-12);
+        assert_eq!(c.ema_decay_at(1_000_000), 0.999);
+        assert_eq!(OptimConfig { ema_power: 0.0, ..c }.ema_decay_at(5), 0.999);
+    }
+
+    #[test]
     fn batches_are_grouped_by_task_and_seeded() {
         let mut data = TrainSet::new(1, 1, 0);
         for i in 0..10 {

@@ -600,4 +600,29 @@ mod tests {
         let a = &together[0].trace;
         assert_ne!(a[0].1.to_array(), a[a.len() - 1].1.to_array());
     }
+
+    /// A student given the task id reads it: the same observations under another id give
+    /// other poses.
+    #[test]
+    fn a_conditioned_student_reads_its_task_id() {
+        let dev = Device::flex();
+        let cfg = PfpConfig { points: 16, extra_cond: 2, ..tiny() };
+        let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(3), &dev);
+        let sampler = SamplerConfig { solver: Solver::Euler, grid: TimeGrid::Exp, steps: 2 };
+        let obs: Vec<Observation> = (0..2)
+            .map(|i| Observation {
+                cloud: vec![[0.5, 0.1 * i as f32, 0.2]; 16],
+                proprio: [0.5, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0],
+            })
+            .collect();
+        let act = |id: Vec<f32>| {
+            let mut p = Learned::new(&net, sampler.clone(), id, dev.clone(), "s".into());
+            p.seed_slot(0, 7);
+            p.act(&[Query { slot: 0, step: 3, history: &obs }]).remove(0)
+        };
+        let (a, b) = (act(vec![1.0, 0.0]), act(vec![0.0, 1.0]));
+        assert_eq!(a.len(), cfg.horizon);
+        assert_ne!(a[0].to_array(), b[0].to_array());
+        assert_eq!(a[0].to_array(), act(vec![1.0, 0.0])[0].to_array(), "and the same id, the same poses");
+    }
 }
