@@ -94,7 +94,7 @@ impl TrainSet {
     }
     /// Observation rows held.
     pub fn obs_rows(&self) -> usize {
-        if self.o == 0 { 0 } else { self.obs.len() / self.o }
+        self.obs.len().checked_div(self.o).unwrap_or(0)
     }
     /// Observation row `r`.
     pub fn obs_row(&self, r: usize) -> &[f32] {

@@ -199,9 +199,9 @@ fn success_report(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError
     let success: Vec<Option<bool>> =
         df.column("success").and_then(|c| Ok(c.bool()?.iter().collect())).map_err(polars)?;
     // (label, task set, variant, seed, task) -> (successes, episodes), in first-seen order.
-    let mut order: Vec<(String, String, String, u64, String)> = Vec::new();
-    let mut counts: std::collections::HashMap<(String, String, String, u64, String), (usize, usize)> =
-        Default::default();
+    type Key = (String, String, String, u64, String);
+    let mut order: Vec<Key> = Vec::new();
+    let mut counts: std::collections::HashMap<Key, (usize, usize)> = Default::default();
     let get = |v: &[Option<String>], i: usize| v.get(i).cloned().flatten().unwrap_or_default();
     for i in 0..df.height() {
         let key =

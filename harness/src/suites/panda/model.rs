@@ -584,10 +584,10 @@ mod tests {
             record: true,
         };
         let eps: Vec<(u64, u64)> = (0..3).map(|i| (i, suite::eval_seed(5, i))).collect();
-        let mut p = Learned::new(&net, sampler.clone(), Vec::new(), dev.clone(), "t".into());
+        let mut p = Learned::new(&net, sampler, Vec::new(), dev.clone(), "t".into());
         let together = evaluate(task, &eps, &mut p, &ecfg).unwrap();
         for (i, e) in eps.iter().enumerate() {
-            let mut p = Learned::new(&net, sampler.clone(), Vec::new(), dev.clone(), "t".into());
+            let mut p = Learned::new(&net, sampler, Vec::new(), dev.clone(), "t".into());
             let alone = evaluate(task, &[*e], &mut p, &ecfg).unwrap().remove(0);
             assert_eq!(alone.record.steps, together[i].record.steps);
             assert_eq!(alone.record.success, together[i].record.success);
@@ -616,7 +616,7 @@ mod tests {
             })
             .collect();
         let act = |id: Vec<f32>| {
-            let mut p = Learned::new(&net, sampler.clone(), id, dev.clone(), "s".into());
+            let mut p = Learned::new(&net, sampler, id, dev.clone(), "s".into());
             p.seed_slot(0, 7);
             p.act(&[Query { slot: 0, step: 3, history: &obs }]).remove(0)
         };
