@@ -229,7 +229,9 @@ def burn_step(profile, batch, threads):
     if profile == "paper":
         env["FLOWDISTILL_BENCH_PAPER"] = "1"
         env["FLOWDISTILL_BENCH_PAPER_BATCH"] = str(batch)
-    subprocess.run(["cargo", "bench", "-q", "-p", "flowdistill", "--bench", "pfp", "--", filt], cwd=ROOT, env=env, check=True, stdout=subprocess.DEVNULL)
+    r = subprocess.run(["cargo", "bench", "-q", "-p", "flowdistill", "--bench", "pfp", "--", filt], cwd=ROOT, env=env, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"cargo bench failed:\n{r.stderr}")
     base = os.path.join(ROOT, "target", "criterion", "pfp_train_step")
 
     def mean(name):
