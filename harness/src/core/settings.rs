@@ -9,6 +9,8 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use super::plan::MethodName;
+use crate::learn::amalgam::FeatureSite;
+use crate::learn::methods::Method;
 use crate::learn::sampler::{SamplerConfig, Solver, TimeGrid};
 use crate::learn::train::OptimConfig;
 
@@ -347,6 +349,25 @@ impl Settings {
             ema_power: self.number("ema_power"),
             divergence_threshold: self.number("divergence_threshold"),
         }
+    }
+
+    /// What a model cell's job trains by, with amalgamation's block on `site`; none for a
+    /// data cell.
+    pub fn method(&self, job: &super::plan::Job, site: FeatureSite) -> Option<Method> {
+        use super::plan::Job;
+        Some(match job {
+            Job::Data { .. } => return None,
+            Job::Expert { .. } | Job::Naive => Method::Cfm,
+            Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
+            // Eq. 7: per training example of task k, `target_samples_per_state` expert
+            // samples from fresh noise, added to task k's data.
+            Job::Target => Method::Target { per_state: self.count("target_samples_per_state") },
+            Job::Amalgamation => Method::Amalgamation {
+                weight: self.number("ka_weight"),
+                hidden: self.count("ka_hidden"),
+                site,
+            },
+        })
     }
 
     pub fn sampler(&self) -> SamplerConfig {

@@ -155,70 +155,6 @@ pub fn train_method<N: VelocityNet>(
     let line = |step: usize, loss: f64| format!("step {step:>6} loss {loss:.5}");
     let val = |m: &N| mean_cfm(m, run.validation, w);
     match method {
-        Method::Cfm => {
-            let mut lines = Vec::new();
-            let t = train_validated(
-                net,
-                run.optim,
-                &data,
-                train,
-                plain,
-                run.log_every,
-                |m: &N, b: &Batch| cfm_objective(m, b, w),
-                |s, l| lines.push(line(s, l)),
-                val,
-            );
-            log.extend(lines);
-            t
-        }
-        Method::Velocity { lambda } => {
-            let mut lines = Vec::new();
-            let t = train_validated(
-                net,
-                run.optim,
-                &data,
-                train,
-                plain,
-                run.log_every,
-                |m: &N, b: &Batch| velocity_objective(m, run.teachers, b, lambda, plain, w),
-                |s, l| lines.push(line(s, l)),
-                val,
-            );
-            log.extend(lines);
-            t
-        }
-        Method::Target { per_state } => {
-            let extra = target_examples(run.teachers, &data, *per_state, run.sampler, generate, plain);
-            log.push(format!(
-                "target distillation: {} expert samples added to {} examples",
-                extra.len(),
-                data.len()
-            ));
-            // The extra examples sit at the data's own observation rows.
-            for i in 0..extra.len() {
-                let (d, c) = (extra.d, extra.c);
-                data.push_ref(
-                    extra.task[i],
-                    &extra.action[i * d..(i + 1) * d],
-                    extra.obs_of[i],
-                    &extra.task_id[i * c..(i + 1) * c],
-                );
-            }
-            let mut lines = Vec::new();
-            let t = train_validated(
-                net,
-                run.optim,
-                &data,
-                train,
-                plain,
-                run.log_every,
-                |m: &N, b: &Batch| cfm_objective(m, b, w),
-                |s, l| lines.push(line(s, l)),
-                val,
-            );
-            log.extend(lines);
-            t
-        }
         Method::Amalgamation { weight, hidden, site } => {
             let dims: Vec<usize> = run
                 .teachers
@@ -233,23 +169,55 @@ pub fn train_method<N: VelocityNet>(
                 FeatureSite::Condition => condition_width(&net.valid(), &data, plain),
             };
             let block = CommonFeatureBlock::new(init, student_dim, &dims, *hidden, run.autodiff);
-            let student = AmalgamStudent { net, block };
-            let mut lines = Vec::new();
             let t = train_validated(
-                student,
+                AmalgamStudent { net, block },
                 run.optim,
                 &data,
                 train,
                 plain,
                 run.log_every,
                 |m: &AmalgamStudent<N>, b: &Batch| amalgam_loss(m, run.teachers, b, *site, w).total(*weight),
-                |s, l| lines.push(line(s, l)),
+                |s, l| log.push(line(s, l)),
                 |m: &AmalgamStudent<N>| val(&m.net),
             )?;
-            log.extend(lines);
-            Ok(Trained { model: t.model.net, curve: t.curve, val_curve: t.val_curve })
+            return Ok(Trained { model: t.model.net, curve: t.curve, val_curve: t.val_curve });
         }
+        Method::Target { per_state } => {
+            let extra = target_examples(run.teachers, &data, *per_state, run.sampler, generate, plain);
+            log.push(format!(
+                "target distillation: {} expert samples added to {} examples",
+                extra.len(),
+                data.len()
+            ));
+            // The extra examples sit at the data's own observation rows.
+            let (d, c) = (extra.d, extra.c);
+            for i in 0..extra.len() {
+                data.push_ref(
+                    extra.task[i],
+                    &extra.action[i * d..(i + 1) * d],
+                    extra.obs_of[i],
+                    &extra.task_id[i * c..(i + 1) * c],
+                );
+            }
+        }
+        Method::Cfm | Method::Velocity { .. } => {}
     }
+    // Eq. 4 on the data (target's included), or Eq. 6.
+    let objective = |m: &N, b: &Batch| match method {
+        Method::Velocity { lambda } => velocity_objective(m, run.teachers, b, lambda, plain, w),
+        _ => cfm_objective(m, b, w),
+    };
+    train_validated(
+        net,
+        run.optim,
+        &data,
+        train,
+        plain,
+        run.log_every,
+        objective,
+        |s, l| log.push(line(s, l)),
+        val,
+    )
 }
 
 /// The width of `net`'s condition vector on `data` (its encoding of one observation, then

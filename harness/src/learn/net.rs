@@ -52,13 +52,18 @@ pub trait VelocityNet: Module + burn::module::ModuleDisplay + Clone + Send + std
     fn feature_dim(&self) -> usize;
 }
 
+/// `n` draws uniform in `+-1/sqrt(fan_in)`: PyTorch's default init of linear and conv
+/// weights and biases.
+pub fn pytorch_uniform<R: Rng + ?Sized>(rng: &mut R, n: usize, fan_in: usize) -> Vec<f32> {
+    let bound = 1.0 / (fan_in as f32).sqrt();
+    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+}
+
 /// A `Linear` layer initialised like PyTorch's default (uniform in `+-1/sqrt(d_in)` for
 /// weights and biases), from `rng`.
 pub fn seeded_linear<R: Rng + ?Sized>(rng: &mut R, d_in: usize, d_out: usize, device: &Device) -> Linear {
-    let bound = 1.0 / (d_in as f32).sqrt();
-    let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-bound..bound)).collect() };
-    let w = draw(d_in * d_out);
-    let b = draw(d_out);
+    let w = pytorch_uniform(rng, d_in * d_out, d_in);
+    let b = pytorch_uniform(rng, d_out, d_in);
     Linear {
         weight: Param::from_tensor(Tensor::from_data(TensorData::new(w, [d_in, d_out]), device)),
         bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(b, [d_out]), device))),

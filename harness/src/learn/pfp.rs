@@ -28,7 +28,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::net::{NetError, VelocityNet, seeded_linear, sinusoidal_embedding};
+use super::net::{NetError, VelocityNet, pytorch_uniform, seeded_linear, sinusoidal_embedding};
 
 /// Widths and shapes of a PFP net.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -152,11 +152,6 @@ impl PfpConfig {
     }
 }
 
-fn uniform<R: Rng + ?Sized>(rng: &mut R, n: usize, fan_in: usize) -> Vec<f32> {
-    let bound = 1.0 / (fan_in as f32).sqrt();
-    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
-}
-
 fn seeded_conv<R: Rng + ?Sized>(
     rng: &mut R,
     c_in: usize,
@@ -167,8 +162,8 @@ fn seeded_conv<R: Rng + ?Sized>(
     device: &Device,
 ) -> Conv1d {
     let fan_in = c_in * kernel;
-    let w = uniform(rng, c_out * c_in * kernel, fan_in);
-    let b = uniform(rng, c_out, fan_in);
+    let w = pytorch_uniform(rng, c_out * c_in * kernel, fan_in);
+    let b = pytorch_uniform(rng, c_out, fan_in);
     Conv1d {
         weight: Param::from_tensor(Tensor::from_data(TensorData::new(w, [c_out, c_in, kernel]), device)),
         bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(b, [c_out]), device))),
@@ -184,8 +179,8 @@ fn seeded_conv<R: Rng + ?Sized>(
 fn seeded_conv_transpose<R: Rng + ?Sized>(rng: &mut R, dim: usize, device: &Device) -> ConvTranspose1d {
     // PyTorch's fan-in of a transposed conv's weight `[in, out, k]` is `out * k`.
     let fan_in = dim * 4;
-    let w = uniform(rng, dim * dim * 4, fan_in);
-    let b = uniform(rng, dim, fan_in);
+    let w = pytorch_uniform(rng, dim * dim * 4, fan_in);
+    let b = pytorch_uniform(rng, dim, fan_in);
     ConvTranspose1d {
         weight: Param::from_tensor(Tensor::from_data(TensorData::new(w, [dim, dim, 4]), device)),
         bias: Some(Param::from_tensor(Tensor::from_data(TensorData::new(b, [dim]), device))),

@@ -24,13 +24,13 @@ use tasks::suite::policy::{Policy, Query, proprio_pose};
 use tasks::suite::{self, Episode};
 
 use super::files::{DemoRows, read_demos};
-use crate::core::archive::{ColumnData, Columns, TrainedModel};
+use crate::core::archive::{CellDir, ColumnData, Columns, TrainedModel};
 use crate::core::plan::{Cell, Job};
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
 use crate::learn::amalgam::FeatureSite;
 use crate::learn::loss::DimWeights;
-use crate::learn::methods::{Method, Run, train_method, validation_batches};
+use crate::learn::methods::{Run, train_method, validation_batches};
 use crate::learn::net::NetError;
 use crate::learn::pfp::{PfpConfig, PfpNet, checkpoint_bytes, load_checkpoint};
 use crate::learn::sampler::SamplerConfig;
@@ -294,47 +294,47 @@ pub fn evaluate_on(
     Ok(runs.into_iter().map(|r| r.record).collect())
 }
 
-/// The demos of each of the cell's tasks, from its data dependencies, in task order.
-fn demos_of(cx: &CellContext<'_>) -> Result<Vec<Vec<DemoRows>>, CellError> {
-    let mut by_task: BTreeMap<&str, &crate::core::archive::CellDir> = BTreeMap::new();
-    for (c, d) in cx.deps.cells.iter().zip(&cx.deps.dirs) {
-        if let Job::Data { task, .. } = &c.job {
-            by_task.insert(task.as_str(), d);
-        }
-    }
+/// The finished folders of the cell's dependencies that `pick` names a task for, one per
+/// task of the cell, in its task order (`what` names them in the error).
+fn dirs_by_task<'a>(
+    cx: &'a CellContext<'_>,
+    what: &str,
+    pick: impl Fn(&Job) -> Option<&str>,
+) -> Result<Vec<&'a CellDir>, CellError> {
+    let by_task: BTreeMap<&str, &CellDir> =
+        cx.deps.cells.iter().zip(&cx.deps.dirs).filter_map(|(c, d)| Some((pick(&c.job)?, d))).collect();
     cx.cell
         .tasks
         .iter()
         .map(|t| {
-            let dir = by_task
+            by_task
                 .get(t.name.as_str())
-                .ok_or_else(|| CellError::Other(format!("no demo cell for task {}", t.name)))?;
-            Ok(read_demos(&dir.0)?)
+                .copied()
+                .ok_or_else(|| CellError::Other(format!("no {what} for task {}", t.name)))
         })
         .collect()
 }
 
-/// The experts of a student, in the order of its tasks.
+/// The demos of each of the cell's tasks, from its data dependencies, in task order.
+fn demos_of(cx: &CellContext<'_>) -> Result<Vec<Vec<DemoRows>>, CellError> {
+    let dirs = dirs_by_task(cx, "demo cell", |j| match j {
+        Job::Data { task, .. } => Some(task),
+        _ => None,
+    })?;
+    dirs.into_iter().map(|d| Ok(read_demos(&d.0)?)).collect()
+}
+
+/// The experts of a student, in the order of its tasks (none for experts and naive
+/// students, which train on data alone).
 fn experts_of(cx: &CellContext<'_>, cfg: &PfpConfig, device: &Device) -> Result<Vec<PfpNet>, CellError> {
-    let mut by_task: BTreeMap<&str, &crate::core::archive::CellDir> = BTreeMap::new();
-    for (c, d) in cx.deps.cells.iter().zip(&cx.deps.dirs) {
-        if let Job::Expert { task } = &c.job {
-            by_task.insert(task.as_str(), d);
-        }
+    if !cx.deps.cells.iter().any(|c| c.is_expert()) {
+        return Ok(Vec::new());
     }
-    if by_task.is_empty() {
-        return Ok(Vec::new()); // experts and naive students train on data alone
-    }
-    cx.cell
-        .tasks
-        .iter()
-        .map(|t| {
-            let dir = by_task
-                .get(t.name.as_str())
-                .ok_or_else(|| CellError::Other(format!("no expert for task {}", t.name)))?;
-            Ok(load_checkpoint(cfg, &dir.read_checkpoint()?, device)?)
-        })
-        .collect()
+    let dirs = dirs_by_task(cx, "expert", |j| match j {
+        Job::Expert { task } => Some(task),
+        _ => None,
+    })?;
+    dirs.into_iter().map(|d| Ok(load_checkpoint(cfg, &d.read_checkpoint()?, device)?)).collect()
 }
 
 /// Loss curves as rows of `panda_curves`.
@@ -503,17 +503,9 @@ fn train_model(
         &mut seeded(seed, "validation"),
         plain,
     );
-    let method = match &cell.job {
-        Job::Data { .. } => return Err(CellError::Other("not a model cell".into())),
-        Job::Expert { .. } | Job::Naive => Method::Cfm,
-        Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
-        Job::Target => Method::Target { per_state: s.count("target_samples_per_state") },
-        Job::Amalgamation => Method::Amalgamation {
-            weight: s.number("ka_weight"),
-            hidden: s.count("ka_hidden"),
-            site: FeatureSite::Condition,
-        },
-    };
+    let method = s
+        .method(&cell.job, FeatureSite::Condition)
+        .ok_or_else(|| CellError::Other("not a model cell".into()))?;
     let run = Run {
         teachers: &teachers,
         optim: &optim,

@@ -23,7 +23,7 @@ use crate::learn::lambda::LambdaSchedule;
 use crate::learn::loss::DimWeights;
 #[cfg(test)]
 use crate::learn::methods;
-use crate::learn::methods::{Method, Run, train_method};
+use crate::learn::methods::{Run, train_method};
 use crate::learn::net::{NetError, ToyMlp, ToyMlpConfig, VelocityNet};
 use crate::learn::sampler::SamplerConfig;
 #[cfg(test)]
@@ -324,19 +324,9 @@ fn train_cell(
     let mut train_rng = rng(seed, &format!("train/{}", cell.job.label()));
     let mut gen_rng = rng(seed, "target/noise");
     let net = net_config(s, d_cond).init(&mut init_rng, &ad);
-    let method = match &cell.job {
-        Job::Data { .. } => return Err(CellError::Other("the toy has no data cells".into())),
-        Job::Expert { .. } | Job::Naive => Method::Cfm,
-        Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
-        // Eq. 7: per training example of task k, `target_samples_per_state` expert samples
-        // from fresh noise, added to task k's data.
-        Job::Target => Method::Target { per_state: s.count("target_samples_per_state") },
-        Job::Amalgamation => Method::Amalgamation {
-            weight: s.number("ka_weight"),
-            hidden: s.count("ka_hidden"),
-            site: FeatureSite::Hidden,
-        },
-    };
+    let method = s
+        .method(&cell.job, FeatureSite::Hidden)
+        .ok_or_else(|| CellError::Other("the toy has no data cells".into()))?;
     let run = Run {
         teachers: &teachers,
         optim: &optim,
