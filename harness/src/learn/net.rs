@@ -52,6 +52,15 @@ pub trait VelocityNet: Module + burn::module::ModuleDisplay + Clone + Send + std
     fn feature_dim(&self) -> usize;
 }
 
+/// An empty in-memory safetensors store to save a checkpoint into. Its metadata is one
+/// entry: burn's default three sit in a `HashMap`, whose order (and so the file's bytes)
+/// changes from run to run although the weights do not.
+pub fn checkpoint_store() -> burn::store::SafetensorsStore {
+    burn::store::SafetensorsStore::from_bytes(None)
+        .clear_metadata()
+        .metadata("producer", "flowdistill (burn 0.22.1)")
+}
+
 /// `n` draws uniform in `+-1/sqrt(fan_in)`: PyTorch's default init of linear and conv
 /// weights and biases.
 pub fn pytorch_uniform<R: Rng + ?Sized>(rng: &mut R, n: usize, fan_in: usize) -> Vec<f32> {

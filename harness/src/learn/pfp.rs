@@ -28,7 +28,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::net::{NetError, VelocityNet, pytorch_uniform, seeded_linear, sinusoidal_embedding};
+use super::net::{
+    NetError, VelocityNet, checkpoint_store, pytorch_uniform, seeded_linear, sinusoidal_embedding,
+};
 
 /// Widths and shapes of a PFP net.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -464,9 +466,7 @@ fn keep_for_torch(path: &str, _container: &str) -> bool {
 
 /// A PFP net's weights as safetensors under PFP's PyTorch names and layouts.
 pub fn checkpoint_bytes(net: &PfpNet) -> Result<Vec<u8>, NetError> {
-    let mut store = SafetensorsStore::from_bytes(None)
-        .with_predicate(keep_for_torch)
-        .with_to_adapter(BurnToPyTorchAdapter);
+    let mut store = checkpoint_store().with_predicate(keep_for_torch).with_to_adapter(BurnToPyTorchAdapter);
     for (from, to) in TO_TORCH {
         store = store.with_key_remapping(*from, *to);
     }

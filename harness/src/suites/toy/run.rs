@@ -107,7 +107,7 @@ fn net_config(s: &Settings, d_cond: usize) -> ToyMlpConfig {
 
 /// Serialises a model's weights as safetensors (readable from Python).
 pub fn checkpoint_bytes<M: Module + ModuleSnapshot>(model: &M) -> Result<Vec<u8>, NetError> {
-    let mut store = SafetensorsStore::from_bytes(None);
+    let mut store = crate::learn::net::checkpoint_store();
     model.save_into(&mut store).map_err(|e| NetError::Save(e.to_string()))?;
     store.get_bytes().map_err(|e| NetError::Save(e.to_string()))
 }
