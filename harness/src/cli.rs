@@ -13,7 +13,7 @@ use crate::core::archive::{Archive, ArchiveError};
 use crate::core::engine::{self, RunOptions};
 use crate::core::suite::Registry;
 use crate::core::{compare, plan, report, spec};
-use crate::learn::Compute;
+use crate::learn::{Backend, Compute};
 use crate::suites::panda::files as panda;
 
 #[derive(Debug, Parser)]
@@ -51,6 +51,9 @@ pub enum Command {
         /// Do not write the report after the run.
         #[arg(long)]
         no_report: bool,
+        /// Which burn backend runs the networks (libtorch ones: see README, "Backends")
+        #[arg(long, value_enum, default_value_t = Backend::Flex)]
+        backend: Backend,
     },
     /// Regenerate tables and figures from an archive.
     Report {
@@ -63,6 +66,24 @@ pub enum Command {
     Compare { a: PathBuf, b: PathBuf },
     /// Check an archive's tables and cell files against their checksums.
     Verify { archive: PathBuf },
+    /// Time and peak memory of the Panda policy's training step at a profile's size, on random
+    /// data: to choose a batch that fits a machine before a long run.
+    StepCost {
+        /// A Panda profile (cpu, paper, smoke).
+        #[arg(long, default_value = "cpu")]
+        profile: String,
+        /// Examples per step [default: the profile's batch_size]
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Steps timed (after one untimed).
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        #[arg(long, value_enum, default_value_t = Backend::Flex)]
+        backend: Backend,
+        /// Threads for the network [default: all cores]
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// The MuJoCo Franka Panda task suite: list, export, check and look at its tasks.
     Tasks {
         #[command(subcommand)]
@@ -205,7 +226,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Run { spec, out, jobs, no_report } => {
+        Command::Run { spec, out, jobs, no_report, backend } => {
             if jobs == Some(0) {
                 return Err(Failure::input("--jobs must be at least 1"));
             }
@@ -214,7 +235,9 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
             let jobs =
                 jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-            let opts = RunOptions { out: out.clone(), jobs, compute: Compute::default() };
+            let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+            let compute = Compute::new(backend, (cpus / jobs).max(1)).map_err(Failure::input)?;
+            let opts = RunOptions { out: out.clone(), jobs, compute };
             let summary = engine::run(&s, &p, registry, &opts).map_err(Failure::archive)?;
             eprintln!(
                 "{}: {} cells ({} run, {} evaluated with reused weights, {} already finished, {} failed, {} skipped) in {:.1} s",
@@ -258,6 +281,15 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Tasks { command } => tasks_command(command),
+        Command::StepCost { profile, batch, steps, backend, threads } => {
+            let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+            let threads = threads.unwrap_or(cpus).max(1);
+            let compute = Compute::new(backend, threads).map_err(Failure::input)?;
+            let cost = crate::suites::panda::model::step_cost(&profile, batch, steps.max(1), &compute, threads)
+                .map_err(Failure::input)?;
+            println!("{}", serde_json::to_string_pretty(&cost).expect("serialises"));
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Verify { archive } => {
             let problems = Archive::new(&archive).verify().map_err(Failure::archive)?;
             if problems.is_empty() {

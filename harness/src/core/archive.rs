@@ -180,8 +180,16 @@ pub struct CellResult {
     pub curve: Vec<(usize, f64)>,
     pub train_seconds: f64,
     pub eval_seconds: f64,
+    /// The backend that ran its networks ([`crate::learn::Backend`]'s name; results written
+    /// before backends could be chosen were flex's).
+    #[serde(default = "flex")]
+    pub backend: String,
     /// blake3 of every other file in the cell's folder, by name.
     pub files: BTreeMap<String, String>,
+}
+
+fn flex() -> String {
+    "flex".into()
 }
 
 /// Why a cell has no result: it failed, or a dependency did and it was skipped.
@@ -237,7 +245,12 @@ impl CellDir {
     }
     /// Writes a finished cell: checkpoint, log, then the result (the "done" marker) with
     /// the checksums of every file in the folder.
-    pub fn finish(&self, out: &CellOutput, curve: Vec<(usize, f64)>) -> Result<CellResult, ArchiveError> {
+    pub fn finish(
+        &self,
+        out: &CellOutput,
+        curve: Vec<(usize, f64)>,
+        backend: &str,
+    ) -> Result<CellResult, ArchiveError> {
         if let Some(m) = &out.trained {
             self.put("model.safetensors", &m.checkpoint)?;
         }
@@ -258,6 +271,7 @@ impl CellDir {
             curve,
             train_seconds: out.train_seconds,
             eval_seconds: out.eval_seconds,
+            backend: backend.to_string(),
             files,
         };
         write_json(&self.result_path(), &result)?;
@@ -431,6 +445,7 @@ impl Archive {
             s("reason"),
             f("train_seconds"),
             f("eval_seconds"),
+            s("backend"),
             f("final_loss"),
             s("deps"),
             s("aliases"),
@@ -466,6 +481,7 @@ impl Archive {
                         .with("reason", ColumnData::Str(vec![reason]))
                         .with("train_seconds", ColumnData::F64(vec![r.map(|r| r.train_seconds)]))
                         .with("eval_seconds", ColumnData::F64(vec![r.map(|r| r.eval_seconds)]))
+                        .with("backend", ColumnData::Str(vec![r.map(|r| r.backend.clone())]))
                         .with(
                             "final_loss",
                             ColumnData::F64(vec![r.and_then(|r| r.curve.last().map(|c| c.1))]),

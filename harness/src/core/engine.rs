@@ -265,6 +265,7 @@ fn run_one(archive: &Archive, plan: &Plan, suite: &dyn Suite, cell: &Cell, compu
         return Outcome::Disk(e);
     }
     let reused = reuse.is_some();
+    compute.bind_thread();
     let cx = CellContext { cell, dir: &dir, deps, reuse, compute };
     let out = match isolate(|| suite.run_cell(&cx)) {
         Ok(out) => out,
@@ -277,7 +278,7 @@ fn run_one(archive: &Archive, plan: &Plan, suite: &dyn Suite, cell: &Cell, compu
     {
         return Outcome::Disk(e);
     }
-    match dir.finish(&out, curve) {
+    match dir.finish(&out, curve, compute.name()) {
         Ok(_) if reused => Outcome::Reused,
         Ok(_) => Outcome::Ran,
         Err(e) => Outcome::Disk(e),

@@ -33,7 +33,8 @@ pub fn versions(suite: &dyn super::suite::Suite) -> BTreeMap<String, String> {
         ("flowdistill", env!("CARGO_PKG_VERSION")),
         ("learn_version", super::plan::LEARN_VERSION),
         ("suite_version", suite.version()),
-        ("backend", "burn-flex"),
+        // Which backends this binary has; each cell's own is in the `cells` table.
+        ("backends", if cfg!(feature = "libtorch") { "flex, libtorch (torch 2.9.0)" } else { "flex" }),
         ("rustc", env!("FLOWDISTILL_RUSTC")),
         ("burn", "0.22.1"),
         ("polars", "0.55"),

@@ -38,20 +38,104 @@ pub fn seeded(seed: u64, purpose: &str) -> rand_chacha::ChaCha8Rng {
     rand_chacha::ChaCha8Rng::seed_from_u64(derive_seed(seed, purpose))
 }
 
-/// Where networks run: the one place the backend is chosen. Today burn's `flex` CPU
-/// backend; training uses the same device with autodiff.
+/// Which burn backend runs the networks. `flex` (pure Rust) is built everywhere; the
+/// libtorch ones exist in a build with the `libtorch` feature, which `./flowdistill` makes
+/// when `--backend libtorch` or `--backend libtorch-cuda` is asked for (it fetches the PyPI
+/// `torch` wheel whose libtorch burn's `tch` crate expects, like MuJoCo).
+///
+/// Not part of a cell's id: the same cell on two backends gives the same result up to
+/// floating-point rounding (tested: `backend` tests). Each cell records the backend it ran on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backend {
+    /// burn-flex on the CPU (the default).
+    #[default]
+    Flex,
+    /// burn-tch, libtorch on the CPU.
+    Libtorch,
+    /// burn-tch, libtorch on CUDA device 0.
+    LibtorchCuda,
+}
+
+impl Backend {
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Flex => "flex",
+            Backend::Libtorch => "libtorch",
+            Backend::LibtorchCuda => "libtorch-cuda",
+        }
+    }
+    /// Whether this binary was built with it.
+    pub fn built(self) -> bool {
+        match self {
+            Backend::Flex => true,
+            Backend::Libtorch | Backend::LibtorchCuda => cfg!(feature = "libtorch"),
+        }
+    }
+}
+
+/// Where networks run: the one place the backend is chosen. Training uses the same device
+/// with autodiff (burn's own autodiff on every backend, so the gradients are computed by the
+/// same code everywhere).
 #[derive(Debug, Clone)]
 pub struct Compute {
     device: Device,
+    backend: Backend,
+    /// libtorch's intra-op threads per cell.
+    #[cfg_attr(not(feature = "libtorch"), allow(dead_code))]
+    threads: usize,
 }
 
 impl Default for Compute {
     fn default() -> Self {
-        Self { device: Device::flex() }
+        Self { device: Device::flex(), backend: Backend::Flex, threads: 1 }
     }
 }
 
 impl Compute {
+    /// The device of `backend`. `threads` is how many threads one cell's network may use:
+    /// libtorch's intra-op pool is sized to it (flex runs on the engine's pool already).
+    /// Fails with the reason when this binary lacks the backend or CUDA is absent.
+    pub fn new(backend: Backend, threads: usize) -> Result<Self, String> {
+        if !backend.built() {
+            return Err(format!(
+                "this binary was built without the {} backend; run it through ./flowdistill, \
+                 which builds it (with the libtorch feature) when --backend {} is asked for",
+                backend.name(),
+                backend.name()
+            ));
+        }
+        let device = match backend {
+            Backend::Flex => Device::flex(),
+            #[cfg(feature = "libtorch")]
+            Backend::Libtorch => {
+                tch::set_num_threads(threads.max(1) as i32);
+                #[allow(deprecated)] // burn-tch is deprecated in 0.22; chosen by measurement (ARCHITECTURE.md)
+                Device::libtorch()
+            }
+            #[cfg(feature = "libtorch")]
+            Backend::LibtorchCuda => {
+                if !tch::Cuda::is_available() {
+                    return Err("--backend libtorch-cuda: libtorch finds no CUDA device on this machine".into());
+                }
+                tch::set_num_threads(threads.max(1) as i32);
+                #[allow(deprecated)]
+                Device::libtorch_cuda(0)
+            }
+            #[cfg(not(feature = "libtorch"))]
+            _ => unreachable!("checked above: {threads}"),
+        };
+        Ok(Self { device, backend, threads: threads.max(1) })
+    }
+    /// Sizes libtorch's intra-op pool for ops called from this thread (OpenMP's thread count
+    /// is a per-thread setting, so each engine worker calls this before its cell; a no-op for
+    /// flex, which runs on the worker's rayon pool).
+    pub fn bind_thread(&self) {
+        #[cfg(feature = "libtorch")]
+        if self.backend != Backend::Flex {
+            tch::set_num_threads(self.threads as i32);
+        }
+    }
     /// The device without autodiff: data, teachers, evaluation.
     pub fn plain(&self) -> &Device {
         &self.device
@@ -60,9 +144,24 @@ impl Compute {
     pub fn autodiff(&self) -> Device {
         self.device.clone().autodiff()
     }
-    /// The backend's name, for the manifest.
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+    /// The backend's name, for the archive.
     pub fn name(&self) -> &'static str {
-        "flex"
+        self.backend.name()
+    }
+}
+
+/// Whether a CUDA device is usable through libtorch (false in a build without it).
+pub fn cuda_available() -> bool {
+    #[cfg(feature = "libtorch")]
+    {
+        tch::Cuda::is_available()
+    }
+    #[cfg(not(feature = "libtorch"))]
+    {
+        false
     }
 }
 
@@ -205,5 +304,117 @@ mod tests {
                 assert!(v.is_finite() && v >= 0.0, "{site:?} {what}: {v}");
             }
         }
+    }
+}
+
+/// The same training on two backends: velocity distillation (Eq. 6, lambda 0.5, two
+/// experts, each row routed to its own) of a small PointFlowMatch net for 50 AdamW steps,
+/// from the same seeds and data. Initial weights are made on the host from seeded streams,
+/// so both start equal; the losses then agree to within rounding: the first to
+/// [`FIRST_TOL`], every one of the 50 to [`CURVE_TOL`] (relative).
+#[cfg(test)]
+mod backend_tests {
+    use super::methods::{Method, Run, train_method};
+    use super::pfp::{PfpConfig, tests::tiny};
+    use super::sampler::{SamplerConfig, Solver, TimeGrid};
+    use super::train::{OptimConfig, TrainSet};
+    use super::*;
+    use crate::learn::lambda::LambdaSchedule;
+    use rand::Rng;
+
+    const FIRST_TOL: f64 = 1e-5;
+    const CURVE_TOL: f64 = 1e-4;
+
+    fn losses(compute: &Compute) -> Vec<(usize, f64)> {
+        let cfg = PfpConfig { points: 32, ..tiny() };
+        let (plain, ad) = (compute.plain(), compute.autodiff());
+        let teachers = [cfg.init(&mut seeded(7, "expert 0"), plain), cfg.init(&mut seeded(7, "expert 1"), plain)];
+        let net = cfg.init(&mut seeded(7, "student"), &ad);
+        let mut rng = seeded(7, "data");
+        let mut data = TrainSet::new(cfg.flow_width(), cfg.obs_width(), 0);
+        for i in 0..64 {
+            let k = i % 2;
+            let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5) + 0.2 * k as f32).collect();
+            let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
+            data.push(k, &act, &obs, &[]);
+        }
+        let optim = OptimConfig {
+            steps: 50,
+            batch_size: 16,
+            lr: 1e-3,
+            weight_decay: 1e-6,
+            beta1: 0.95,
+            beta2: 0.999,
+            eps: 1e-8,
+            warmup_steps: 5,
+            cosine: true,
+            ema_decay: 0.99,
+            ema_power: 0.75,
+            divergence_threshold: 1e6,
+        };
+        let sampler = SamplerConfig { solver: Solver::Euler, grid: TimeGrid::Exp, steps: 4 };
+        let weights = crate::suites::panda::model::pfp_weights(cfg.horizon);
+        let run = Run {
+            teachers: &teachers,
+            optim: &optim,
+            sampler: &sampler,
+            weights: &weights,
+            log_every: 1,
+            plain,
+            autodiff: &ad,
+            validation: &[],
+        };
+        let method = Method::Velocity { lambda: LambdaSchedule::Constant { value: 0.5 } };
+        let (mut a, mut b, mut c) = (seeded(7, "init"), seeded(7, "train"), seeded(7, "gen"));
+        train_method(&method, net, data, &run, &mut a, &mut b, &mut c, &mut Vec::new()).expect("trains").curve
+    }
+
+    fn agree(a: &[(usize, f64)], b: &[(usize, f64)], names: (&str, &str)) {
+        assert_eq!(a.len(), 50, "one loss per step");
+        assert_eq!(a.len(), b.len());
+        let rel = |x: f64, y: f64| (x - y).abs() / x.abs().max(1e-12);
+        let first = rel(a[0].1, b[0].1);
+        let worst = a.iter().zip(b).map(|(x, y)| rel(x.1, y.1)).fold(0.0, f64::max);
+        eprintln!("{} vs {}: first loss {} vs {} (rel {first:.2e}), worst of 50 rel {worst:.2e}", names.0, names.1, a[0].1, b[0].1);
+        assert!(first <= FIRST_TOL, "first loss differs by {first:.2e} (> {FIRST_TOL})");
+        assert!(worst <= CURVE_TOL, "a loss differs by {worst:.2e} (> {CURVE_TOL})");
+        assert!(a[49].1 < a[0].1, "it learns: {} -> {}", a[0].1, a[49].1);
+    }
+
+    /// Flex against itself on another thread count: the reference run is deterministic.
+    #[test]
+    fn backend_flex_is_deterministic() {
+        let a = losses(&Compute::default());
+        let b = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| losses(&Compute::default()));
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn backend_agreement_flex_libtorch() {
+        if !Backend::Libtorch.built() {
+            eprintln!(
+                "skipped: this build has no libtorch backend (FLOWDISTILL_BACKEND=libtorch ./flowdistill test backend runs it)"
+            );
+            return;
+        }
+        let flex = losses(&Compute::default());
+        let torch = losses(&Compute::new(Backend::Libtorch, 1).unwrap());
+        agree(&flex, &torch, ("flex", "libtorch"));
+    }
+
+    /// The GPU smoke test: the same training on CUDA, where libtorch finds a CUDA device.
+    #[test]
+    fn backend_gpu_smoke_libtorch_cuda() {
+        if !Backend::LibtorchCuda.built() {
+            eprintln!("skipped: this build has no libtorch backend (README, \"GPU\")");
+            return;
+        }
+        if !cuda_available() {
+            eprintln!("skipped: libtorch finds no CUDA device on this machine");
+            return;
+        }
+        let flex = losses(&Compute::default());
+        let cuda = losses(&Compute::new(Backend::LibtorchCuda, 1).unwrap());
+        agree(&flex, &cuda, ("flex", "libtorch-cuda"));
     }
 }

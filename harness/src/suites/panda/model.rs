@@ -525,6 +525,90 @@ pub fn load_expert(s: &Settings, bytes: &[u8], device: &Device) -> Result<PfpNet
     load_checkpoint(&net_config(s, false, 0), bytes, device)
 }
 
+/// What one training step of the Panda policy costs (`flowdistill step-cost`).
+#[derive(Debug, serde::Serialize)]
+pub struct StepCost {
+    pub profile: String,
+    pub backend: &'static str,
+    pub threads: usize,
+    pub parameters: usize,
+    pub points: usize,
+    pub batch: usize,
+    pub steps_timed: usize,
+    /// The timed steps' mean.
+    pub seconds_per_step: f64,
+    /// The process's peak resident memory (Linux `VmHWM`), GiB; none elsewhere.
+    pub peak_rss_gib: Option<f64>,
+}
+
+/// Times `steps` training steps (after one untimed) of an expert's net at `profile`'s size
+/// (its `cloud_points`, widths and optimiser; `batch` overrides its batch) on random data.
+pub fn step_cost(
+    profile: &str,
+    batch: Option<usize>,
+    steps: usize,
+    compute: &crate::learn::Compute,
+    threads: usize,
+) -> Result<StepCost, String> {
+    use crate::core::settings::Table;
+    use crate::core::suite::Suite;
+    use burn::module::Module;
+    let suite = &super::PANDA;
+    let Some(p) = suite.profiles().iter().find(|p| p.name == profile) else {
+        let names: Vec<&str> = suite.profiles().iter().map(|p| p.name).collect();
+        return Err(format!("no panda profile {profile:?} (profiles: {})", names.join(", ")));
+    };
+    let s = Settings::of_profile(Table { learning: true, suite: suite.settings() }, p);
+    let cfg = PfpConfig { points: s.count("cloud_points"), ..net_config(&s, false, 0) };
+    let batch = batch.unwrap_or(s.count("batch_size")).max(1);
+    let mut rng = seeded(0, "step cost data");
+    let mut data = TrainSet::new(cfg.flow_width(), cfg.obs_width(), 0);
+    for _ in 0..batch {
+        let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
+        data.push(0, &act, &obs, &[]);
+    }
+    let w = pfp_weights(cfg.horizon);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
+    let (parameters, seconds_per_step) = pool.install(|| {
+        compute.bind_thread();
+        let ad = compute.autodiff();
+        let net = cfg.init(&mut seeded(0, "step cost init"), &ad);
+        let parameters = net.num_params();
+        let mut batches = seeded(0, "step cost batches");
+        // The profile's optimiser (EMA included), as a model cell trains: one untimed step,
+        // then `steps` in one call.
+        let run = |steps: usize, rng: &mut ChaCha8Rng| {
+            let o = crate::learn::train::OptimConfig { steps, batch_size: batch, ..s.optim() };
+            let start = Instant::now();
+            let t = crate::learn::train::train(net.clone(), &o, &data, rng, compute.plain(), steps, |m, b| {
+                crate::learn::methods::cfm_objective(m, b, &w)
+            }, |_, _| {});
+            drop(t);
+            start.elapsed().as_secs_f64() / steps as f64
+        };
+        run(1, &mut batches);
+        (parameters, run(steps, &mut batches))
+    });
+    let peak_rss_gib = std::fs::read_to_string("/proc/self/status").ok().and_then(|st| {
+        st.lines()
+            .find_map(|l| l.strip_prefix("VmHWM:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+            .map(|kb| kb / (1024.0 * 1024.0))
+    });
+    Ok(StepCost {
+        profile: profile.into(),
+        backend: compute.name(),
+        threads,
+        parameters,
+        points: cfg.points,
+        batch,
+        steps_timed: steps,
+        seconds_per_step,
+        peak_rss_gib,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
