@@ -3,7 +3,8 @@
 //! A cell is one unit of work: a suite's data for one task (the Panda's demos), or one
 //! model to train and evaluate. Its id is a content hash of everything its result depends
 //! on (suite and its version, what it does, its tasks' definitions, seed, the settings its
-//! kind reads (`Scope` in the settings table), its dependencies' ids and [`LEARN_VERSION`]),
+//! kind reads (`Scope` in the settings table), its dependencies' ids and, for models,
+//! [`LEARN_VERSION`]),
 //! so a cell is computed once: a demo set is shared by every model of its task, an expert by
 //! every student of the same seed and settings, and a finished cell is never run again.
 
@@ -18,7 +19,7 @@ use crate::learn::lambda::LambdaSchedule;
 
 /// Bumped whenever the learning core (losses, training loop, samplers, networks) would give
 /// other numbers for the same settings: part of every cell's hash.
-pub const LEARN_VERSION: &str = "learn-2";
+pub const LEARN_VERSION: &str = "learn-3";
 
 /// The method names a spec may list.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -300,9 +301,12 @@ impl PlanBuilder<'_> {
                 self.cells[*self.index.get(&d.id).expect("dependencies are added first")].train_id.clone()
             })
             .collect();
+        // A data cell (demos) is made by the suite alone: the learning core's version is not
+        // part of it, so a change there retrains models without collecting demos again.
+        let version = if job.method().is_none() { "data" } else { LEARN_VERSION };
         let key = |purpose, settings, deps| {
             cell_id(&HashKey {
-                version: LEARN_VERSION,
+                version,
                 suite_version: self.suite.version(),
                 purpose,
                 suite: self.suite.name(),

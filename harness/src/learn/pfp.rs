@@ -210,13 +210,35 @@ pub struct PointNet {
 }
 
 impl PointNet {
-    /// `[M, 3, N]` clouds -> `[M, F]` features.
+    /// `[M, N, 3]` clouds (points major, as observations store them) -> `[M, F]` features.
+    ///
+    /// The 1x1 convolutions are computed as what they are, one matrix product over all
+    /// `M * N` points (`[M N, c_in] x [c_in, c_out]`), and BatchNorm normalises each channel
+    /// over the same `M * N` rows: the numbers of PFP's `Conv1d(k = 1)` + `BatchNorm1d` on
+    /// `[M, 3, N]`, with a matmul's backward instead of a convolution's (a profile of the
+    /// training step put the convolutions' weight gradients and layout copies at a fifth of
+    /// it; README, "Speed"). The parameters stay `Conv1d`'s, so checkpoints keep PFP's names
+    /// and layouts.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<2> {
-        let x = relu(self.bn1.forward(self.conv1.forward(x)));
-        let x = relu(self.bn2.forward(self.conv2.forward(x)));
-        let x = self.bn3.forward(self.conv3.forward(x));
-        let x: Tensor<2> = x.max_dim(2).squeeze_dim(2);
+        let [m, n, _] = x.dims();
+        let x = x.reshape([m * n, 3]);
+        let x = relu(self.bn1.forward(pointwise(&self.conv1, x)));
+        let x = relu(self.bn2.forward(pointwise(&self.conv2, x)));
+        let x = self.bn3.forward(pointwise(&self.conv3, x));
+        let c = x.dims()[1];
+        let x: Tensor<2> = x.reshape([m, n, c]).max_dim(1).squeeze_dim(1);
         self.fc2.forward(mish(self.fc1.forward(mish(x))))
+    }
+}
+
+/// A kernel-1 `Conv1d` applied to rows of points: `[P, c_in] -> [P, c_out]`.
+fn pointwise(conv: &Conv1d, x: Tensor<2>) -> Tensor<2> {
+    let w = conv.weight.val();
+    let [o, i, _] = w.dims();
+    let y = x.matmul(w.reshape([o, i]).transpose());
+    match &conv.bias {
+        Some(b) => y + b.val().reshape([1, o]),
+        None => y,
     }
 }
 
@@ -393,7 +415,7 @@ impl PfpNet {
         let steps = obs.reshape([b * c.obs_steps, per]);
         let cloud = steps.clone().narrow(1, 0, 3 * c.points).reshape([b * c.obs_steps, c.points, 3]);
         let proprio = steps.narrow(1, 3 * c.points, c.proprio_dim);
-        let feat = self.obs_encoder.forward(cloud.swap_dims(1, 2));
+        let feat = self.obs_encoder.forward(cloud);
         Tensor::cat(vec![feat, proprio], 1).reshape([b, c.obs_steps * (c.head[1] + c.proprio_dim)])
     }
 }
