@@ -2,6 +2,7 @@
 """One PointFlowMatch training step in PyTorch and in flowdistill (burn), side by side.
 
 Usage: scripts/bench_torch.py [--profile cpu|paper] [--batch B] [--threads N] [--skip-burn]
+       scripts/bench_torch.py --serve --settings-json JSON --batch B --threads N
 
 Builds PFP's net (PointNetBackbone without T-nets + diffusion_policy's ConditionalUnet1D with
 FiLM, the module names of PFP's state dict) in PyTorch from the widths flowdistill resolves for
@@ -222,6 +223,43 @@ def torch_step(s, batch, threads):
     return times[len(times) // 2], params
 
 
+def serve(s, batch, threads):
+    """For the criterion benchmark (harness/benches/pfp.rs): reads a step count per line, runs
+    that many AdamW steps of the same net on one random batch, answers the seconds they took;
+    0 ends. The first line out says what it is."""
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    model = PfpPolicy(s)
+    params = sum(p.numel() for p in model.parameters())
+    opt = torch.optim.AdamW(model.parameters(), lr=s["lr"], betas=(s["beta1"], s["beta2"]), eps=s["eps"], weight_decay=s["weight_decay"])
+    n, steps, horizon = s["cloud_points"], s["obs_steps"], s["horizon"]
+    pcd = torch.rand(batch, steps, n, 3)
+    state = torch.rand(batch, steps, 10)
+    z1 = torch.rand(batch, horizon, 10)
+
+    def step():
+        nx = model.obs_encoder(pcd, state)
+        t = torch.rand(batch, 1, 1)
+        z0 = torch.randn_like(z1)
+        zt = t * z1 + (1 - t) * z0
+        v = model.diffusion_net(zt, t.reshape(batch) * s["time_scale"], nx)
+        target = z1 - z0
+        loss = 10 * F.mse_loss(v[..., :3], target[..., :3]) + 10 * F.mse_loss(v[..., 3:9], target[..., 3:9]) + F.mse_loss(v[..., 9], target[..., 9])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    print(f"ready: torch {torch.__version__}, {params / 1e6:.2f} M parameters, batch {batch}, {threads} threads", flush=True)
+    for line in sys.stdin:
+        k = int(line)
+        if k == 0:
+            break
+        t0 = time.perf_counter()
+        for _ in range(k):
+            step()
+        print(time.perf_counter() - t0, flush=True)
+
+
 def burn_step(profile, batch, threads):
     """flowdistill's step: criterion's 3-step minus 1-step estimate (seconds)."""
     env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
@@ -250,7 +288,11 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-burn", action="store_true")
     ap.add_argument("--check")
+    ap.add_argument("--serve", action="store_true")
+    ap.add_argument("--settings-json")
     a = ap.parse_args()
+    if a.serve:
+        return serve(json.loads(a.settings_json), a.batch, a.threads)
     s = settings(a.profile)
     if a.check:
         from pathlib import Path

@@ -1,12 +1,23 @@
 //! PointFlowMatch benchmarks: one training step of the `cpu` profile's policy (and, with
-//! `FLOWDISTILL_BENCH_PAPER=1`, of the paper-size policy at a batch that fits this
-//! machine's memory), and one evaluation decision for 100 episodes as one batched call
-//! against 100 calls of one episode each (the in-process baseline).
+//! `FLOWDISTILL_BENCH_PAPER=1`, of the paper-size policy at `FLOWDISTILL_BENCH_PAPER_BATCH`,
+//! default 8) on every backend this build has, beside the same step in PyTorch run by
+//! `scripts/bench_torch.py --serve` in a child process (same net, widths, batch, optimiser
+//! and thread count), then a table of ratios against PyTorch; and one evaluation decision
+//! for 100 episodes as one batched call against 100 calls of one episode each.
 //!
-//! Run: `cargo bench -p flowdistill --bench pfp`. Report ratios, not seconds; PyTorch's
-//! time for the same step comes from `scripts/bench_torch.py` (README).
+//! Run: `cargo bench -p flowdistill --bench pfp` (flex only), or
+//! `FLOWDISTILL_BACKEND=libtorch ./flowdistill bench` for flex and libtorch (README, "Speed").
+//! Threads: `FLOWDISTILL_BENCH_THREADS` (default: all cores). PyTorch's interpreter:
+//! `FLOWDISTILL_TORCH_PYTHON`, else `.cache/libtorch/bin/python` (torch 2.9.0, the libtorch the
+//! `libtorch` backend links), else `.cache/torch/bin/python`; none: PyTorch is skipped, said so.
 
+use std::collections::BTreeMap;
 use std::hint::black_box;
+use std::io::{BufRead, BufReader, Write};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -15,8 +26,10 @@ use harness::core::suite::Suite;
 use harness::learn::methods::cfm_objective;
 use harness::learn::pfp::PfpConfig;
 use harness::learn::train::{OptimConfig, TrainSet, train};
+use harness::learn::{Backend, Compute};
 use harness::suites::panda::PANDA;
-use harness::suites::panda::model::{Learned, net_config, pfp_weights};
+use harness::suites::panda::model::{Learned, eval_config, net_config, pfp_weights};
+use tasks::suite::eval::evaluate;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tasks::suite::obs::Observation;
@@ -34,53 +47,177 @@ fn random_set(cfg: &PfpConfig, n: usize) -> TrainSet {
     for i in 0..n {
         let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
         let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
-        set.push(i % 2, &act, &obs, &[]);
+        set.push(0, &act, &obs, &[]);
     }
     set
 }
 
-/// `steps` optimiser steps (AdamW, EMA as the profile has it) of a fresh net.
-fn train_steps(cfg: &PfpConfig, optim: &OptimConfig, data: &TrainSet, steps: usize) {
-    let plain = Device::flex();
-    let ad = plain.clone().autodiff();
-    let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(0), &ad);
+/// Seconds per step, per benchmark id: every criterion sample's mean, for the ratio table.
+static SAMPLES: Mutex<BTreeMap<String, Vec<f64>>> = Mutex::new(BTreeMap::new());
+
+fn record(id: &str, d: Duration, iters: u64) {
+    let per = d.as_secs_f64() / iters.max(1) as f64;
+    SAMPLES.lock().unwrap().entry(id.to_string()).or_default().push(per);
+}
+
+fn threads() -> usize {
+    std::env::var("FLOWDISTILL_BENCH_THREADS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+}
+
+/// `steps` optimiser steps (AdamW, EMA as the profile has it) of a fresh net on `compute`;
+/// the time of the steps alone (the net's initialisation is not counted).
+fn train_steps(cfg: &PfpConfig, optim: &OptimConfig, data: &TrainSet, compute: &Compute, steps: usize) -> Duration {
+    let plain = compute.plain();
+    let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(0), &compute.autodiff());
     let w = pfp_weights(cfg.horizon);
     let o = OptimConfig { steps, warmup_steps: 1, ..optim.clone() };
-    let t = train(
-        net,
-        &o,
-        data,
-        &mut ChaCha8Rng::seed_from_u64(2),
-        &plain,
-        steps,
-        |m, b| cfm_objective(m, b, &w),
-        |_, _| {},
-    );
+    let start = Instant::now();
+    let t = train(net, &o, data, &mut ChaCha8Rng::seed_from_u64(2), plain, steps, |m, b| cfm_objective(m, b, &w), |_, _| {});
+    let d = start.elapsed();
     black_box(t.ok().map(|t| t.curve));
+    d
+}
+
+/// PyTorch's step in a child process (`scripts/bench_torch.py --serve`): one line with a step
+/// count in, one line with the seconds those steps took out.
+struct Torch {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+}
+
+fn torch_python() -> Option<PathBuf> {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    std::env::var_os("FLOWDISTILL_TORCH_PYTHON")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain([".cache/libtorch/bin/python", ".cache/torch/bin/python"].map(|p| root.join(p)))
+        .find(|p| p.is_file())
+}
+
+impl Torch {
+    fn start(s: &Settings, batch: usize, threads: usize) -> Result<Self, String> {
+        let py = torch_python().ok_or("no python with torch (README, \"Speed\": scripts/libtorch-env)")?;
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../scripts/bench_torch.py");
+        let json = serde_json::to_string(s).expect("settings serialise");
+        let mut child = Command::new(&py)
+            .arg(script)
+            .args(["--serve", "--settings-json", &json, "--batch", &batch.to_string()])
+            .args(["--threads", &threads.to_string()])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .map_err(|e| format!("{}: {e}", py.display()))?;
+        let stdin = child.stdin.take().expect("piped");
+        let mut stdout = BufReader::new(child.stdout.take().expect("piped"));
+        let mut ready = String::new();
+        stdout.read_line(&mut ready).map_err(|e| e.to_string())?;
+        if !ready.starts_with("ready") {
+            return Err(format!("bench_torch.py did not start: {ready:?}"));
+        }
+        eprintln!("pytorch: {}", ready.trim());
+        Ok(Self { child, stdin, stdout })
+    }
+    fn steps(&mut self, n: u64) -> Duration {
+        writeln!(self.stdin, "{n}").expect("bench_torch.py reads");
+        let mut line = String::new();
+        self.stdout.read_line(&mut line).expect("bench_torch.py answers");
+        Duration::from_secs_f64(line.trim().parse().expect("seconds"))
+    }
+}
+
+impl Drop for Torch {
+    fn drop(&mut self) {
+        let _ = writeln!(self.stdin, "0");
+        let _ = self.child.wait();
+    }
+}
+
+/// The backends this build has.
+fn backends() -> Vec<Backend> {
+    [Backend::Flex, Backend::Libtorch].into_iter().filter(|b| b.built()).collect()
+}
+
+/// One size: each backend's step and PyTorch's, under `group/size/...`.
+fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batch: usize) {
+    let n = threads();
+    let mut g = c.benchmark_group("pfp_train_step");
+    g.sample_size(10);
+    let optim = OptimConfig { batch_size: batch, ..s.optim() };
+    let data = random_set(cfg, 2 * batch);
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("a pool");
+    for backend in backends() {
+        let compute = Compute::new(backend, n).expect("built");
+        let id = format!("{size}/{}", backend.name());
+        g.bench_function(&id, |b| {
+            b.iter_custom(|iters| {
+                let d = pool.install(|| {
+                    compute.bind_thread();
+                    train_steps(cfg, &optim, &data, &compute, iters as usize)
+                });
+                record(&id, d, iters);
+                d
+            })
+        });
+    }
+    match Torch::start(s, batch, n) {
+        Ok(mut torch) => {
+            let id = format!("{size}/pytorch");
+            g.bench_function(&id, |b| {
+                b.iter_custom(|iters| {
+                    let d = torch.steps(iters);
+                    record(&id, d, iters);
+                    d
+                })
+            });
+        }
+        Err(why) => eprintln!("pytorch: skipped: {why}"),
+    }
+    g.finish();
 }
 
 fn training(c: &mut Criterion) {
-    let mut g = c.benchmark_group("pfp_train_step");
-    g.sample_size(10);
     let s = profile("cpu");
     let cfg = net_config(&s, false, 0);
-    let optim = s.optim();
-    let data = random_set(&cfg, 256);
-    // Baseline in the same process: 2 steps against 1 (the step's own cost is the difference).
-    g.bench_function("cpu_profile_1_step", |b| b.iter(|| train_steps(&cfg, &optim, &data, 1)));
-    g.bench_function("cpu_profile_3_steps", |b| b.iter(|| train_steps(&cfg, &optim, &data, 3)));
+    bench_size(c, "cpu_profile", &s, &cfg, s.count("batch_size"));
     if std::env::var_os("FLOWDISTILL_BENCH_PAPER").is_some() {
         let s = profile("paper");
         let cfg = PfpConfig { points: s.count("cloud_points"), ..net_config(&s, false, 0) };
         let batch =
             std::env::var("FLOWDISTILL_BENCH_PAPER_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(8);
-        let optim = OptimConfig { batch_size: batch, ..s.optim() };
-        let data = random_set(&cfg, 2 * batch);
-        g.bench_function(format!("paper_size_batch{batch}_1_step"), |b| {
-            b.iter(|| train_steps(&cfg, &optim, &data, 1))
-        });
+        bench_size(c, &format!("paper_size_batch{batch}"), &s, &cfg, batch);
     }
-    g.finish();
+    ratios();
+}
+
+/// Each backend's median seconds per step against PyTorch's of the same size, as
+/// `0.85x PyTorch` (its speed relative to PyTorch's).
+fn ratios() {
+    let samples = SAMPLES.lock().unwrap();
+    let median = |v: &Vec<f64>| {
+        let mut v = v.clone();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    if samples.is_empty() {
+        return; // filtered out
+    }
+    let mut sizes: Vec<&str> = samples.keys().filter_map(|k| k.split_once('/').map(|p| p.0)).collect();
+    sizes.dedup();
+    println!("\npfp_train_step, {} threads: median seconds per step, speed relative to PyTorch", threads());
+    for size in sizes {
+        let torch = samples.get(&format!("{size}/pytorch")).map(median);
+        for (k, v) in samples.iter().filter(|(k, _)| k.starts_with(&format!("{size}/"))) {
+            let m = median(v);
+            match torch {
+                Some(t) if !k.ends_with("/pytorch") => println!("  {k:<36} {m:>9.4} s  {:.2}x PyTorch", t / m),
+                _ => println!("  {k:<36} {m:>9.4} s"),
+            }
+        }
+    }
 }
 
 fn observations(cfg: &PfpConfig, n: usize) -> Vec<Vec<Observation>> {
@@ -115,25 +252,90 @@ fn evaluation(c: &mut Criterion) {
     g.sample_size(10);
     let s = profile("cpu");
     let cfg = net_config(&s, false, 0);
-    let plain = Device::flex();
-    let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(0), &plain);
     let hist = observations(&cfg, 100);
-    let mut policy = Learned::new(&net, s.sampler(), Vec::new(), plain.clone(), "bench".into());
-    for i in 0..100 {
-        policy.seed_slot(i, i as u64);
-    }
-    let queries: Vec<Query<'_>> =
-        hist.iter().enumerate().map(|(slot, h)| Query { slot, step: 9, history: h }).collect();
-    g.bench_function("batch_100", |b| b.iter(|| black_box(policy.act(&queries))));
-    g.bench_function("batch_1_x100", |b| {
-        b.iter(|| {
-            for q in &queries {
-                black_box(policy.act(std::slice::from_ref(q)));
-            }
+    let n = threads();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("a pool");
+    for backend in backends() {
+        let compute = Compute::new(backend, n).expect("built");
+        let plain: Device = compute.plain().clone();
+        let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(0), &plain);
+        let mut policy = Learned::new(&net, s.sampler(), Vec::new(), plain.clone(), "bench".into());
+        for i in 0..100 {
+            policy.seed_slot(i, i as u64);
+        }
+        let queries: Vec<Query<'_>> =
+            hist.iter().enumerate().map(|(slot, h)| Query { slot, step: 9, history: h }).collect();
+        let name = backend.name();
+        g.bench_function(format!("batch_100/{name}"), |b| {
+            b.iter(|| {
+            pool.install(|| {
+                compute.bind_thread();
+                black_box(policy.act(&queries))
+            })
         })
-    });
+        });
+        g.bench_function(format!("batch_1_x100/{name}"), |b| {
+            b.iter(|| {
+                pool.install(|| {
+                    compute.bind_thread();
+                    for q in &queries {
+                        black_box(policy.act(std::slice::from_ref(q)));
+                    }
+                })
+            })
+        });
+    }
     g.finish();
 }
 
-criterion_group!(benches, training, evaluation);
+/// Whole evaluation episodes: 8 close_door episodes of a freshly initialised cpu-profile
+/// policy in lock-step (physics and clouds on the pool, one batched policy call per
+/// decision; an untrained policy runs each episode to the task's 200-step limit), on each
+/// backend. Prints episodes per second.
+fn episodes(c: &mut Criterion) {
+    let mut g = c.benchmark_group("pfp_eval_episodes");
+    g.sample_size(10);
+    let s = profile("cpu");
+    let cfg = net_config(&s, false, 0);
+    let task = tasks::suite::find("close_door").expect("a task");
+    let eps: Vec<(u64, u64)> = (0..8).map(|i| (i, tasks::suite::eval_seed(0, i))).collect();
+    let n = threads();
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("a pool");
+    let mut rates = Vec::new();
+    for backend in backends() {
+        let compute = Compute::new(backend, n).expect("built");
+        let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(0), compute.plain());
+        let id = format!("close_door_8/{}", backend.name());
+        g.bench_function(&id, |b| {
+            b.iter_custom(|iters| {
+                let start = Instant::now();
+                for _ in 0..iters {
+                    let mut policy = Learned::new(&net, s.sampler(), Vec::new(), compute.plain().clone(), "bench".into());
+                    pool.install(|| {
+                        compute.bind_thread();
+                        black_box(evaluate(task, &eps, &mut policy, &eval_config(&s)).expect("runs"))
+                    });
+                }
+                let d = start.elapsed();
+                record(&id, d, iters);
+                d
+            })
+        });
+        rates.push(id);
+    }
+    g.finish();
+    let samples = SAMPLES.lock().unwrap();
+    if rates.iter().all(|id| !samples.contains_key(id)) {
+        return;
+    }
+    println!("\npfp_eval_episodes, {n} threads: episodes per second (8 lock-step episodes of 200 steps)");
+    for id in rates {
+        let Some(v) = samples.get(&id) else { continue }; // filtered out
+        let mut v = v.clone();
+        v.sort_by(f64::total_cmp);
+        println!("  {id:<36} {:>7.2} episodes/s", 8.0 / v[v.len() / 2]);
+    }
+}
+
+criterion_group!(benches, training, evaluation, episodes);
 criterion_main!(benches);
