@@ -1,16 +1,20 @@
 #!/usr/bin/env python3
-"""One PointFlowMatch training step in PyTorch and in flowdistill (burn), side by side.
+"""PointFlowMatch's net in PyTorch: the baseline of the criterion benchmark, and a checkpoint check.
 
-Usage: scripts/bench_torch.py [--profile cpu|paper] [--batch B] [--threads N] [--skip-burn]
+Usage: scripts/bench_torch.py [--profile cpu|paper|smoke] [--batch B] [--threads N]
        scripts/bench_torch.py --serve --settings-json JSON --batch B --threads N
+       scripts/bench_torch.py --check CHECKPOINT [--profile P]
 
 Builds PFP's net (PointNetBackbone without T-nets + diffusion_policy's ConditionalUnet1D with
 FiLM, the module names of PFP's state dict) in PyTorch from the widths flowdistill resolves for
-the profile (`flowdistill plan --json` of a one-expert spec), times one AdamW step (forward,
-weighted MSE, backward, step; median of 10 after 2 warm-ups) on random data at the same
-batch and thread count, then runs flowdistill's criterion benchmark of the same step
-(`cargo bench --bench pfp`, one step's cost as the difference of its 3-step and 1-step
-runs) and prints both and their ratio. Needs torch (README: a venv in .cache/torch).
+the profile (`flowdistill plan --json` of a one-expert spec) and times one AdamW step (forward,
+weighted MSE, backward, step; median of 10 after 2 warm-ups) on random data.
+
+`--serve` is what `cargo bench --bench pfp` starts: it reads a step count per line on stdin,
+runs that many steps of the net the benchmark's settings describe, and answers the seconds,
+so that criterion times PyTorch's step in the same run as burn's (README, "Backends and
+speed"). Needs torch and numpy: `scripts/libtorch-env` makes `.cache/libtorch` (torch 2.9.0,
+the libtorch the `libtorch` backend links).
 
 With `--check CHECKPOINT` it instead loads a flowdistill checkpoint into the PyTorch model
 (`strict=False`: BatchNorm's `num_batches_tracked` is absent) and reports the missing and
@@ -223,7 +227,7 @@ def torch_step(s, batch, threads):
     return times[len(times) // 2], params
 
 
-def serve(s, batch, threads):
+def serve(s, batch, threads, warmup):
     """For the criterion benchmark (harness/benches/pfp.rs): reads a step count per line, runs
     that many AdamW steps of the same net on one random batch, answers the seconds they took;
     0 ends. The first line out says what it is."""
@@ -249,6 +253,8 @@ def serve(s, batch, threads):
         loss.backward()
         opt.step()
 
+    for _ in range(warmup):
+        step()
     print(f"ready: torch {torch.__version__}, {params / 1e6:.2f} M parameters, batch {batch}, {threads} threads", flush=True)
     for line in sys.stdin:
         k = int(line)
@@ -260,39 +266,18 @@ def serve(s, batch, threads):
         print(time.perf_counter() - t0, flush=True)
 
 
-def burn_step(profile, batch, threads):
-    """flowdistill's step: criterion's 3-step minus 1-step estimate (seconds)."""
-    env = dict(os.environ, RAYON_NUM_THREADS=str(threads))
-    filt = "pfp_train_step/cpu_profile" if profile == "cpu" else "pfp_train_step/paper_size"
-    if profile == "paper":
-        env["FLOWDISTILL_BENCH_PAPER"] = "1"
-        env["FLOWDISTILL_BENCH_PAPER_BATCH"] = str(batch)
-    r = subprocess.run(["cargo", "bench", "-q", "-p", "flowdistill", "--bench", "pfp", "--", filt], cwd=ROOT, env=env, capture_output=True, text=True)
-    if r.returncode != 0:
-        sys.exit(f"cargo bench failed:\n{r.stderr}")
-    base = os.path.join(ROOT, "target", "criterion", "pfp_train_step")
-
-    def mean(name):
-        with open(os.path.join(base, name, "new", "estimates.json")) as f:
-            return json.load(f)["mean"]["point_estimate"] / 1e9
-
-    if profile == "cpu":
-        return (mean("cpu_profile_3_steps") - mean("cpu_profile_1_step")) / 2
-    return mean(f"paper_size_batch{batch}_1_step")
-
-
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--profile", default="cpu", choices=["cpu", "paper", "smoke"])
     ap.add_argument("--batch", type=int)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--skip-burn", action="store_true")
     ap.add_argument("--check")
     ap.add_argument("--serve", action="store_true")
     ap.add_argument("--settings-json")
+    ap.add_argument("--warmup", type=int, default=0, help="--serve: untimed steps before ready")
     a = ap.parse_args()
     if a.serve:
-        return serve(json.loads(a.settings_json), a.batch, a.threads)
+        return serve(json.loads(a.settings_json), a.batch, a.threads, a.warmup)
     s = settings(a.profile)
     if a.check:
         from pathlib import Path
@@ -316,11 +301,6 @@ def main():
     tt, params = torch_step(s, batch, a.threads)
     print(f"profile {a.profile}: {params / 1e6:.2f} M parameters, batch {batch}, {a.threads} threads")
     print(f"pytorch {torch.__version__}: {tt:.3f} s per training step")
-    if a.skip_burn:
-        return
-    tb = burn_step(a.profile, batch, a.threads)
-    print(f"flowdistill (burn flex): {tb:.3f} s per training step")
-    print(f"ratio: burn is {tt / tb:.2f}x PyTorch's speed ({tb / tt:.2f}x its time)")
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ pub fn profile(name: &str) -> Settings {
 fn random_set(cfg: &PfpConfig, n: usize) -> TrainSet {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut set = TrainSet::new(cfg.flow_width(), cfg.obs_width(), 0);
-    for i in 0..n {
+    for _ in 0..n {
         let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
         let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
         set.push(0, &act, &obs, &[]);
@@ -52,7 +52,8 @@ fn random_set(cfg: &PfpConfig, n: usize) -> TrainSet {
     set
 }
 
-/// Seconds per step, per benchmark id: every criterion sample's mean, for the ratio table.
+/// Seconds per step, per benchmark id: every call's mean (criterion's warm-up calls first,
+/// then its 10 samples), for the ratio table.
 static SAMPLES: Mutex<BTreeMap<String, Vec<f64>>> = Mutex::new(BTreeMap::new());
 
 fn record(id: &str, d: Duration, iters: u64) {
@@ -99,14 +100,14 @@ fn torch_python() -> Option<PathBuf> {
 }
 
 impl Torch {
-    fn start(s: &Settings, batch: usize, threads: usize) -> Result<Self, String> {
+    fn start(s: &Settings, batch: usize, threads: usize, warmup: usize) -> Result<Self, String> {
         let py = torch_python().ok_or("no python with torch (README, \"Speed\": scripts/libtorch-env)")?;
         let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../scripts/bench_torch.py");
         let json = serde_json::to_string(s).expect("settings serialise");
         let mut child = Command::new(&py)
             .arg(script)
             .args(["--serve", "--settings-json", &json, "--batch", &batch.to_string()])
-            .args(["--threads", &threads.to_string()])
+            .args(["--threads", &threads.to_string(), "--warmup", &warmup.to_string()])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
@@ -138,11 +139,11 @@ impl Drop for Torch {
 
 /// The backends this build has.
 fn backends() -> Vec<Backend> {
-    [Backend::Flex, Backend::Libtorch].into_iter().filter(|b| b.built()).collect()
+    [Backend::Libtorch, Backend::Flex].into_iter().filter(|b| b.built()).collect()
 }
 
 /// One size: each backend's step and PyTorch's, under `group/size/...`.
-fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batch: usize) {
+fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batch: usize, warmup: usize) {
     let n = threads();
     let mut g = c.benchmark_group("pfp_train_step");
     g.sample_size(10);
@@ -151,6 +152,14 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
     let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("a pool");
     for backend in backends() {
         let compute = Compute::new(backend, n).expect("built");
+        // libtorch runs its first steps in a process at half speed or less (measured: 0.28-0.30
+        // s a step for criterion's first 10 s, 0.14 s after), so every backend gets the same
+        // untimed warm-up first (40 steps of the cpu net, 2 of the paper-size one); PyTorch's
+        // child warms up likewise.
+        pool.install(|| {
+            compute.bind_thread();
+            train_steps(cfg, &optim, &data, &compute, warmup)
+        });
         let id = format!("{size}/{}", backend.name());
         g.bench_function(&id, |b| {
             b.iter_custom(|iters| {
@@ -163,7 +172,7 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
             })
         });
     }
-    match Torch::start(s, batch, n) {
+    match Torch::start(s, batch, n, warmup) {
         Ok(mut torch) => {
             let id = format!("{size}/pytorch");
             g.bench_function(&id, |b| {
@@ -182,13 +191,13 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
 fn training(c: &mut Criterion) {
     let s = profile("cpu");
     let cfg = net_config(&s, false, 0);
-    bench_size(c, "cpu_profile", &s, &cfg, s.count("batch_size"));
+    bench_size(c, "cpu_profile", &s, &cfg, s.count("batch_size"), 40);
     if std::env::var_os("FLOWDISTILL_BENCH_PAPER").is_some() {
         let s = profile("paper");
         let cfg = PfpConfig { points: s.count("cloud_points"), ..net_config(&s, false, 0) };
         let batch =
             std::env::var("FLOWDISTILL_BENCH_PAPER_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(8);
-        bench_size(c, &format!("paper_size_batch{batch}"), &s, &cfg, batch);
+        bench_size(c, &format!("paper_size_batch{batch}"), &s, &cfg, batch, 2);
     }
     ratios();
 }
@@ -197,8 +206,9 @@ fn training(c: &mut Criterion) {
 /// `0.85x PyTorch` (its speed relative to PyTorch's).
 fn ratios() {
     let samples = SAMPLES.lock().unwrap();
+    // The last 10 calls are criterion's samples.
     let median = |v: &Vec<f64>| {
-        let mut v = v.clone();
+        let mut v = v[v.len().saturating_sub(10)..].to_vec();
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
