@@ -284,6 +284,13 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
         assert_eq!(*first, s, "{task}: every model meets the same episodes");
     }
     assert_eq!(rates, 2 + 4 * 2, "a success rate per (model, task)");
+    // Each cell names its backend: flex for the models, none for the demos.
+    let table = archive.read_table("cells").unwrap();
+    let (kind, backend) = (strs(&table, "kind").unwrap(), strs(&table, "backend").unwrap());
+    for (k, b) in kind.iter().zip(&backend) {
+        let want = if k.as_deref() == Some("data") { "none" } else { "flex" };
+        assert_eq!(b.as_deref(), Some(want), "{k:?}");
+    }
     let curves = archive.read_table("panda_curves").unwrap();
     let split = strs(&curves, "split").unwrap();
     assert!(split.iter().any(|s| s.as_deref() == Some("validation")), "validation loss is logged");

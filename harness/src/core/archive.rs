@@ -180,8 +180,8 @@ pub struct CellResult {
     pub curve: Vec<(usize, f64)>,
     pub train_seconds: f64,
     pub eval_seconds: f64,
-    /// The backend that ran its networks ([`crate::learn::Backend`]'s name; results written
-    /// before backends could be chosen were flex's).
+    /// The backend that ran its networks ([`crate::learn::Backend`]'s name; `none` for a
+    /// data cell; results written before backends could be chosen were flex's).
     #[serde(default = "flex")]
     pub backend: String,
     /// blake3 of every other file in the cell's folder, by name.

@@ -278,7 +278,9 @@ fn run_one(archive: &Archive, plan: &Plan, suite: &dyn Suite, cell: &Cell, compu
     {
         return Outcome::Disk(e);
     }
-    match dir.finish(&out, curve, compute.name()) {
+    // Data cells run no network: no backend.
+    let backend = if cell.is_data() { "none" } else { compute.name() };
+    match dir.finish(&out, curve, backend) {
         Ok(_) if reused => Outcome::Reused,
         Ok(_) => Outcome::Ran,
         Err(e) => Outcome::Disk(e),
