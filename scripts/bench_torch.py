@@ -198,39 +198,9 @@ def settings(profile):
     return {**data["settings"], **expert["settings"]}
 
 
-def torch_step(s, batch, threads):
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    model = PfpPolicy(s)
-    params = sum(p.numel() for p in model.parameters())
-    opt = torch.optim.AdamW(model.parameters(), lr=s["lr"], betas=(s["beta1"], s["beta2"]), eps=s["eps"], weight_decay=s["weight_decay"])
-    n, steps, horizon = s["cloud_points"], s["obs_steps"], s["horizon"]
-    times = []
-    for i in range(12):
-        pcd = torch.rand(batch, steps, n, 3)
-        state = torch.rand(batch, steps, 10)
-        z1 = torch.rand(batch, horizon, 10)
-        t0 = time.perf_counter()
-        nx = model.obs_encoder(pcd, state)
-        t = torch.rand(batch, 1, 1)
-        z0 = torch.randn_like(z1)
-        zt = t * z1 + (1 - t) * z0
-        v = model.diffusion_net(zt, t.squeeze() * s["time_scale"], nx)
-        target = z1 - z0
-        loss = 10 * F.mse_loss(v[..., :3], target[..., :3]) + 10 * F.mse_loss(v[..., 3:9], target[..., 3:9]) + F.mse_loss(v[..., 9], target[..., 9])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if i >= 2:
-            times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2], params
-
-
-def serve(s, batch, threads, warmup):
-    """For the criterion benchmark (harness/benches/pfp.rs): reads a step count per line, runs
-    that many AdamW steps of the same net on one random batch, answers the seconds they took;
-    0 ends. The first line out says what it is."""
+def make_step(s, batch, threads):
+    """The net, its AdamW, one random batch and a function that takes one training step on
+    it (forward, PFP's weighted MSE, backward, step)."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = PfpPolicy(s)
@@ -253,6 +223,27 @@ def serve(s, batch, threads, warmup):
         loss.backward()
         opt.step()
 
+    return step, params
+
+
+def torch_step(s, batch, threads):
+    """Median seconds of 10 steps after 2 warm-ups, and the parameter count."""
+    step, params = make_step(s, batch, threads)
+    times = []
+    for i in range(12):
+        t0 = time.perf_counter()
+        step()
+        if i >= 2:
+            times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2], params
+
+
+def serve(s, batch, threads, warmup):
+    """For the criterion benchmark (harness/benches/pfp.rs): reads a step count per line, runs
+    that many AdamW steps of the same net on one random batch, answers the seconds they took;
+    0 ends. The first line out says what it is."""
+    step, params = make_step(s, batch, threads)
     for _ in range(warmup):
         step()
     print(f"ready: torch {torch.__version__}, {params / 1e6:.2f} M parameters, batch {batch}, {threads} threads", flush=True)
