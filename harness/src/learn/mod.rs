@@ -402,6 +402,18 @@ mod backend_tests {
         agree(&flex, &torch, ("flex", "libtorch"));
     }
 
+    /// A backend this binary lacks is a clear error (the CLI: exit code 2), not a panic.
+    #[test]
+    fn backend_not_built_is_an_error_naming_the_flag() {
+        for b in [Backend::Libtorch, Backend::LibtorchCuda] {
+            if b.built() {
+                continue;
+            }
+            let e = Compute::new(b, 1).unwrap_err();
+            assert!(e.contains(&format!("--backend {}", b.name())), "{e}");
+        }
+    }
+
     /// The GPU smoke test: the same training on CUDA, where libtorch finds a CUDA device.
     #[test]
     fn backend_gpu_smoke_libtorch_cuda() {
