@@ -21,14 +21,13 @@ use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
 use criterion::{Criterion, criterion_group, criterion_main};
-use harness::core::settings::{Settings, Table};
-use harness::core::suite::Suite;
-use harness::learn::methods::cfm_objective;
+use harness::core::settings::Settings;
 use harness::learn::pfp::PfpConfig;
-use harness::learn::train::{OptimConfig, TrainSet, train};
+use harness::learn::train::{OptimConfig, TrainSet};
 use harness::learn::{Backend, Compute};
-use harness::suites::panda::PANDA;
-use harness::suites::panda::model::{Learned, eval_config, net_config, pfp_weights};
+use harness::suites::panda::model::{
+    Learned, eval_config, net_config, profile_settings, random_windows, time_steps,
+};
 use tasks::suite::eval::evaluate;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -36,20 +35,12 @@ use tasks::suite::obs::Observation;
 use tasks::suite::policy::{Policy, Query};
 
 /// The settings of a Panda profile.
-pub fn profile(name: &str) -> Settings {
-    let p = PANDA.profiles().iter().find(|p| p.name == name).expect("a panda profile");
-    Settings::of_profile(Table { learning: true, suite: PANDA.settings() }, p)
+fn profile(name: &str) -> Settings {
+    profile_settings(name).expect("a panda profile")
 }
 
 fn random_set(cfg: &PfpConfig, n: usize) -> TrainSet {
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut set = TrainSet::new(cfg.flow_width(), cfg.obs_width(), 0);
-    for _ in 0..n {
-        let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
-        let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
-        set.push(0, &act, &obs, &[]);
-    }
-    set
+    random_windows(cfg, n, &mut ChaCha8Rng::seed_from_u64(1))
 }
 
 /// Seconds per step, per benchmark id: every call's mean (criterion's warm-up calls first,
@@ -66,20 +57,6 @@ fn threads() -> usize {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
-}
-
-/// `steps` optimiser steps (AdamW, EMA as the profile has it) of a fresh net on `compute`;
-/// the time of the steps alone (the net's initialisation is not counted).
-fn train_steps(cfg: &PfpConfig, optim: &OptimConfig, data: &TrainSet, compute: &Compute, steps: usize) -> Duration {
-    let plain = compute.plain();
-    let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(0), &compute.autodiff());
-    let w = pfp_weights(cfg.horizon);
-    let o = OptimConfig { steps, warmup_steps: 1, ..optim.clone() };
-    let start = Instant::now();
-    let t = train(net, &o, data, &mut ChaCha8Rng::seed_from_u64(2), plain, steps, |m, b| cfm_objective(m, b, &w), |_, _| {});
-    let d = start.elapsed();
-    black_box(t.ok().map(|t| t.curve));
-    d
 }
 
 /// PyTorch's step in a child process (`scripts/bench_torch.py --serve`): one line with a step
@@ -158,14 +135,14 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
         // child warms up likewise.
         pool.install(|| {
             compute.bind_thread();
-            train_steps(cfg, &optim, &data, &compute, warmup)
+            time_steps(cfg, &optim, &data, &compute, warmup)
         });
         let id = format!("{size}/{}", backend.name());
         g.bench_function(&id, |b| {
             b.iter_custom(|iters| {
                 let d = pool.install(|| {
                     compute.bind_thread();
-                    train_steps(cfg, &optim, &data, &compute, iters as usize)
+                    time_steps(cfg, &optim, &data, &compute, iters as usize)
                 });
                 record(&id, d, iters);
                 d
@@ -194,7 +171,7 @@ fn training(c: &mut Criterion) {
     bench_size(c, "cpu_profile", &s, &cfg, s.count("batch_size"), 40);
     if std::env::var_os("FLOWDISTILL_BENCH_PAPER").is_some() {
         let s = profile("paper");
-        let cfg = PfpConfig { points: s.count("cloud_points"), ..net_config(&s, false, 0) };
+        let cfg = net_config(&s, false, 0);
         let batch =
             std::env::var("FLOWDISTILL_BENCH_PAPER_BATCH").ok().and_then(|v| v.parse().ok()).unwrap_or(8);
         bench_size(c, &format!("paper_size_batch{batch}"), &s, &cfg, batch, 2);

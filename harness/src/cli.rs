@@ -233,9 +233,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let s = load_spec(&spec, registry)?;
             let p = plan::plan(&s, registry);
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
-            let jobs =
-                jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
             let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+            let jobs = jobs.unwrap_or(cpus);
             let compute = Compute::new(backend, (cpus / jobs).max(1)).map_err(Failure::input)?;
             let opts = RunOptions { out: out.clone(), jobs, compute };
             let summary = engine::run(&s, &p, registry, &opts).map_err(Failure::archive)?;
@@ -285,7 +284,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
             let threads = threads.unwrap_or(cpus).max(1);
             let compute = Compute::new(backend, threads).map_err(Failure::input)?;
-            let cost = crate::suites::panda::model::step_cost(&profile, batch, steps.max(1), &compute, threads)
+            let cost = crate::suites::panda::model::step_cost(&profile, batch, steps.max(1), &compute)
                 .map_err(Failure::input)?;
             println!("{}", serde_json::to_string_pretty(&cost).expect("serialises"));
             Ok(ExitCode::SUCCESS)

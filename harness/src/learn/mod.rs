@@ -82,7 +82,6 @@ pub struct Compute {
     device: Device,
     backend: Backend,
     /// libtorch's intra-op threads per cell.
-    #[cfg_attr(not(feature = "libtorch"), allow(dead_code))]
     threads: usize,
 }
 
@@ -144,8 +143,9 @@ impl Compute {
     pub fn autodiff(&self) -> Device {
         self.device.clone().autodiff()
     }
-    pub fn backend(&self) -> Backend {
-        self.backend
+    /// The threads one cell's network may use (libtorch's intra-op pool).
+    pub fn threads(&self) -> usize {
+        self.threads
     }
     /// The backend's name, for the archive.
     pub fn name(&self) -> &'static str {

@@ -541,55 +541,73 @@ pub struct StepCost {
     pub peak_rss_gib: Option<f64>,
 }
 
+/// A Panda profile's settings, by name (the error lists the names).
+pub fn profile_settings(name: &str) -> Result<Settings, String> {
+    use crate::core::settings::Table;
+    use crate::core::suite::Suite;
+    let suite = &super::PANDA;
+    let Some(p) = suite.profiles().iter().find(|p| p.name == name) else {
+        let names: Vec<&str> = suite.profiles().iter().map(|p| p.name).collect();
+        return Err(format!("no panda profile {name:?} (profiles: {})", names.join(", ")));
+    };
+    Ok(Settings::of_profile(Table { learning: true, suite: suite.settings() }, p))
+}
+
+/// `n` random training windows of `cfg`'s shapes, all of one task (for timing a step).
+pub fn random_windows(cfg: &PfpConfig, n: usize, rng: &mut ChaCha8Rng) -> TrainSet {
+    let mut data = TrainSet::new(cfg.flow_width(), cfg.obs_width(), 0);
+    for _ in 0..n {
+        let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
+        data.push(0, &act, &obs, &[]);
+    }
+    data
+}
+
+/// `steps` training steps (`optim`'s AdamW and EMA, PFP's loss) of a freshly initialised net
+/// on `data`, on `compute`; the time of the steps alone (the initialisation not counted).
+pub fn time_steps(
+    cfg: &PfpConfig,
+    optim: &crate::learn::train::OptimConfig,
+    data: &TrainSet,
+    compute: &crate::learn::Compute,
+    steps: usize,
+) -> std::time::Duration {
+    let net = cfg.init(&mut seeded(0, "timing init"), &compute.autodiff());
+    let w = pfp_weights(cfg.horizon);
+    let o = crate::learn::train::OptimConfig { steps, ..optim.clone() };
+    let start = Instant::now();
+    let t = crate::learn::train::train(net, &o, data, &mut seeded(0, "timing batches"), compute.plain(), steps, |m, b| {
+        crate::learn::methods::cfm_objective(m, b, &w)
+    }, |_, _| {});
+    let d = start.elapsed();
+    drop(t);
+    d
+}
+
 /// Times `steps` training steps (after one untimed) of an expert's net at `profile`'s size
-/// (its `cloud_points`, widths and optimiser; `batch` overrides its batch) on random data.
+/// (its widths, points and optimiser; `batch` overrides its batch) on random data, on
+/// `compute` with its threads.
 pub fn step_cost(
     profile: &str,
     batch: Option<usize>,
     steps: usize,
     compute: &crate::learn::Compute,
-    threads: usize,
 ) -> Result<StepCost, String> {
-    use crate::core::settings::Table;
-    use crate::core::suite::Suite;
     use burn::module::Module;
-    let suite = &super::PANDA;
-    let Some(p) = suite.profiles().iter().find(|p| p.name == profile) else {
-        let names: Vec<&str> = suite.profiles().iter().map(|p| p.name).collect();
-        return Err(format!("no panda profile {profile:?} (profiles: {})", names.join(", ")));
-    };
-    let s = Settings::of_profile(Table { learning: true, suite: suite.settings() }, p);
-    let cfg = PfpConfig { points: s.count("cloud_points"), ..net_config(&s, false, 0) };
+    let s = profile_settings(profile)?;
+    let cfg = net_config(&s, false, 0);
     let batch = batch.unwrap_or(s.count("batch_size")).max(1);
-    let mut rng = seeded(0, "step cost data");
-    let mut data = TrainSet::new(cfg.flow_width(), cfg.obs_width(), 0);
-    for _ in 0..batch {
-        let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
-        let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
-        data.push(0, &act, &obs, &[]);
-    }
-    let w = pfp_weights(cfg.horizon);
+    let data = random_windows(&cfg, batch, &mut seeded(0, "step cost data"));
+    let optim = crate::learn::train::OptimConfig { batch_size: batch, ..s.optim() };
+    let threads = compute.threads();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
-    let (parameters, seconds_per_step) = pool.install(|| {
+    let seconds_per_step = pool.install(|| {
         compute.bind_thread();
-        let ad = compute.autodiff();
-        let net = cfg.init(&mut seeded(0, "step cost init"), &ad);
-        let parameters = net.num_params();
-        let mut batches = seeded(0, "step cost batches");
-        // The profile's optimiser (EMA included), as a model cell trains: one untimed step,
-        // then `steps` in one call.
-        let run = |steps: usize, rng: &mut ChaCha8Rng| {
-            let o = crate::learn::train::OptimConfig { steps, batch_size: batch, ..s.optim() };
-            let start = Instant::now();
-            let t = crate::learn::train::train(net.clone(), &o, &data, rng, compute.plain(), steps, |m, b| {
-                crate::learn::methods::cfm_objective(m, b, &w)
-            }, |_, _| {});
-            drop(t);
-            start.elapsed().as_secs_f64() / steps as f64
-        };
-        run(1, &mut batches);
-        (parameters, run(steps, &mut batches))
+        time_steps(&cfg, &optim, &data, compute, 1);
+        time_steps(&cfg, &optim, &data, compute, steps).as_secs_f64() / steps as f64
     });
+    let parameters = cfg.init(&mut seeded(0, "timing init"), compute.plain()).num_params();
     let peak_rss_gib = std::fs::read_to_string("/proc/self/status").ok().and_then(|st| {
         st.lines()
             .find_map(|l| l.strip_prefix("VmHWM:"))
