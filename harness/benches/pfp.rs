@@ -28,9 +28,9 @@ use harness::learn::{Backend, Compute};
 use harness::suites::panda::model::{
     Learned, eval_config, net_config, profile_settings, random_windows, time_steps,
 };
-use tasks::suite::eval::evaluate;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use tasks::suite::eval::evaluate;
 use tasks::suite::obs::Observation;
 use tasks::suite::policy::{Policy, Query};
 
@@ -200,7 +200,9 @@ fn ratios() {
         for (k, v) in samples.iter().filter(|(k, _)| k.starts_with(&format!("{size}/"))) {
             let m = median(v);
             match torch {
-                Some(t) if !k.ends_with("/pytorch") => println!("  {k:<36} {m:>9.4} s  {:.2}x PyTorch", t / m),
+                Some(t) if !k.ends_with("/pytorch") => {
+                    println!("  {k:<36} {m:>9.4} s  {:.2}x PyTorch", t / m)
+                }
                 _ => println!("  {k:<36} {m:>9.4} s"),
             }
         }
@@ -255,11 +257,11 @@ fn evaluation(c: &mut Criterion) {
         let name = backend.name();
         g.bench_function(format!("batch_100/{name}"), |b| {
             b.iter(|| {
-            pool.install(|| {
-                compute.bind_thread();
-                black_box(policy.act(&queries))
+                pool.install(|| {
+                    compute.bind_thread();
+                    black_box(policy.act(&queries))
+                })
             })
-        })
         });
         g.bench_function(format!("batch_1_x100/{name}"), |b| {
             b.iter(|| {
@@ -297,7 +299,8 @@ fn episodes(c: &mut Criterion) {
             b.iter_custom(|iters| {
                 let start = Instant::now();
                 for _ in 0..iters {
-                    let mut policy = Learned::new(&net, s.sampler(), Vec::new(), compute.plain().clone(), "bench".into());
+                    let mut policy =
+                        Learned::new(&net, s.sampler(), Vec::new(), compute.plain().clone(), "bench".into());
                     pool.install(|| {
                         compute.bind_thread();
                         black_box(evaluate(task, &eps, &mut policy, &eval_config(&s)).expect("runs"))

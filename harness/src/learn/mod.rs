@@ -45,7 +45,9 @@ pub fn seeded(seed: u64, purpose: &str) -> rand_chacha::ChaCha8Rng {
 ///
 /// Not part of a cell's id: the same cell on two backends gives the same result up to
 /// floating-point rounding (tested: `backend` tests). Each cell records the backend it ran on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Backend {
     /// burn-flex on the CPU (the default).
@@ -109,13 +111,16 @@ impl Compute {
             #[cfg(feature = "libtorch")]
             Backend::Libtorch => {
                 tch::set_num_threads(threads.max(1) as i32);
-                #[allow(deprecated)] // burn-tch is deprecated in 0.22; chosen by measurement (ARCHITECTURE.md)
+                #[allow(deprecated)]
+                // burn-tch is deprecated in 0.22; chosen by measurement (ARCHITECTURE.md)
                 Device::libtorch()
             }
             #[cfg(feature = "libtorch")]
             Backend::LibtorchCuda => {
                 if !tch::Cuda::is_available() {
-                    return Err("--backend libtorch-cuda: libtorch finds no CUDA device on this machine".into());
+                    return Err(
+                        "--backend libtorch-cuda: libtorch finds no CUDA device on this machine".into()
+                    );
                 }
                 tch::set_num_threads(threads.max(1) as i32);
                 #[allow(deprecated)]
@@ -328,13 +333,15 @@ mod backend_tests {
     fn losses(compute: &Compute) -> Vec<(usize, f64)> {
         let cfg = PfpConfig { points: 32, ..tiny() };
         let (plain, ad) = (compute.plain(), compute.autodiff());
-        let teachers = [cfg.init(&mut seeded(7, "expert 0"), plain), cfg.init(&mut seeded(7, "expert 1"), plain)];
+        let teachers =
+            [cfg.init(&mut seeded(7, "expert 0"), plain), cfg.init(&mut seeded(7, "expert 1"), plain)];
         let net = cfg.init(&mut seeded(7, "student"), &ad);
         let mut rng = seeded(7, "data");
         let mut data = TrainSet::new(cfg.flow_width(), cfg.obs_width(), 0);
         for i in 0..64 {
             let k = i % 2;
-            let obs: Vec<f32> = (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5) + 0.2 * k as f32).collect();
+            let obs: Vec<f32> =
+                (0..cfg.obs_width()).map(|_| rng.random_range(-0.5..0.5) + 0.2 * k as f32).collect();
             let act: Vec<f32> = (0..cfg.flow_width()).map(|_| rng.random_range(-0.5..0.5)).collect();
             data.push(k, &act, &obs, &[]);
         }
@@ -375,7 +382,10 @@ mod backend_tests {
         let rel = |x: f64, y: f64| (x - y).abs() / x.abs().max(1e-12);
         let first = rel(a[0].1, b[0].1);
         let worst = a.iter().zip(b).map(|(x, y)| rel(x.1, y.1)).fold(0.0, f64::max);
-        eprintln!("{} vs {}: first loss {} vs {} (rel {first:.2e}), worst of 50 rel {worst:.2e}", names.0, names.1, a[0].1, b[0].1);
+        eprintln!(
+            "{} vs {}: first loss {} vs {} (rel {first:.2e}), worst of 50 rel {worst:.2e}",
+            names.0, names.1, a[0].1, b[0].1
+        );
         assert!(first <= FIRST_TOL, "first loss differs by {first:.2e} (> {FIRST_TOL})");
         assert!(worst <= CURVE_TOL, "a loss differs by {worst:.2e} (> {CURVE_TOL})");
         assert!(a[49].1 < a[0].1, "it learns: {} -> {}", a[0].1, a[49].1);
@@ -385,7 +395,11 @@ mod backend_tests {
     #[test]
     fn backend_flex_is_deterministic() {
         let a = losses(&Compute::default());
-        let b = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| losses(&Compute::default()));
+        let b = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| losses(&Compute::default()));
         assert_eq!(a, b);
     }
 

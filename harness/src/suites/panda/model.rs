@@ -577,9 +577,16 @@ pub fn time_steps(
     let w = pfp_weights(cfg.horizon);
     let o = crate::learn::train::OptimConfig { steps, ..optim.clone() };
     let start = Instant::now();
-    let t = crate::learn::train::train(net, &o, data, &mut seeded(0, "timing batches"), compute.plain(), steps, |m, b| {
-        crate::learn::methods::cfm_objective(m, b, &w)
-    }, |_, _| {});
+    let t = crate::learn::train::train(
+        net,
+        &o,
+        data,
+        &mut seeded(0, "timing batches"),
+        compute.plain(),
+        steps,
+        |m, b| crate::learn::methods::cfm_objective(m, b, &w),
+        |_, _| {},
+    );
     let d = start.elapsed();
     drop(t);
     d
