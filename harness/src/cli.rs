@@ -51,7 +51,7 @@ pub enum Command {
         /// Do not write the report after the run.
         #[arg(long)]
         no_report: bool,
-        /// Which burn backend runs the networks (libtorch ones: see README, "Backends")
+        /// Which burn backend runs the networks (libtorch ones: see README, "Backends and speed")
         #[arg(long, value_enum, default_value_t = Backend::Flex)]
         backend: Backend,
     },

@@ -45,10 +45,7 @@ pub fn seeded(seed: u64, purpose: &str) -> rand_chacha::ChaCha8Rng {
 ///
 /// Not part of a cell's id: the same cell on two backends gives the same result up to
 /// floating-point rounding (tested: `backend` tests). Each cell records the backend it ran on.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize,
-)]
-#[serde(rename_all = "kebab-case")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Backend {
     /// burn-flex on the CPU (the default).
     #[default]
@@ -117,7 +114,7 @@ impl Compute {
             }
             #[cfg(feature = "libtorch")]
             Backend::LibtorchCuda => {
-                if !tch::Cuda::is_available() {
+                if !cuda_available() {
                     return Err(
                         "--backend libtorch-cuda: libtorch finds no CUDA device on this machine".into()
                     );
