@@ -12,6 +12,7 @@ pub mod provenance;
 pub mod report;
 pub mod settings;
 pub mod spec;
+pub mod stats;
 pub mod suite;
 
 #[cfg(test)]
