@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Once;
 
 use plotters::style::FontStyle;
-use statrs::distribution::{ContinuousCDF, Normal, StudentsT};
+use statrs::distribution::{ContinuousCDF, StudentsT};
 
 use super::archive::{Archive, ArchiveError, atomic_write};
 use super::plan::MethodName;
@@ -31,6 +31,43 @@ pub fn register_font() {
     FONT.call_once(|| {
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT_BYTES);
     });
+}
+
+/// An RGB buffer (as plotters' bitmap backend fills it) encoded as PNG.
+pub fn png_bytes(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>, String> {
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut wr = enc.write_header().map_err(|e| e.to_string())?;
+        wr.write_image_data(rgb).map_err(|e| e.to_string())?;
+    }
+    Ok(out)
+}
+
+/// A figure drawn the same way onto any plotters backend (so PNG and SVG match).
+pub trait Figure {
+    /// Width and height in pixels.
+    fn size(&self) -> (u32, u32);
+    fn draw<DB: plotters::prelude::DrawingBackend>(
+        &self,
+        root: plotters::prelude::DrawingArea<DB, plotters::coord::Shift>,
+    ) -> Result<(), String>
+    where
+        DB::ErrorType: 'static;
+}
+
+/// `(stem.png, stem.svg)` of a figure.
+pub fn render(stem: &str, fig: &impl Figure) -> Result<Vec<ReportFile>, String> {
+    use plotters::prelude::{BitMapBackend, IntoDrawingArea, SVGBackend};
+    register_font();
+    let (w, h) = fig.size();
+    let mut svg = String::new();
+    fig.draw(SVGBackend::with_string(&mut svg, (w, h)).into_drawing_area())?;
+    let mut raw = vec![0u8; (w * h * 3) as usize];
+    fig.draw(BitMapBackend::with_buffer(&mut raw, (w, h)).into_drawing_area())?;
+    Ok(vec![(format!("{stem}.png"), png_bytes(&raw, w, h)?), (format!("{stem}.svg"), svg.into_bytes())])
 }
 
 /// Mean, 95% half-interval (Student t; none for one value) and count of `xs`.
@@ -56,22 +93,9 @@ fn method_rank(m: &str) -> usize {
     MethodName::ALL.iter().position(|x| x.as_str() == m).unwrap_or(MethodName::ALL.len())
 }
 
-/// A model's name in tables: `Expert (a)`, `Velocity λ=0.5`; a data cell by its label.
-/// The Wilson score interval of a success rate at confidence `level` (e.g. 0.95): `(lo, hi)`
-/// in [0, 1]; `(0, 1)` when there are no trials.
-pub fn wilson(successes: usize, trials: usize, level: f64) -> (f64, f64) {
-    if trials == 0 {
-        return (0.0, 1.0);
-    }
-    let z = Normal::standard().inverse_cdf(0.5 + level / 2.0);
-    let (k, n) = (successes as f64, trials as f64);
-    let p = k / n;
-    let d = 1.0 + z * z / n;
-    let centre = (p + z * z / (2.0 * n)) / d;
-    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / d;
-    ((centre - half).max(0.0), (centre + half).min(1.0))
-}
+pub use super::stats::wilson;
 
+/// A model's name in tables: `Expert (a)`, `Velocity λ=0.5`; a data cell by its label.
 pub fn display_name(m: &ModelKey) -> String {
     let Some(method) = m.method_name() else {
         return m.label.clone();

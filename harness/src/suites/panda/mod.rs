@@ -8,8 +8,11 @@
 //! A model cell adds rows to `episodes` (one per evaluation episode) and `panda_curves`
 //! (training and validation loss), and a `success_rate` metric per task.
 
+pub mod figure;
 pub mod files;
 pub mod model;
+pub mod paper;
+pub mod report;
 
 use serde_saphyr::Spanned;
 use tasks::sim::CloudConfig;
@@ -180,6 +183,9 @@ impl Suite for Panda {
     }
     fn report(&self, view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
         let mut out = success_report(view)?;
+        let models = report::models(view)?;
+        out.extend(report::tables(view, &models));
+        out.extend(figure::figures(view, &models)?);
         out.extend(demos_report(view)?);
         Ok(out)
     }
@@ -252,27 +258,27 @@ fn demos_report(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> 
     let [n, val, seed, kept, failed, steps] =
         ["n", "validation", "demo_seed", "kept", "failed_attempts", "steps"]
             .map(|c| uints(&df, c).unwrap_or_default());
-    let [mean, secs] = ["mean_steps", "seconds"].map(|c| floats(&df, c).unwrap_or_default());
+    // Wall-clock seconds stay in the archive (`panda_demos.seconds`): a report is a function
+    // of what was computed, so it regenerates to the same bytes.
+    let mean = floats(&df, "mean_steps").unwrap_or_default();
     let mut md = String::from(
-        "| task | train + validation demos | failed attempts | steps | mean steps | seconds |\n|---|---|---|---|---|---|\n",
+        "| task | train + validation demos | failed attempts | steps | mean steps |\n|---|---|---|---|---|\n",
     );
-    let mut csv =
-        String::from("task,cell,n,validation,demo_seed,kept,failed_attempts,steps,mean_steps,seconds\n");
+    let mut csv = String::from("task,cell,n,validation,demo_seed,kept,failed_attempts,steps,mean_steps\n");
     let u = |v: &[Option<u64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
     let f = |v: &[Option<f64>], i: usize| v.get(i).copied().flatten().unwrap_or_default();
     for i in 0..df.height() {
         let name = task[i].clone().unwrap_or_default();
         md += &format!(
-            "| {name} | {} + {} | {} | {} | {:.1} | {:.1} |\n",
+            "| {name} | {} + {} | {} | {} | {:.1} |\n",
             u(&n, i),
             u(&val, i),
             u(&failed, i),
             u(&steps, i),
             f(&mean, i),
-            f(&secs, i)
         );
         csv += &format!(
-            "{},{},{},{},{},{},{},{},{:.3},{:.3}\n",
+            "{},{},{},{},{},{},{},{},{:.3}\n",
             csv_field(&name),
             id[i].clone().unwrap_or_default(),
             u(&n, i),
@@ -282,7 +288,6 @@ fn demos_report(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> 
             u(&failed, i),
             u(&steps, i),
             f(&mean, i),
-            f(&secs, i)
         );
     }
     Ok(vec![("demos.md".into(), md.into_bytes()), ("demos.csv".into(), csv.into_bytes())])

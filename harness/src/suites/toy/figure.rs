@@ -11,7 +11,7 @@ use plotters::style::colors::colormaps::ViridisRGB;
 
 use crate::core::archive::{Archive, ArchiveError, Manifest};
 use crate::core::report::frame::{self, ModelKey};
-use crate::core::report::{Summary, display_name, register_font};
+use crate::core::report::{Summary, display_name, png_bytes, register_font};
 
 /// Everything one panel shows.
 #[derive(Debug, Clone, Default)]
@@ -247,20 +247,8 @@ pub fn render(caption: &str, panels: &[Panel]) -> Result<(Vec<u8>, Vec<u8>), Str
     draw(SVGBackend::with_string(&mut svg, (w, h)).into_drawing_area(), caption, panels)?;
     let mut raw = vec![0u8; (w * h * 3) as usize];
     draw(BitMapBackend::with_buffer(&mut raw, (w, h)).into_drawing_area(), caption, panels)?;
-    let img = image_png(&raw, w, h)?;
+    let img = png_bytes(&raw, w, h)?;
     Ok((img, svg.into_bytes()))
-}
-
-fn image_png(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>, String> {
-    let mut out = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut out, w, h);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut wr = enc.write_header().map_err(e)?;
-        wr.write_image_data(rgb).map_err(e)?;
-    }
-    Ok(out)
 }
 
 fn targets_by_cell(manifest: &Manifest) -> BTreeMap<String, Vec<(f64, f64)>> {

@@ -1,0 +1,536 @@
+//! The Panda suite's figures (PNG and SVG, the shipped font), from the archive alone:
+//!
+//! - `success_bars`: per task set, each method's success per task and its average, with
+//!   95% intervals (Wilson per task, stratified bootstrap for the average).
+//! - `lambda`: the task average against lambda with its interval band, the experts'
+//!   average as a dashed line, the paper's values in grey (when the task set is its own).
+//! - `scalability` (task sets of two or more sizes K): the task average against K per
+//!   method with bands, the experts' average dashed, students of a wider variant (the
+//!   paper's larger student) as stars.
+//! - `loss_curves`: training and validation loss per model (its first seed).
+
+use std::collections::BTreeMap;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::paper;
+use super::report::{self, Average, Group, Model};
+use crate::core::archive::ArchiveError;
+use crate::core::plan::MethodName;
+use crate::core::report::frame;
+use crate::core::report::{Figure, ReportFile, display_name, render};
+use crate::core::stats;
+use crate::core::suite::ReportView;
+
+fn e<E: std::fmt::Display>(err: E) -> String {
+    err.to_string()
+}
+
+/// A fixed colour per method (velocity students by their rank among lambdas).
+fn colour(method: &str, rank: usize) -> RGBColor {
+    match method {
+        "expert" => RGBColor(90, 90, 90),
+        "naive" => RGBColor(214, 39, 40),
+        "amalgamation" => RGBColor(148, 103, 189),
+        "target" => RGBColor(44, 160, 44),
+        _ => [
+            RGBColor(31, 119, 180),
+            RGBColor(255, 127, 14),
+            RGBColor(23, 190, 207),
+            RGBColor(188, 189, 34),
+            RGBColor(227, 119, 194),
+            RGBColor(140, 86, 75),
+        ][rank % 6],
+    }
+}
+
+const FONT: &str = "sans-serif";
+
+/// Grouped bars: categories on x, one bar per series, each with its interval.
+struct Bars {
+    title: String,
+    categories: Vec<String>,
+    /// `(name, colour, per category (rate, lo, hi))`.
+    series: Vec<(String, RGBColor, Vec<Option<(f64, f64, f64)>>)>,
+}
+
+impl Figure for Bars {
+    fn size(&self) -> (u32, u32) {
+        (1800, 640)
+    }
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE).map_err(e)?;
+        let n = self.categories.len();
+        let mut c = ChartBuilder::on(&root)
+            .caption(&self.title, (FONT, 22))
+            .margin(16)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..n as f64, 0.0..100.0f64)
+            .map_err(e)?;
+        let cats = self.categories.clone();
+        c.configure_mesh()
+            .disable_x_mesh()
+            .x_labels(n * 2 + 1)
+            .x_label_formatter(&|x| {
+                let i = (x - 0.5).round();
+                if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 {
+                    cats.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc("success (%)")
+            .label_style((FONT, 14))
+            .axis_desc_style((FONT, 16))
+            .draw()
+            .map_err(e)?;
+        let k = self.series.len().max(1) as f64;
+        let w = 0.8 / k;
+        for (s, (name, col, vals)) in self.series.iter().enumerate() {
+            let x0 = |i: usize| i as f64 + 0.1 + s as f64 * w;
+            c.draw_series(vals.iter().enumerate().filter_map(|(i, v)| {
+                let (p, _, _) = (*v)?;
+                Some(Rectangle::new([(x0(i), 0.0), (x0(i) + w * 0.9, 100.0 * p)], col.filled()))
+            }))
+            .map_err(e)?
+            .label(name.as_str())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], col.filled()));
+            for (i, v) in vals.iter().enumerate() {
+                let Some((_, lo, hi)) = *v else { continue };
+                let xm = x0(i) + w * 0.45;
+                c.draw_series(std::iter::once(PathElement::new(
+                    vec![(xm, 100.0 * lo), (xm, 100.0 * hi)],
+                    BLACK.stroke_width(1),
+                )))
+                .map_err(e)?;
+            }
+        }
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font((FONT, 14))
+            .draw()
+            .map_err(e)?;
+        root.present().map_err(e)
+    }
+}
+
+/// A series of a line figure: points `(x, mean, lo, hi)` in percent.
+struct Line {
+    name: String,
+    colour: RGBColor,
+    points: Vec<(f64, f64, f64, f64)>,
+    /// Stars instead of a line (the larger student).
+    stars: bool,
+    /// A dashed reference (the experts' average) instead of a solid line.
+    dashed: bool,
+    /// Grey hollow markers, no band (the paper's values).
+    published: bool,
+}
+
+struct Lines {
+    title: String,
+    x_desc: String,
+    x_range: (f64, f64),
+    /// Tick positions and their labels.
+    ticks: Vec<(f64, String)>,
+    lines: Vec<Line>,
+}
+
+fn star(r: f64) -> Vec<(i32, i32)> {
+    (0..10)
+        .map(|i| {
+            let a = std::f64::consts::PI * (i as f64 / 5.0) - std::f64::consts::FRAC_PI_2;
+            let rr = if i % 2 == 0 { r } else { r * 0.45 };
+            ((rr * a.cos()).round() as i32, (rr * a.sin()).round() as i32)
+        })
+        .collect()
+}
+
+impl Figure for Lines {
+    fn size(&self) -> (u32, u32) {
+        (1000, 620)
+    }
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE).map_err(e)?;
+        let mut c = ChartBuilder::on(&root)
+            .caption(&self.title, (FONT, 22))
+            .margin(16)
+            .x_label_area_size(50)
+            .y_label_area_size(60)
+            .build_cartesian_2d(self.x_range.0..self.x_range.1, 0.0..100.0f64)
+            .map_err(e)?;
+        let ticks = self.ticks.clone();
+        c.configure_mesh()
+            .x_labels(200)
+            .x_label_formatter(&|x| {
+                ticks.iter().find(|(t, _)| (t - x).abs() < 1e-6).map(|t| t.1.clone()).unwrap_or_default()
+            })
+            .light_line_style(WHITE.mix(0.0))
+            .y_desc("average success over tasks (%)")
+            .x_desc(&self.x_desc)
+            .label_style((FONT, 14))
+            .axis_desc_style((FONT, 16))
+            .draw()
+            .map_err(e)?;
+        for l in &self.lines {
+            let col = l.colour;
+            if !l.published && !l.stars && l.points.len() > 1 {
+                let mut band: Vec<(f64, f64)> = l.points.iter().map(|p| (p.0, p.3)).collect();
+                band.extend(l.points.iter().rev().map(|p| (p.0, p.2)));
+                c.draw_series(std::iter::once(Polygon::new(band, col.mix(0.15).filled()))).map_err(e)?;
+            }
+            let pts: Vec<(f64, f64)> = l.points.iter().map(|p| (p.0, p.1)).collect();
+            let anno = if l.stars {
+                c.draw_series(
+                    pts.iter().map(|&p| EmptyElement::at(p) + Polygon::new(star(11.0), col.filled())),
+                )
+                .map_err(e)?
+            } else if l.dashed {
+                c.draw_series(DashedLineSeries::new(pts.clone(), 8, 6, col.stroke_width(2))).map_err(e)?
+            } else if l.published {
+                c.draw_series(pts.iter().map(|&p| Circle::new(p, 6, RGBColor(120, 120, 120).stroke_width(2))))
+                    .map_err(e)?
+            } else {
+                c.draw_series(LineSeries::new(pts.clone(), col.stroke_width(2))).map_err(e)?
+            };
+            let published = l.published;
+            let stars = l.stars;
+            anno.label(l.name.as_str()).legend(move |(x, y)| {
+                if stars {
+                    EmptyElement::at((x + 8, y)) + Polygon::new(star(7.0), col.filled())
+                } else if published {
+                    EmptyElement::at((x + 8, y))
+                        + Polygon::new(vec![(-5, -5), (5, -5), (5, 5), (-5, 5)], col.filled())
+                } else {
+                    EmptyElement::at((x, y))
+                        + Polygon::new(vec![(0, -2), (18, -2), (18, 2), (0, 2)], col.filled())
+                }
+            });
+            if !l.stars && !l.published && !l.dashed {
+                c.draw_series(pts.iter().map(|&p| Circle::new(p, 4, col.filled()))).map_err(e)?;
+            }
+            if l.stars || l.dashed {
+                for p in &l.points {
+                    c.draw_series(std::iter::once(PathElement::new(
+                        vec![(p.0, p.2), (p.0, p.3)],
+                        col.stroke_width(1),
+                    )))
+                    .map_err(e)?;
+                }
+            }
+        }
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font((FONT, 14))
+            .draw()
+            .map_err(e)?;
+        root.present().map_err(e)
+    }
+}
+
+/// Loss curves: one panel per model, training and validation loss against the step.
+struct Curves {
+    title: String,
+    /// `(panel title, train (step, loss), validation (step, loss))`.
+    panels: Vec<(String, Vec<(f64, f64)>, Vec<(f64, f64)>)>,
+}
+
+const COLS: usize = 3;
+
+impl Figure for Curves {
+    fn size(&self) -> (u32, u32) {
+        (1500, 50 + 360 * self.panels.len().div_ceil(COLS).max(1) as u32)
+    }
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>
+    where
+        DB::ErrorType: 'static,
+    {
+        root.fill(&WHITE).map_err(e)?;
+        let (top, body) = root.split_vertically(50);
+        top.titled(&self.title, (FONT, 22)).map_err(e)?;
+        let rows = self.panels.len().div_ceil(COLS).max(1);
+        for (area, (name, train, val)) in body.split_evenly((rows, COLS)).iter().zip(&self.panels) {
+            let all = train.iter().chain(val);
+            let xmax = all.clone().map(|p| p.0).fold(1.0, f64::max);
+            let ys: Vec<f64> = all.map(|p| p.1).filter(|y| y.is_finite() && *y > 0.0).collect();
+            let lo = ys.iter().copied().fold(f64::INFINITY, f64::min).min(1.0) * 0.8;
+            let hi = ys.iter().copied().fold(0.0, f64::max).max(lo * 10.0) * 1.25;
+            let mut c = ChartBuilder::on(area)
+                .caption(name, (FONT, 15))
+                .margin(10)
+                .x_label_area_size(34)
+                .y_label_area_size(56)
+                .build_cartesian_2d(0.0..xmax, (lo..hi).log_scale())
+                .map_err(e)?;
+            c.configure_mesh()
+                .x_labels(5)
+                .y_labels(5)
+                .x_desc("step")
+                .y_desc("loss")
+                .label_style((FONT, 12))
+                .axis_desc_style((FONT, 13))
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .y_label_formatter(&|y| if *y >= 1.0 { format!("{y:.0}") } else { format!("{y:.2}") })
+                .draw()
+                .map_err(e)?;
+            let blue = RGBColor(31, 119, 180);
+            let orange = RGBColor(255, 127, 14);
+            c.draw_series(LineSeries::new(train.iter().copied().filter(|p| p.1 > 0.0), blue.stroke_width(1)))
+                .map_err(e)?
+                .label("training")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], blue.stroke_width(2)));
+            c.draw_series(LineSeries::new(val.iter().copied().filter(|p| p.1 > 0.0), orange.stroke_width(2)))
+                .map_err(e)?
+                .label("validation")
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], orange.stroke_width(2)));
+            c.configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font((FONT, 12))
+                .draw()
+                .map_err(e)?;
+        }
+        root.present().map_err(e)
+    }
+}
+
+fn slug(s: &str) -> String {
+    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect()
+}
+
+/// The group's task set in a file name: `k8`, or `k8-student_scale_2` for a variant.
+fn stem(base: &str, g: &Group<'_>, many: bool) -> String {
+    if !many {
+        return base.to_string();
+    }
+    let mut s = format!("{base}-k{}-{}", g.tasks.len(), slug(&g.tasks.join("+")));
+    s.truncate(80);
+    if !g.variant.is_empty() {
+        s.push_str(&format!("-{}", slug(&g.variant)));
+    }
+    s
+}
+
+fn bars(g: &Group<'_>) -> Bars {
+    let mut categories: Vec<String> = g.tasks.iter().map(|t| t.replace('_', " ")).collect();
+    categories.push("Avg.".into());
+    let mut vel = 0;
+    let series = g
+        .rows
+        .iter()
+        .map(|r| {
+            let rank = if r.method == "velocity" {
+                vel += 1;
+                vel - 1
+            } else {
+                0
+            };
+            let mut vals: Vec<Option<(f64, f64, f64)>> = g
+                .tasks
+                .iter()
+                .zip(&r.per_task)
+                .map(|(t, m)| {
+                    let (k, n) = m.as_ref()?.pooled(t)?;
+                    let (lo, hi) = stats::wilson(k, n, 0.95);
+                    Some((k as f64 / n.max(1) as f64, lo, hi))
+                })
+                .collect();
+            vals.push(
+                report::average(&r.runs(&g.tasks)).filter(|_| r.complete()).map(|a| (a.mean, a.ci.0, a.ci.1)),
+            );
+            (r.name.clone(), colour(r.method, rank), vals)
+        })
+        .collect();
+    let mut title = format!("Success per task, K = {}", g.tasks.len());
+    if !g.variant.is_empty() {
+        title.push_str(&format!(" ({})", g.variant));
+    }
+    Bars { title, categories, series }
+}
+
+fn pts(a: &Average, x: f64) -> (f64, f64, f64, f64) {
+    (x, 100.0 * a.mean, 100.0 * a.ci.0, 100.0 * a.ci.1)
+}
+
+fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
+    let (cols, experts) = report::lambda_series(g);
+    let constant: Vec<(f64, Average)> = cols.iter().filter_map(|(_, l, a)| Some(((*l)?, *a))).collect();
+    if constant.len() < 2 {
+        return None;
+    }
+    let mut lines = vec![Line {
+        name: "velocity distillation (λ = 0: naive)".into(),
+        colour: colour("velocity", 0),
+        points: constant.iter().map(|(l, a)| pts(a, *l)).collect(),
+        stars: false,
+        dashed: false,
+        published: false,
+    }];
+    if let Some(x) = experts {
+        lines.push(Line {
+            name: "single-task experts' average".into(),
+            colour: colour("expert", 0),
+            points: vec![pts(&x, -0.05), pts(&x, 1.05)],
+            stars: false,
+            dashed: true,
+            published: false,
+        });
+    }
+    if g.paper {
+        let published = paper::published();
+        let p: Vec<(f64, f64, f64, f64)> = constant
+            .iter()
+            .filter_map(|(l, _)| {
+                let v = paper::lookup(&published, "velocity", Some(*l), "average")?;
+                Some((*l, v, v, v))
+            })
+            .collect();
+        lines.push(Line {
+            name: "paper (RLBench)".into(),
+            colour: RGBColor(120, 120, 120),
+            points: p,
+            stars: false,
+            dashed: false,
+            published: true,
+        });
+    }
+    let ticks = [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&x| (x, format!("{x}"))).collect();
+    Some(Lines {
+        title: format!("Sensitivity to λ, K = {}", g.tasks.len()),
+        x_desc: "distillation weight λ".into(),
+        x_range: (-0.05, 1.05),
+        ticks,
+        lines,
+    })
+}
+
+fn scalability_figure(groups: &[Group<'_>]) -> Option<Lines> {
+    let mut ks: Vec<usize> = groups.iter().map(|g| g.tasks.len()).collect();
+    ks.sort();
+    ks.dedup();
+    if ks.len() < 2 {
+        return None;
+    }
+    let x = |k: usize| (k as f64).log2();
+    let series = report::scalability(groups);
+    let mut lines = Vec::new();
+    let mut vel = 0;
+    // The widest variant's students (the larger student) are stars.
+    let stars = |name: &str| name.contains("student_scale=") && !name.contains("student_scale=1)");
+    for (name, by_k) in &series {
+        let method = if name.starts_with("Expert") {
+            "expert"
+        } else if name.starts_with("Naive") {
+            "naive"
+        } else if name.starts_with("Amalgamation") {
+            "amalgamation"
+        } else if name.starts_with("Target") {
+            "target"
+        } else {
+            vel += 1;
+            "velocity"
+        };
+        lines.push(Line {
+            name: if method == "expert" { "single-task experts' average".into() } else { name.clone() },
+            colour: colour(method, vel.max(1) - 1),
+            points: by_k.iter().map(|(k, a)| pts(a, x(*k))).collect(),
+            stars: stars(name),
+            dashed: method == "expert",
+            published: false,
+        });
+    }
+    let published = paper::published();
+    let p: Vec<(f64, f64, f64, f64)> = published
+        .iter()
+        .filter(|p| p.table == "figure3")
+        .map(|p| (x(p.k), p.success, p.success, p.success))
+        .collect();
+    if !p.is_empty() {
+        lines.push(Line {
+            name: "paper (RLBench, K = 8, as stated)".into(),
+            colour: RGBColor(120, 120, 120),
+            points: p,
+            stars: false,
+            dashed: false,
+            published: true,
+        });
+    }
+    let lo = x(ks[0]) - 0.3;
+    let hi = x(*ks.last().expect("two or more")) + 0.3;
+    Some(Lines {
+        title: "Scalability: average success against the number of tasks".into(),
+        x_desc: "number of tasks K".into(),
+        x_range: (lo, hi),
+        ticks: ks.iter().map(|&k| (x(k), k.to_string())).collect(),
+        lines,
+    })
+}
+
+fn curves(view: &ReportView<'_>, models: &[Model]) -> Result<Option<Curves>, ArchiveError> {
+    if !view.manifest.tables.contains_key("panda_curves") {
+        return Ok(None);
+    }
+    let t = frame::table(view.archive, view.manifest, "panda_curves")?;
+    let split = frame::table_strs(view.archive, &t, "panda_curves", "split")?;
+    let step = frame::table_floats(view.archive, &t, "panda_curves", "step")?;
+    let loss = frame::table_floats(view.archive, &t, "panda_curves", "loss")?;
+    type Curve = (Vec<(f64, f64)>, Vec<(f64, f64)>);
+    let mut by: BTreeMap<(frame::ModelKey, u64), Curve> = BTreeMap::new();
+    for i in 0..t.cell.len() {
+        let c = by.entry((t.model[i].clone(), t.seed[i])).or_default();
+        let side = if split[i].as_deref() == Some("validation") { &mut c.1 } else { &mut c.0 };
+        side.push((step[i], loss[i]));
+    }
+    let mut panels = Vec::new();
+    for m in models {
+        let Some(seed) = m.seeds().first().copied() else { continue };
+        if let Some((train, val)) = by.remove(&(m.key.clone(), seed)) {
+            let mut name = format!("{} (seed {seed})", display_name(&m.key));
+            if !m.is(MethodName::Expert) {
+                name.push_str(&format!(", K = {}", m.key.task_set.split(',').count()));
+            }
+            panels.push((name, train, val));
+        }
+    }
+    Ok((!panels.is_empty()).then(|| Curves {
+        title: format!("{}: training and validation loss", view.manifest.spec_name),
+        panels,
+    }))
+}
+
+/// Every figure of a Panda archive with evaluated models.
+pub fn figures(view: &ReportView<'_>, models: &[Model]) -> Result<Vec<ReportFile>, ArchiveError> {
+    let fail = |message: String| ArchiveError::Invalid { path: view.archive.root.clone(), message };
+    let groups = report::groups(models);
+    let mut out = Vec::new();
+    let many = groups.len() > 1;
+    for g in &groups {
+        out.extend(render(&stem("success_bars", g, many), &bars(g)).map_err(fail)?);
+    }
+    let lam = report::lambda_groups(&groups);
+    for g in &lam {
+        if let Some(f) = lambda_figure(g) {
+            out.extend(render(&stem("lambda", g, lam.len() > 1), &f).map_err(fail)?);
+        }
+    }
+    if let Some(f) = scalability_figure(&groups) {
+        out.extend(render("scalability", &f).map_err(fail)?);
+    }
+    if let Some(f) = curves(view, models)? {
+        out.extend(render("loss_curves", &f).map_err(fail)?);
+    }
+    Ok(out)
+}
