@@ -37,6 +37,13 @@ pub enum Command {
         /// Print the plan as JSON.
         #[arg(long)]
         json: bool,
+        /// Run at this profile instead of the spec's own (cpu, paper, smoke, ...).
+        #[arg(long)]
+        profile: Option<String>,
+        /// The archive whose finished cells the status column shows [default:
+        /// results/<spec name>]; cells finished in its sibling folders show as copied.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Run every cell of a spec (finished cells are skipped) in dependency order, write the
     /// archive, then the report.
@@ -54,6 +61,16 @@ pub enum Command {
         /// Which burn backend runs the networks (libtorch ones: see README, "Backends and speed")
         #[arg(long, value_enum, default_value_t = Backend::Flex)]
         backend: Backend,
+        /// Run at this profile instead of the spec's own (cpu, paper, smoke, ...).
+        #[arg(long)]
+        profile: Option<String>,
+        /// Copy finished cells with the same id from this archive instead of running them
+        /// (repeatable) [default: every archive beside --out, e.g. results/*].
+        #[arg(long)]
+        reuse: Vec<PathBuf>,
+        /// Copy no cell from other archives.
+        #[arg(long, conflicts_with = "reuse")]
+        no_reuse: bool,
     },
     /// Regenerate tables and figures from an archive.
     Report {
@@ -62,8 +79,16 @@ pub enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Compare two archives cell by cell and metric by metric.
-    Compare { a: PathBuf, b: PathBuf },
+    /// Compare two archives: success per task on paired episodes (exact McNemar, Holm, a
+    /// paired bootstrap of the task average) and metrics paired by training seed (paired t).
+    /// Exits 0 when the comparison ran, whatever it found.
+    Compare {
+        a: PathBuf,
+        b: PathBuf,
+        /// Print the comparison as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Check an archive's tables and cell files against their checksums.
     Verify { archive: PathBuf },
     /// Time and peak memory of the Panda policy's training step at a profile's size, on random
@@ -195,8 +220,8 @@ pub fn main_with(cli: Cli) -> ExitCode {
     }
 }
 
-fn load_spec(path: &Path, registry: &Registry) -> Result<spec::Spec, Failure> {
-    spec::load(path, registry).map_err(Failure::input)
+fn load_spec(path: &Path, registry: &Registry, profile: Option<&str>) -> Result<spec::Spec, Failure> {
+    spec::load_with_profile(path, registry, profile).map_err(Failure::input)
 }
 
 fn default_report_dir(archive: &Path) -> PathBuf {
@@ -211,40 +236,56 @@ fn default_report_dir(archive: &Path) -> PathBuf {
 fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
     match cli.command {
         Command::Validate { spec } => {
-            let s = load_spec(&spec, registry)?;
+            let s = load_spec(&spec, registry, None)?;
             let p = plan::plan(&s, registry);
             println!("{}: ok ({} cells)", spec.display(), p.cells.len());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Plan { spec, json } => {
-            let s = load_spec(&spec, registry)?;
+        Command::Plan { spec, json, profile, out } => {
+            let s = load_spec(&spec, registry, profile.as_deref())?;
             let p = plan::plan(&s, registry);
             if json {
                 println!("{}", serde_json::to_string_pretty(&p).expect("plans serialise"));
             } else {
-                print!("{}", render_plan(&p));
+                let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
+                let copy = engine::borrowable(&p, &out, &engine::default_sources(&out));
+                print!("{}", render_plan(&p, &out, &copy));
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Run { spec, out, jobs, no_report, backend } => {
+        Command::Run { spec, out, jobs, no_report, backend, profile, reuse, no_reuse } => {
             if jobs == Some(0) {
                 return Err(Failure::input("--jobs must be at least 1"));
             }
-            let s = load_spec(&spec, registry)?;
+            let s = load_spec(&spec, registry, profile.as_deref())?;
             let p = plan::plan(&s, registry);
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
             let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
             let jobs = jobs.unwrap_or(cpus);
             let compute = Compute::new(backend, (cpus / jobs).max(1)).map_err(Failure::input)?;
-            let opts = RunOptions { out: out.clone(), jobs, compute };
+            let reuse = match (no_reuse, reuse.is_empty()) {
+                (true, _) => Vec::new(),
+                (false, true) => engine::default_sources(&out),
+                (false, false) => {
+                    if let Some(bad) = reuse.iter().find(|r| !r.join("cells").is_dir()) {
+                        return Err(Failure::input(format!(
+                            "--reuse {}: not an archive (no cells/ folder)",
+                            bad.display()
+                        )));
+                    }
+                    reuse
+                }
+            };
+            let opts = RunOptions { out: out.clone(), jobs, compute, reuse };
             let summary = engine::run(&s, &p, registry, &opts).map_err(Failure::archive)?;
             eprintln!(
-                "{}: {} cells ({} run, {} evaluated with reused weights, {} already finished, {} failed, {} skipped) in {:.1} s",
+                "{}: {} cells ({} run, {} evaluated with reused weights, {} already finished ({} copied from other archives), {} failed, {} skipped) in {:.1} s",
                 out.display(),
                 summary.total,
                 summary.ran,
                 summary.reused,
                 summary.cached,
+                summary.imported,
                 summary.failed.len(),
                 summary.skipped.len(),
                 summary.seconds
@@ -274,9 +315,13 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Compare { a, b } => {
-            let text = compare::compare(&Archive::new(&a), &Archive::new(&b)).map_err(Failure::archive)?;
-            print!("{text}");
+        Command::Compare { a, b, json } => {
+            let c = compare::compare(&Archive::new(&a), &Archive::new(&b)).map_err(Failure::archive)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&c).expect("comparisons serialise"));
+            } else {
+                print!("{}", c.text());
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Tasks { command } => tasks_command(command),
@@ -305,31 +350,62 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
 }
 
 /// The plan as a table for people.
-pub fn render_plan(p: &plan::Plan) -> String {
-    let mut s = format!("spec {} ({} suite): {} cells\n", p.spec, p.suite, p.cells.len());
-    s.push_str(&format!(
-        "{:<16}  {:<26} {:<10} {:>4}  {:<10} deps\n",
-        "cell", "method", "tasks", "seed", "variant"
-    ));
-    for c in &p.cells {
-        let mut method = c.job.label();
-        if !c.aliases.is_empty() {
-            method.push_str(&format!(" (= {})", c.aliases.join(", ")));
-        }
-        s.push_str(&format!(
-            "{:<16}  {:<26} {:<10} {:>4}  {:<10} {}\n",
-            c.id,
-            method,
-            c.task_names(),
-            c.seed.map(|s| s.to_string()).unwrap_or_else(|| "-".into()),
-            if c.variant_label.is_empty() { "-" } else { &c.variant_label },
-            if c.dependencies.is_empty() {
-                "-".to_string()
-            } else {
-                c.dependencies.iter().map(|d| d.id.as_str()).collect::<Vec<_>>().join(",")
+/// The plan as a table: one line per cell with its status against the archive `out`
+/// (`done` there, `copy <archive>` when a sibling archive has it finished, else `run`); the
+/// task list is last, since a student's is long.
+pub fn render_plan(p: &plan::Plan, out: &Path, copy: &std::collections::BTreeMap<String, PathBuf>) -> String {
+    let here = Archive::new(out);
+    let mut s = format!(
+        "spec {} ({} suite): {} cells; status against {}\n",
+        p.spec,
+        p.suite,
+        p.cells.len(),
+        out.display()
+    );
+    let rows: Vec<[String; 7]> = p
+        .cells
+        .iter()
+        .map(|c| {
+            let mut method = c.job.label();
+            if !c.aliases.is_empty() {
+                method.push_str(&format!(" (= {})", c.aliases.join(", ")));
             }
-        ));
+            let status = if here.cell(&c.id).is_done() {
+                "done".to_string()
+            } else if let Some(src) = copy.get(&c.id) {
+                format!("copy {}", src.display())
+            } else {
+                "run".to_string()
+            };
+            [
+                c.id.clone(),
+                method,
+                c.seed.map(|s| s.to_string()).unwrap_or_else(|| "-".into()),
+                if c.variant_label.is_empty() { "-".into() } else { c.variant_label.clone() },
+                c.dependencies.len().to_string(),
+                status,
+                c.task_names().replace(',', ", "),
+            ]
+        })
+        .collect();
+    let header = ["cell", "method", "seed", "variant", "deps", "status", "tasks"].map(String::from);
+    let width: Vec<usize> = (0..7)
+        .map(|i| rows.iter().chain([&header]).map(|r| r[i].chars().count()).max().unwrap_or(0))
+        .collect();
+    for r in std::iter::once(&header).chain(&rows) {
+        let line: Vec<String> = r
+            .iter()
+            .enumerate()
+            .map(|(i, v)| if i == 6 { v.clone() } else { format!("{v:<w$}", w = width[i]) })
+            .collect();
+        s.push_str(line.join("  ").trim_end());
+        s.push('\n');
     }
+    let (done, copied) = (
+        rows.iter().filter(|r| r[5] == "done").count(),
+        rows.iter().filter(|r| r[5].starts_with("copy")).count(),
+    );
+    s.push_str(&format!("{done} done, {copied} to copy, {} to run\n", rows.len() - done - copied));
     for n in &p.notes {
         s.push_str(&format!("note: {n}\n"));
     }

@@ -34,7 +34,7 @@ fn spec_and_plan() -> (Spec, Plan) {
 
 fn run(out: &Path) -> RunSummary {
     let (s, p) = spec_and_plan();
-    let opts = RunOptions { out: out.to_path_buf(), jobs: 1, compute: Compute::default() };
+    let opts = RunOptions { out: out.to_path_buf(), jobs: 1, compute: Compute::default(), reuse: Vec::new() };
     engine::run(&s, &p, &registry(), &opts).expect("the run writes its archive")
 }
 

@@ -115,7 +115,7 @@ fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
     );
     let again = sb.run(&["run", "spec.yaml", "--out", "a"]);
     assert!(stderr(&again).contains("1 of 1 cells already finished"), "{}", stderr(&again));
-    let b = sb.run(&["run", "spec.yaml", "--out", "b", "--jobs", "1"]);
+    let b = sb.run(&["run", "spec.yaml", "--out", "b", "--jobs", "1", "--no-reuse"]);
     assert_eq!(b.status.code(), Some(0), "{}", stderr(&b));
     let cell = |root: &str| {
         let d = demo_cell(&sb.path(root));
@@ -195,6 +195,7 @@ fn panda_demo_cells_run_at_most_jobs_at_once() {
             out: out.clone(),
             jobs: 2,
             compute: harness::learn::Compute::default(),
+            reuse: Vec::new(),
         };
         let summary = harness::core::engine::run(&spec, &plan, &registry, &opts).unwrap();
         stop.store(true, Ordering::Relaxed);
@@ -297,4 +298,72 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     let again = sb.run(&["run", "x.yaml", "--out", "a"]);
     assert_eq!(again.status.code(), Some(0), "{}", stderr(&again));
     assert!(stderr(&again).contains("8 of 8 cells already finished"), "{}", stderr(&again));
+
+    // The report: the paper's layouts and figures, its rates those of the episodes.
+    let report = |dir: &str, name: &str| std::fs::read(sb.path(&format!("reports/{dir}/{name}"))).unwrap();
+    let csv = String::from_utf8(report("a", "success_table.csv")).unwrap();
+    let mut checked = 0;
+    for line in csv.lines().skip(1) {
+        // The task set is quoted (it has commas); the other fields have none here.
+        let rest = line.strip_prefix('"').and_then(|l| l.split_once("\",")).map_or(line, |(_, r)| r);
+        let f: Vec<&str> = rest.split(',').collect();
+        let (row, task, episodes, successes, rate) = (f[1], f[4], f[6], f[7], f[8]);
+        if task == "average" {
+            continue;
+        }
+        let (k, n): (f64, f64) = (successes.parse().unwrap(), episodes.parse().unwrap());
+        assert_eq!(n, 2.0, "{line}");
+        assert_eq!(format!("{:.4}", k / n), rate, "{line}");
+        checked += 1;
+        assert!(!row.is_empty());
+    }
+    // The experts' row (one per task) and 4 students, on 2 tasks each.
+    assert_eq!(checked, 2 + 4 * 2, "{csv}");
+    let md = String::from_utf8(report("a", "success_table.md")).unwrap();
+    assert!(md.contains("| Method | close door | open box | Avg. | IQM |") && md.contains("Wilson"), "{md}");
+    assert!(String::from_utf8(report("a", "success_table.tex")).unwrap().contains("\\toprule"));
+    for f in ["success_bars.png", "success_bars.svg", "loss_curves.png", "loss_curves.svg"] {
+        assert!(report("a", f).len() > 1000, "{f}");
+    }
+    // An archive against itself: every pair agrees, McNemar and Holm say p = 1.
+    let c = sb.run(&["compare", "a", "a", "--json"]);
+    assert_eq!(c.status.code(), Some(0), "{}", stderr(&c));
+    let j: serde_json::Value = serde_json::from_str(&stdout(&c)).unwrap();
+    let models = j["success"].as_array().unwrap();
+    assert_eq!(models.len(), 2 + 4, "{j}");
+    for m in models {
+        assert_eq!(m["average_diff"], 0.0);
+        for t in m["tasks"].as_array().unwrap() {
+            assert_eq!(
+                (t["pairs"].as_u64(), t["mcnemar_p"].as_f64(), t["holm_p"].as_f64()),
+                (Some(2), Some(1.0), Some(1.0))
+            );
+        }
+    }
+    // The same spec from scratch in another archive: the same tables to the byte.
+    let b = sb.run(&["run", "x.yaml", "--out", "b", "--no-reuse"]);
+    assert_eq!(b.status.code(), Some(0), "{}", stderr(&b));
+    for f in [
+        "success_table.md",
+        "success_table.tex",
+        "success_table.csv",
+        "success.md",
+        "demos.md",
+        "metrics.csv",
+    ] {
+        assert_eq!(report("a", f), report("b", f), "{f} differs between two runs of one spec");
+    }
+    // A third archive copies every finished cell from its siblings instead of running it,
+    // and `plan` says so beforehand.
+    let plan = stdout(&sb.run(&["plan", "x.yaml", "--out", "c"]));
+    assert!(plan.contains("0 done, 8 to copy, 0 to run") && plan.contains("copy a"), "{plan}");
+    let c = sb.run(&["run", "x.yaml", "--out", "c"]);
+    assert_eq!(c.status.code(), Some(0), "{}", stderr(&c));
+    assert!(
+        stderr(&c).contains("8 finished cells copied from a") && stderr(&c).contains("(0 run,"),
+        "{}",
+        stderr(&c)
+    );
+    assert_eq!(report("a", "success_table.csv"), report("c", "success_table.csv"));
+    assert!(sb.run(&["verify", "c"]).status.success());
 }

@@ -152,28 +152,42 @@ fn compare_reports_the_known_difference_between_two_archives() {
     }
     let (va, vb) = (metric_values(&sb.path("a")), metric_values(&sb.path("b")));
     let rows = |dir: &str| table(&sb.path(dir), "metrics").height();
-    let c = sb.run(&["compare", "a", "b"]);
+    let c = sb.run(&["compare", "a", "b", "--json"]);
     assert!(c.status.success(), "{}", stderr(&c));
-    let text = stdout(&c);
+    let j: serde_json::Value = serde_json::from_str(&stdout(&c)).expect("compare --json is JSON");
     // Shared: A's naive seed 0, every metric; only in B: the rest of B.
     let shared = rows("a");
-    assert!(
-        text.contains(&format!("{shared} shared values; 0 only in A, {} only in B", rows("b") - shared)),
-        "{text}"
-    );
-    for line in text.lines().filter(|l| l.starts_with("naive ")) {
-        assert!(line.trim_end().ends_with("+0.00000") || line.trim_end().ends_with("-0.00000"), "{line}");
+    let metrics = j["metrics"].as_array().unwrap();
+    assert_eq!(metrics.len(), shared, "{j}");
+    assert_eq!(j["only_a"], 0);
+    assert_eq!(j["only_b"].as_u64().unwrap() as usize, rows("b") - shared);
+    for m in metrics.iter().filter(|m| m["model"] == "Naive multi-task") {
+        assert!(m["diff"].as_f64().unwrap().abs() < 1e-12, "{m}");
+        assert_eq!(m["seeds"], 1);
+        assert!(m["ci95"].is_null(), "one seed has no interval: {m}");
     }
+    let tests: Vec<&str> = j["tests"].as_array().unwrap().iter().map(|t| t.as_str().unwrap()).collect();
+    for name in ["McNemar", "Holm", "paired bootstrap", "paired t"] {
+        assert!(tests.iter().any(|t| t.starts_with(name)), "{tests:?}");
+    }
+    let text = stdout(&sb.run(&["compare", "a", "b"]));
+    assert!(text.contains("tests:\n  - McNemar") && text.contains("0 values only in A"), "{text}");
     // The other way round, with a model trained differently: B - A is the difference.
     sb.write("c.yaml", &tiny_spec("cmp", "methods: [naive]\nseeds: [0]\n").replace("steps: 40", "steps: 60"));
     assert!(sb.run(&["run", "c.yaml", "--out", "c", "--no-report"]).status.success());
     let vc = metric_values(&sb.path("c"));
-    let text = stdout(&sb.run(&["compare", "a", "c"]));
+    let j: serde_json::Value =
+        serde_json::from_str(&stdout(&sb.run(&["compare", "a", "c", "--json"]))).unwrap();
     let key = ("naive".to_string(), "w1_pooled".to_string(), String::new());
-    let line = text.lines().find(|l| l.starts_with("naive ") && l.contains("w1_pooled")).expect("a w1 line");
-    let nums: Vec<f64> = line.split_whitespace().rev().take(3).map(|x| x.parse().unwrap()).collect();
-    assert!((nums[2] - va[&key]).abs() < 1e-5 && (nums[1] - vc[&key]).abs() < 1e-5, "{line}");
-    assert!((nums[0] - (vc[&key] - va[&key])).abs() < 1e-5, "{line}");
+    let m = j["metrics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["model"] == "Naive multi-task" && m["metric"] == "w1_pooled")
+        .expect("a w1 entry");
+    let f = |k: &str| m[k].as_f64().unwrap();
+    assert!((f("a_mean") - va[&key]).abs() < 1e-12 && (f("b_mean") - vc[&key]).abs() < 1e-12, "{m}");
+    assert!((f("diff") - (vc[&key] - va[&key])).abs() < 1e-12, "{m}");
     assert_ne!(va[&key], vc[&key], "more steps changed nothing");
     let _ = vb;
 }
@@ -260,7 +274,7 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_archive() {
     assert_eq!(metric_values(&clean.path("arch")), metric_values(&sb.path("arch")));
     let c = sb.run(&["compare", clean.path("arch").to_str().unwrap(), "arch"]);
     let text = stdout(&c);
-    assert!(text.contains("0 only in A, 0 only in B"), "{text}");
+    assert!(text.contains("0 values only in A, 0 only in B"), "{text}");
     // No temporary file survived.
     assert!(
         files_under(&sb.path("arch")).iter().all(|p| !p

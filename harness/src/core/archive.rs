@@ -364,6 +364,63 @@ impl Archive {
         atomic_write(&weights, &m.checkpoint)?;
         write_json(&meta, m)
     }
+    /// Whether `id` is finished in this archive and its files match the checksums its
+    /// result lists (what makes it safe to borrow).
+    pub fn finished_intact(&self, id: &str) -> bool {
+        let dir = self.cell(id);
+        let Ok(result) = dir.read_result() else { return false };
+        result.files.iter().all(|(name, hash)| file_hash(&dir.path(name)).is_ok_and(|h| h == *hash))
+    }
+
+    /// Copies the finished cell `id` of `source` into this archive (hard links where the
+    /// file system allows, else copies), with the trained weights of `train_id` when
+    /// `source` has them: into a temporary folder, then one rename, so the cell appears
+    /// whole or not at all. A partial folder of the cell here is replaced.
+    pub fn import_cell(&self, source: &Archive, id: &str, train_id: &str) -> Result<(), ArchiveError> {
+        let from = source.cell(id).0;
+        let cells = self.root.join("cells");
+        fs::create_dir_all(&cells).map_err(io(&cells))?;
+        let tmp = tempfile::Builder::new().prefix(".import-").tempdir_in(&cells).map_err(io(&cells))?;
+        let link = |src: &Path, dst: &Path| -> Result<(), ArchiveError> {
+            if fs::hard_link(src, dst).is_err() {
+                fs::copy(src, dst).map_err(io(src))?;
+            }
+            Ok(())
+        };
+        // result.json last: a reader of the temporary folder never sees it done early.
+        let mut names: Vec<_> =
+            fs::read_dir(&from).map_err(io(&from))?.flatten().map(|e| e.file_name()).collect();
+        names.retain(|n| !n.to_string_lossy().starts_with(".tmp-"));
+        names.sort_by_key(|n| n == "result.json");
+        for n in names {
+            let src = from.join(&n);
+            if src.is_file() {
+                link(&src, &tmp.path().join(&n))?;
+            }
+        }
+        let (w, m) = source.model_paths(train_id);
+        let (w2, m2) = self.model_paths(train_id);
+        if w.is_file() && m.is_file() && !m2.is_file() {
+            let dir = self.root.join("models");
+            fs::create_dir_all(&dir).map_err(io(&dir))?;
+            let tw = dir.join(format!(".tmp-import-{train_id}"));
+            let _ = fs::remove_file(&tw);
+            link(&w, &tw)?;
+            fs::rename(&tw, &w2).map_err(io(&w2))?;
+            let tm = dir.join(format!(".tmp-import-{train_id}.json"));
+            let _ = fs::remove_file(&tm);
+            link(&m, &tm)?;
+            fs::rename(&tm, &m2).map_err(io(&m2))?;
+        }
+        let dest = self.cell(id).0;
+        if dest.exists() {
+            fs::remove_dir_all(&dest).map_err(io(&dest))?;
+        }
+        let kept = tmp.keep();
+        fs::rename(&kept, &dest).map_err(io(&dest))?;
+        Ok(())
+    }
+
     pub fn manifest_path(&self) -> PathBuf {
         self.root.join("manifest.json")
     }

@@ -9,7 +9,7 @@
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -29,6 +29,41 @@ pub struct RunOptions {
     /// process never uses more than `jobs` threads for compute.
     pub jobs: usize,
     pub compute: Compute,
+    /// Archives whose finished cells of the same id are copied in instead of being run
+    /// ([`default_sources`]: the out folder's siblings).
+    pub reuse: Vec<PathBuf>,
+}
+
+/// The archives a run into `out` borrows finished cells from by default: every folder
+/// beside it that holds cells (`results/*` for `results/<name>`), in name order.
+pub fn default_sources(out: &Path) -> Vec<PathBuf> {
+    // `results/a` has siblings `results/*`; a bare `a` has `./*`, named without the `./`.
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty());
+    let me = out.canonicalize().ok();
+    let mut v: Vec<PathBuf> = std::fs::read_dir(parent.unwrap_or(Path::new(".")))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| parent.map_or_else(|| PathBuf::from(e.file_name()), |p| p.join(e.file_name())))
+        .filter(|p| p.join("cells").is_dir() && p.canonicalize().ok() != me)
+        .collect();
+    v.sort();
+    v
+}
+
+/// For each cell of `plan` not finished in `out`: the first of `sources` that has it
+/// finished (`id -> source`). Cheap (no checksums): what `plan` shows.
+pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf]) -> BTreeMap<String, PathBuf> {
+    let here = Archive::new(out);
+    let archives: Vec<Archive> = sources.iter().map(Archive::new).collect();
+    plan.cells
+        .iter()
+        .filter(|c| !here.cell(&c.id).is_done())
+        .filter_map(|c| {
+            let a = archives.iter().find(|a| a.cell(&c.id).is_done())?;
+            Some((c.id.clone(), a.root.clone()))
+        })
+        .collect()
 }
 
 /// What a run did.
@@ -36,6 +71,8 @@ pub struct RunOptions {
 pub struct RunSummary {
     pub total: usize,
     pub cached: usize,
+    /// Of the cached, those copied from other archives ([`RunOptions::reuse`]).
+    pub imported: usize,
     /// Cells run to the end (trained and evaluated, or data collected).
     pub ran: usize,
     /// Cells evaluated with weights an earlier cell had trained (same training id).
@@ -152,9 +189,30 @@ pub fn run(
     let started = Instant::now();
     let archive = Archive::new(&opts.out);
     let _lock = archive.lock()?;
+    // Finished cells of other archives with the same id (same inputs, same code version):
+    // copied in whole, after their checksums are checked, instead of being run again.
+    let sources: Vec<Archive> = opts.reuse.iter().map(Archive::new).collect();
+    let mut imported: BTreeMap<String, usize> = BTreeMap::new();
+    for cell in &plan.cells {
+        if archive.cell(&cell.id).is_done() {
+            continue;
+        }
+        if let Some(src) = sources.iter().find(|a| a.cell(&cell.id).is_done() && a.finished_intact(&cell.id))
+        {
+            archive.import_cell(src, &cell.id, &cell.train_id)?;
+            *imported.entry(src.root.display().to_string()).or_default() += 1;
+        }
+    }
+    for (src, n) in &imported {
+        eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
+    }
     let todo: Vec<&Cell> = plan.cells.iter().filter(|c| !archive.cell(&c.id).is_done()).collect();
-    let mut summary =
-        RunSummary { total: plan.cells.len(), cached: plan.cells.len() - todo.len(), ..Default::default() };
+    let mut summary = RunSummary {
+        total: plan.cells.len(),
+        cached: plan.cells.len() - todo.len(),
+        imported: imported.values().sum(),
+        ..Default::default()
+    };
     if summary.cached > 0 {
         eprintln!(
             "{} of {} cells already finished in {}; skipping them",
@@ -293,7 +351,7 @@ mod tests {
     use crate::suites::registry;
 
     fn opts(out: PathBuf) -> RunOptions {
-        RunOptions { out, jobs: 2, compute: Compute::default() }
+        RunOptions { out, jobs: 2, compute: Compute::default(), reuse: Vec::new() }
     }
 
     #[test]

@@ -152,13 +152,28 @@ fn yaml_options() -> serde_saphyr::Options {
 
 /// Reads and validates the spec at `path` against the suites of `registry`.
 pub fn load(path: &Path, registry: &Registry) -> Result<Spec, SpecError> {
+    load_with_profile(path, registry, None)
+}
+
+/// [`load`], with `profile` (the command line's `--profile`) in place of the file's own.
+pub fn load_with_profile(path: &Path, registry: &Registry, profile: Option<&str>) -> Result<Spec, SpecError> {
     let ctx = Ctx { file: path };
     let text = std::fs::read_to_string(path).map_err(|e| ctx.top(format!("cannot read the spec: {e}")))?;
-    parse(&text, path, registry)
+    parse_with_profile(&text, path, registry, profile)
 }
 
 /// Validates `text` as the spec of `path` (the path is used in messages only).
 pub fn parse(text: &str, path: &Path, registry: &Registry) -> Result<Spec, SpecError> {
+    parse_with_profile(text, path, registry, None)
+}
+
+/// [`parse`] with a profile that overrides the file's.
+pub fn parse_with_profile(
+    text: &str,
+    path: &Path,
+    registry: &Registry,
+    profile: Option<&str>,
+) -> Result<Spec, SpecError> {
     let ctx = Ctx { file: path };
     if text.lines().all(|l| l.trim().is_empty() || l.trim_start().starts_with('#')) {
         return Err(ctx.top("the spec is empty; expected a mapping with at least `name`"));
@@ -169,7 +184,7 @@ pub fn parse(text: &str, path: &Path, registry: &Registry) -> Result<Spec, SpecE
         let msg = msg.trim().lines().next().unwrap_or("not a valid spec").to_string();
         ctx.at(loc, format!("{msg} (expected a spec mapping: name, suite, methods, seeds, ...; see README)"))
     })?;
-    resolve(raw, text, &ctx, registry)
+    resolve(raw, text, &ctx, registry, profile)
 }
 
 /// The check every list of a spec shares: a list that is given is not empty.
@@ -185,7 +200,13 @@ fn nonempty<'a, T>(
     Ok(&list.value)
 }
 
-fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Result<Spec, SpecError> {
+fn resolve(
+    raw: RawSpec,
+    text: &str,
+    ctx: &Ctx<'_>,
+    registry: &Registry,
+    profile_flag: Option<&str>,
+) -> Result<Spec, SpecError> {
     // name
     if !valid_name(&raw.name.value) {
         return Err(ctx.at(
@@ -206,14 +227,18 @@ fn resolve(raw: RawSpec, text: &str, ctx: &Ctx<'_>, registry: &Registry) -> Resu
     let table = Table { learning: !suite.methods().is_empty(), suite: suite.settings() };
     // profile: one of the suite's, its first when none is named.
     let profiles = suite.profiles();
-    let profile = match &raw.profile {
-        None => &profiles[0],
-        Some(p) => profiles.iter().find(|q| q.name == p.value).ok_or_else(|| {
-            let names: Vec<String> = profiles.iter().map(|q| format!("`{}`", q.name)).collect();
-            ctx.at(
-                p.referenced,
-                format!("unknown profile {:?}; expected one of {}", p.value, names.join(", ")),
-            )
+    let names = || profiles.iter().map(|q| format!("`{}`", q.name)).collect::<Vec<_>>().join(", ");
+    let profile = match (profile_flag, &raw.profile) {
+        (Some(flag), _) => profiles.iter().find(|q| q.name == flag).ok_or_else(|| {
+            ctx.top(format!(
+                "unknown profile {flag:?} (from --profile) for suite {}; expected one of {}",
+                suite.name(),
+                names()
+            ))
+        })?,
+        (None, None) => &profiles[0],
+        (None, Some(p)) => profiles.iter().find(|q| q.name == p.value).ok_or_else(|| {
+            ctx.at(p.referenced, format!("unknown profile {:?}; expected one of {}", p.value, names()))
         })?,
     };
     // tasks: the suite reads each entry; names are unique.
