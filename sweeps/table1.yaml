@@ -9,4 +9,4 @@ profile: cpu
 k: [8]
 methods: [expert, naive, amalgamation, target, velocity]
 lambda: [0.5]
-seeds: [0]
+seeds: [0, 1]
