@@ -57,7 +57,9 @@ struct Bars {
 
 impl Figure for Bars {
     fn size(&self) -> (u32, u32) {
-        (1800, 640)
+        // Wide enough that the longest task name (14 px font, ~8 px a character) fits its slot.
+        let longest = self.categories.iter().map(|c| c.chars().count()).max().unwrap_or(0) as u32;
+        ((self.categories.len() as u32 * (8 * longest + 24) + 100).max(1800), 640)
     }
     fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>
     where
@@ -169,9 +171,11 @@ impl Figure for Lines {
             .y_label_area_size(60)
             .build_cartesian_2d(self.x_range.0..self.x_range.1, 0.0..100.0f64)
             .map_err(e)?;
+        // Ticks sit at whole numbers (callers place their x values so), and plotters' own
+        // choice of whole-number labels is kept only where a tick is.
         let ticks = self.ticks.clone();
         c.configure_mesh()
-            .x_labels(200)
+            .x_labels((self.x_range.1 - self.x_range.0).ceil() as usize + 1)
             .x_label_formatter(&|x| {
                 ticks.iter().find(|(t, _)| (t - x).abs() < 1e-6).map(|t| t.1.clone()).unwrap_or_default()
             })
@@ -311,13 +315,13 @@ fn slug(s: &str) -> String {
     s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect()
 }
 
-/// The group's task set in a file name: `k8`, or `k8-student_scale_2` for a variant.
+/// A group's figure name: `success_bars-k8`, `success_bars-k8-student_scale_2` (groups are
+/// the first K tasks of a spec's list, so K and the variant name one).
 fn stem(base: &str, g: &Group<'_>, many: bool) -> String {
     if !many {
         return base.to_string();
     }
-    let mut s = format!("{base}-k{}-{}", g.tasks.len(), slug(&g.tasks.join("+")));
-    s.truncate(80);
+    let mut s = format!("{base}-k{}", g.tasks.len());
     if !g.variant.is_empty() {
         s.push_str(&format!("-{}", slug(&g.variant)));
     }
@@ -374,7 +378,7 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
     let mut lines = vec![Line {
         name: "velocity distillation (λ = 0: naive)".into(),
         colour: colour("velocity", 0),
-        points: constant.iter().map(|(l, a)| pts(a, *l)).collect(),
+        points: constant.iter().map(|(l, a)| pts(a, 4.0 * l)).collect(),
         stars: false,
         dashed: false,
         published: false,
@@ -383,7 +387,7 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
         lines.push(Line {
             name: "single-task experts' average".into(),
             colour: colour("expert", 0),
-            points: vec![pts(&x, -0.05), pts(&x, 1.05)],
+            points: vec![pts(&x, -0.2), pts(&x, 4.2)],
             stars: false,
             dashed: true,
             published: false,
@@ -395,7 +399,7 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
             .iter()
             .filter_map(|(l, _)| {
                 let v = paper::lookup(&published, "velocity", Some(*l), "average")?;
-                Some((*l, v, v, v))
+                Some((4.0 * l, v, v, v))
             })
             .collect();
         lines.push(Line {
@@ -407,11 +411,12 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
             published: true,
         });
     }
-    let ticks = [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&x| (x, format!("{x}"))).collect();
+    // λ on whole-number positions (4λ): 0, 0.25, ..., 1 at 0, 1, ..., 4.
+    let ticks = [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&x| (4.0 * x, format!("{x}"))).collect();
     Some(Lines {
         title: format!("Sensitivity to λ, K = {}", g.tasks.len()),
         x_desc: "distillation weight λ".into(),
-        x_range: (-0.05, 1.05),
+        x_range: (-0.2, 4.2),
         ticks,
         lines,
     })
@@ -455,7 +460,7 @@ fn scalability_figure(groups: &[Group<'_>]) -> Option<Lines> {
     let published = paper::published();
     let p: Vec<(f64, f64, f64, f64)> = published
         .iter()
-        .filter(|p| p.table == "figure3")
+        .filter(|p| p.table == "figure3" && ks.contains(&p.k))
         .map(|p| (x(p.k), p.success, p.success, p.success))
         .collect();
     if !p.is_empty() {
@@ -517,13 +522,24 @@ pub fn figures(view: &ReportView<'_>, models: &[Model]) -> Result<Vec<ReportFile
     let groups = report::groups(models);
     let mut out = Vec::new();
     let many = groups.len() > 1;
+    // Two task sets of one size and variant (explicit `task_sets`) are numbered.
+    let mut used: std::collections::BTreeSet<String> = Default::default();
+    let mut unique = |s: String| {
+        let mut name = s.clone();
+        let mut i = 2;
+        while !used.insert(name.clone()) {
+            name = format!("{s}-{i}");
+            i += 1;
+        }
+        name
+    };
     for g in &groups {
-        out.extend(render(&stem("success_bars", g, many), &bars(g)).map_err(fail)?);
+        out.extend(render(&unique(stem("success_bars", g, many)), &bars(g)).map_err(fail)?);
     }
     let lam = report::lambda_groups(&groups);
     for g in &lam {
         if let Some(f) = lambda_figure(g) {
-            out.extend(render(&stem("lambda", g, lam.len() > 1), &f).map_err(fail)?);
+            out.extend(render(&unique(stem("lambda", g, lam.len() > 1)), &f).map_err(fail)?);
         }
     }
     if let Some(f) = scalability_figure(&groups) {

@@ -272,7 +272,8 @@ fn note(rows: &[&Row<'_>], tasks: &[String]) -> String {
          Each task's rate is pooled over seeds, with its 95% Wilson interval. Avg. is the mean over \
          tasks of each task's mean over seeds and IQM the interquartile mean of the (task, seed) \
          rates, both with 95% stratified bootstrap intervals (tasks as strata; seeds, then episodes \
-         within a seed, resampled; {BOOTSTRAP_RESAMPLES} seeded resamples).",
+         within a seed, resampled; {BOOTSTRAP_RESAMPLES} seeded resamples; such an interval shrinks to \
+         a point where every episode failed, or every one succeeded).",
         seeds.len(),
         if seeds.len() == 1 { "" } else { "s" },
         seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ")
@@ -289,12 +290,12 @@ fn table1(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
     let rate = |r: &Row<'_>, i: usize| {
         r.per_task[i].and_then(|m| m.pooled(&g.tasks[i])).map(|(k, n)| k as f64 / n.max(1) as f64)
     };
+    // Best per task column; none where every row has the same rate (nothing to single out).
     let best: Vec<Option<f64>> = (0..g.tasks.len())
         .map(|i| {
-            g.rows
-                .iter()
-                .filter_map(|r| rate(r, i))
-                .fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.max(x))))
+            let rates: Vec<f64> = g.rows.iter().filter_map(|r| rate(r, i)).collect();
+            let max = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            rates.iter().any(|&x| x != max).then_some(max)
         })
         .collect();
     let mut rows = Vec::new();
@@ -306,7 +307,7 @@ fn table1(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
                 Some((k, n)) => {
                     let (lo, hi) = stats::wilson(k, n, 0.95);
                     let p = k as f64 / n.max(1) as f64;
-                    entry(style, pct(p), (pct(lo), pct(hi)), best[i] == Some(p) && g.rows.len() > 1)
+                    entry(style, pct(p), (pct(lo), pct(hi)), best[i] == Some(p))
                 }
             });
         }
@@ -685,6 +686,6 @@ mod tests {
         assert_eq!(t.rows[1][1], "*70*");
         assert_eq!(t.rows[3][9], "*61.4*");
         let tex = table1(&gs[0], &published, Style::Latex);
-        assert_eq!(tex.rows[0][1], "$\\mathbf{50}_{\\,[24,76]}$");
+        assert_eq!(tex.rows[0][1], "$50_{\\,[24,76]}$", "ties everywhere: nothing in bold");
     }
 }
