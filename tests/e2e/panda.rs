@@ -288,9 +288,11 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     // Each cell names its backend: flex for the models, none for the demos.
     let table = archive.read_table("cells").unwrap();
     let (kind, backend) = (strs(&table, "kind").unwrap(), strs(&table, "backend").unwrap());
-    for (k, b) in kind.iter().zip(&backend) {
+    let threads = uints(&table, "threads").unwrap();
+    for ((k, b), t) in kind.iter().zip(&backend).zip(&threads) {
         let want = if k.as_deref() == Some("data") { "none" } else { "flex" };
         assert_eq!(b.as_deref(), Some(want), "{k:?}");
+        assert_eq!(t.is_some(), k.as_deref() == Some("model"), "threads recorded for models only: {k:?}");
     }
     let curves = archive.read_table("panda_curves").unwrap();
     let split = strs(&curves, "split").unwrap();

@@ -184,6 +184,10 @@ pub struct CellResult {
     /// data cell; results written before backends could be chosen were flex's).
     #[serde(default = "flex")]
     pub backend: String,
+    /// Threads its networks ran on (results agree to the bit only at the same backend and
+    /// thread count); none for a data cell and for results written before it was recorded.
+    #[serde(default)]
+    pub threads: Option<usize>,
     /// blake3 of every other file in the cell's folder, by name.
     pub files: BTreeMap<String, String>,
 }
@@ -250,6 +254,7 @@ impl CellDir {
         out: &CellOutput,
         curve: Vec<(usize, f64)>,
         backend: &str,
+        threads: Option<usize>,
     ) -> Result<CellResult, ArchiveError> {
         if let Some(m) = &out.trained {
             self.put("model.safetensors", &m.checkpoint)?;
@@ -272,6 +277,7 @@ impl CellDir {
             train_seconds: out.train_seconds,
             eval_seconds: out.eval_seconds,
             backend: backend.to_string(),
+            threads,
             files,
         };
         write_json(&self.result_path(), &result)?;
@@ -503,6 +509,7 @@ impl Archive {
             f("train_seconds"),
             f("eval_seconds"),
             s("backend"),
+            u("threads"),
             f("final_loss"),
             s("deps"),
             s("aliases"),
@@ -539,6 +546,7 @@ impl Archive {
                         .with("train_seconds", ColumnData::F64(vec![r.map(|r| r.train_seconds)]))
                         .with("eval_seconds", ColumnData::F64(vec![r.map(|r| r.eval_seconds)]))
                         .with("backend", ColumnData::Str(vec![r.map(|r| r.backend.clone())]))
+                        .with("threads", ColumnData::U64(vec![r.and_then(|r| r.threads.map(|t| t as u64))]))
                         .with(
                             "final_loss",
                             ColumnData::F64(vec![r.and_then(|r| r.curve.last().map(|c| c.1))]),

@@ -338,7 +338,8 @@ fn run_one(archive: &Archive, plan: &Plan, suite: &dyn Suite, cell: &Cell, compu
     }
     // Data cells run no network: no backend.
     let backend = if cell.is_data() { "none" } else { compute.name() };
-    match dir.finish(&out, curve, backend) {
+    let threads = (!cell.is_data()).then(|| compute.threads());
+    match dir.finish(&out, curve, backend, threads) {
         Ok(_) if reused => Outcome::Reused,
         Ok(_) => Outcome::Ran,
         Err(e) => Outcome::Disk(e),
