@@ -12,7 +12,7 @@ use clap::{Parser, Subcommand};
 use crate::core::archive::{Archive, ArchiveError};
 use crate::core::engine::{self, RunOptions};
 use crate::core::suite::Registry;
-use crate::core::{compare, plan, report, spec};
+use crate::core::{compare, plan, report, slurm, spec};
 use crate::learn::{Backend, Compute};
 use crate::suites::panda::files as panda;
 
@@ -71,6 +71,26 @@ pub enum Command {
         /// Copy no cell from other archives.
         #[arg(long, conflicts_with = "reuse")]
         no_reuse: bool,
+        /// Where the cells run: this machine's thread pool, or Slurm job arrays (one per
+        /// dependency level) over the same archive, which must be on a shared file system.
+        #[arg(long, value_enum, default_value_t = Launcher::Local)]
+        launcher: Launcher,
+        #[command(flatten)]
+        slurm: SlurmArgs,
+    },
+    /// Run one cell of an archive that `run --launcher slurm` prepared (what each Slurm
+    /// array task runs).
+    Cell { archive: PathBuf, id: String },
+    /// Write the tables, manifest and report of an archive whose cells ran on Slurm (the
+    /// last job of a submission).
+    Finalize { archive: PathBuf },
+    /// Finished, failed (with the reason), running, queued and missing cells of an archive,
+    /// from its folders and from Slurm (squeue, sacct).
+    Status {
+        archive: PathBuf,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Regenerate tables and figures from an archive.
     Report {
@@ -181,6 +201,35 @@ pub enum TasksCommand {
     },
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Launcher {
+    Local,
+    Slurm,
+}
+
+/// `sbatch` options of `run --launcher slurm`.
+#[derive(Debug, clap::Args)]
+pub struct SlurmArgs {
+    /// Slurm partition.
+    #[arg(long)]
+    partition: Option<String>,
+    /// At most this many tasks of an array at once (`--array=...%N`).
+    #[arg(long)]
+    max_parallel: Option<usize>,
+    /// Time limit per cell (`sbatch --time`).
+    #[arg(long)]
+    time: Option<String>,
+    /// Memory per cell (`sbatch --mem`).
+    #[arg(long)]
+    mem: Option<String>,
+    /// CPUs per cell; its network runs on this many threads.
+    #[arg(long, default_value_t = 1)]
+    cpus_per_task: usize,
+    /// Any other `sbatch` option, as is (repeatable): `--sbatch-arg=--gres=gpu:1`.
+    #[arg(long, allow_hyphen_values = true)]
+    sbatch_arg: Vec<String>,
+}
+
 /// How the observation clouds are made (the defaults are PointFlowMatch's).
 #[derive(Debug, clap::Args)]
 pub struct CloudArgs {
@@ -201,6 +250,13 @@ pub struct Failure {
 impl Failure {
     fn input(message: impl std::fmt::Display) -> Self {
         Self { code: 2, message: message.to_string() }
+    }
+    fn slurm(e: slurm::SlurmError) -> Self {
+        match e {
+            slurm::SlurmError::Archive(e) => Self::archive(e),
+            slurm::SlurmError::Input(m) => Self::input(m),
+            slurm::SlurmError::Slurm(m) => Self { code: 1, message: m },
+        }
     }
     /// An archive error: bad input when the path is not an archive, else a failure (a
     /// damaged archive, a full disk, a permission).
@@ -224,11 +280,39 @@ fn load_spec(path: &Path, registry: &Registry, profile: Option<&str>) -> Result<
     spec::load_with_profile(path, registry, profile).map_err(Failure::input)
 }
 
+/// The tables, manifest and report of an archive whose cells ran on Slurm: exit 0 when
+/// every cell finished, 1 otherwise (the tables then say which failed).
+fn finalize(a: &Archive, registry: &Registry) -> Result<ExitCode, Failure> {
+    let sub = slurm::read_submission(a)
+        .map_err(|e| Failure::input(format!("{e} (not an archive that `run --launcher slurm` prepared)")))?;
+    let (s, p) = slurm::replan(&sub, registry).map_err(Failure::slurm)?;
+    let suite = registry.get(p.suite).expect("a plan's suite is registered");
+    let manifest = {
+        let _lock = a.lock().map_err(Failure::archive)?;
+        a.write_tables(&s, &p, suite).map_err(Failure::archive)?
+    };
+    let files = report::write(a, Path::new(&sub.report_dir), registry).map_err(Failure::archive)?;
+    eprintln!(
+        "{}: tables written; {} failed, {} skipped; report: {} files in {}",
+        a.root.display(),
+        manifest.failed.len(),
+        manifest.skipped.len(),
+        files.len(),
+        sub.report_dir
+    );
+    Ok(if manifest.failed.is_empty() && manifest.skipped.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
+}
+
 fn default_report_dir(archive: &Path) -> PathBuf {
     let name = archive
         .canonicalize()
         .ok()
         .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+        .or_else(|| archive.file_name().map(|n| n.to_string_lossy().into_owned()))
         .unwrap_or_else(|| "archive".into());
     PathBuf::from("reports").join(name)
 }
@@ -253,7 +337,18 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Run { spec, out, jobs, no_report, backend, profile, reuse, no_reuse } => {
+        Command::Run {
+            spec,
+            out,
+            jobs,
+            no_report,
+            backend,
+            profile,
+            reuse,
+            no_reuse,
+            launcher,
+            slurm: sargs,
+        } => {
             if jobs == Some(0) {
                 return Err(Failure::input("--jobs must be at least 1"));
             }
@@ -276,6 +371,44 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                     reuse
                 }
             };
+            if launcher == Launcher::Slurm {
+                if sargs.max_parallel == Some(0) || sargs.cpus_per_task == 0 {
+                    return Err(Failure::input("--max-parallel and --cpus-per-task must be at least 1"));
+                }
+                let report_dir = std::env::current_dir().unwrap_or_default().join(default_report_dir(&out));
+                let opts = slurm::SlurmOptions {
+                    partition: sargs.partition,
+                    max_parallel: sargs.max_parallel,
+                    time: sargs.time,
+                    mem: sargs.mem,
+                    cpus_per_task: sargs.cpus_per_task,
+                    sbatch_args: sargs.sbatch_arg,
+                    backend: backend.name().to_string(),
+                    report_dir,
+                };
+                let r =
+                    slurm::submit(&s, &p, &out, profile.as_deref(), &reuse, &opts).map_err(Failure::slurm)?;
+                for (id, level, n) in &r.arrays {
+                    eprintln!("submitted job array {id}: level {level}, {n} cells");
+                }
+                if let Some(id) = &r.finalize {
+                    eprintln!("submitted job {id}: tables, manifest and report after the arrays");
+                }
+                eprintln!(
+                    "{}: {} cells ({} finished ({} copied from other archives), {} already queued or running, {} submitted)",
+                    out.display(),
+                    r.total,
+                    r.finished,
+                    r.copied,
+                    r.already_queued,
+                    r.arrays.iter().map(|a| a.2).sum::<usize>()
+                );
+                if r.finalize.is_none() {
+                    // Nothing left to run: the tables and report now.
+                    finalize(&Archive::new(&out), registry)?;
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
             let opts = RunOptions { out: out.clone(), jobs, compute, reuse };
             let summary = engine::run(&s, &p, registry, &opts).map_err(Failure::archive)?;
             eprintln!(
@@ -332,6 +465,83 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let cost = crate::suites::panda::model::step_cost(&profile, batch, steps.max(1), &compute)
                 .map_err(Failure::input)?;
             println!("{}", serde_json::to_string_pretty(&cost).expect("serialises"));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Cell { archive, id } => {
+            let a = Archive::new(&archive);
+            let sub = slurm::read_submission(&a).map_err(|e| {
+                Failure::input(format!("{e} (not an archive that `run --launcher slurm` prepared)"))
+            })?;
+            let (_, p) = slurm::replan(&sub, registry).map_err(Failure::slurm)?;
+            let cell = p
+                .cell(&id)
+                .ok_or_else(|| Failure::input(format!("{}: no cell {id} in its plan", archive.display())))?;
+            if a.cell(&id).is_done() {
+                eprintln!("{}: already finished", engine::describe(cell));
+                return Ok(ExitCode::SUCCESS);
+            }
+            let _lock = slurm::lock_cell(&a, &id).map_err(Failure::slurm)?;
+            let threads = std::env::var("SLURM_CPUS_PER_TASK")
+                .ok()
+                .and_then(|t| t.parse().ok())
+                .unwrap_or(sub.cpus_per_task)
+                .max(1);
+            let backend =
+                <Backend as clap::ValueEnum>::from_str(&sub.backend, true).map_err(Failure::input)?;
+            let compute = Compute::new(backend, threads).map_err(Failure::input)?;
+            let t0 = std::time::Instant::now();
+            let what = engine::describe(cell);
+            match engine::run_single(&a, &p, registry, cell, &compute) {
+                engine::Outcome::Ran | engine::Outcome::Reused => {
+                    eprintln!("ok: {what} [{id}] ({:.1} s)", t0.elapsed().as_secs_f64());
+                    Ok(ExitCode::SUCCESS)
+                }
+                engine::Outcome::Failed(r) => {
+                    eprintln!("failed: {what} [{id}]: {r}");
+                    Ok(ExitCode::from(1))
+                }
+                engine::Outcome::Skipped(r) => {
+                    eprintln!("skipped: {what} [{id}]: {r}");
+                    Ok(ExitCode::from(1))
+                }
+                engine::Outcome::Disk(e) => Err(Failure::archive(e)),
+            }
+        }
+        Command::Finalize { archive } => finalize(&Archive::new(&archive), registry),
+        Command::Status { archive, json } => {
+            let a = Archive::new(&archive);
+            if !a.manifest_path().is_file() && !a.root.join("slurm/submission.json").is_file() {
+                return Err(Failure::input(format!(
+                    "{}: not an archive (no manifest.json, and no Slurm submission)",
+                    archive.display()
+                )));
+            }
+            let cells = slurm::status(&a, registry).map_err(Failure::slurm)?;
+            let mut counts: std::collections::BTreeMap<&str, usize> = Default::default();
+            for c in &cells {
+                *counts.entry(c.state.as_str()).or_default() += 1;
+            }
+            if json {
+                let v = serde_json::json!({ "archive": archive.display().to_string(), "counts": counts, "cells": cells });
+                println!("{}", serde_json::to_string_pretty(&v).expect("serialises"));
+            } else {
+                let w = cells.iter().map(|c| c.cell.chars().count()).max().unwrap_or(4);
+                for c in &cells {
+                    println!(
+                        "{}  {:<w$}  {:<8}  {:<10}  {}",
+                        c.id,
+                        c.cell,
+                        c.state,
+                        c.job.as_deref().unwrap_or("-"),
+                        c.reason.as_deref().unwrap_or("")
+                    );
+                }
+                let line: Vec<String> = ["finished", "failed", "running", "queued", "missing"]
+                    .iter()
+                    .map(|s| format!("{} {s}", counts.get(s).copied().unwrap_or(0)))
+                    .collect();
+                println!("{}: {}", archive.display(), line.join(", "));
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Verify { archive } => {

@@ -58,13 +58,13 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), ArchiveError> {
     Ok(())
 }
 
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ArchiveError> {
+pub(crate) fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), ArchiveError> {
     let mut bytes = serde_json::to_vec_pretty(value).expect("archive values serialise");
     bytes.push(b'\n');
     atomic_write(path, &bytes)
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ArchiveError> {
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, ArchiveError> {
     let bytes = fs::read(path).map_err(io(path))?;
     serde_json::from_slice(&bytes)
         .map_err(|e| ArchiveError::Invalid { path: path.to_path_buf(), message: e.to_string() })

@@ -156,7 +156,7 @@ impl Progress {
 
 /// Each cell's depth in the DAG: 0 without dependencies, else one more than its deepest
 /// dependency. Cells of one depth never depend on each other.
-fn levels(plan: &Plan) -> BTreeMap<&str, usize> {
+pub fn levels(plan: &Plan) -> BTreeMap<&str, usize> {
     let mut depth: BTreeMap<&str, usize> = BTreeMap::new();
     // Plans are in topological order: every dependency comes before its dependents.
     for c in &plan.cells {
@@ -167,12 +167,62 @@ fn levels(plan: &Plan) -> BTreeMap<&str, usize> {
     depth
 }
 
-enum Outcome {
+/// What became of one cell.
+pub enum Outcome {
     Ran,
+    /// Evaluated with weights an earlier cell had trained.
     Reused,
     Failed(String),
+    /// Not run: a dependency is not finished.
     Skipped(String),
     Disk(ArchiveError),
+}
+
+/// Copies into `archive` every cell of `plan` that is not finished there but is finished,
+/// with intact checksums, in one of `sources`. Returns the count per source.
+pub fn import_finished(
+    archive: &Archive,
+    plan: &Plan,
+    sources: &[PathBuf],
+) -> Result<BTreeMap<String, usize>, ArchiveError> {
+    let sources: Vec<Archive> = sources.iter().map(Archive::new).collect();
+    let mut imported: BTreeMap<String, usize> = BTreeMap::new();
+    for cell in &plan.cells {
+        if archive.cell(&cell.id).is_done() {
+            continue;
+        }
+        if let Some(src) = sources.iter().find(|a| a.cell(&cell.id).is_done() && a.finished_intact(&cell.id))
+        {
+            archive.import_cell(src, &cell.id, &cell.train_id)?;
+            *imported.entry(src.root.display().to_string()).or_default() += 1;
+        }
+    }
+    Ok(imported)
+}
+
+/// Runs the one cell `cell` of `plan` into `archive` (the Slurm worker's path: its
+/// dependencies were attempted by earlier jobs), recording a failure or a skip in its
+/// folder as a local run does.
+pub fn run_single(
+    archive: &Archive,
+    plan: &Plan,
+    registry: &Registry,
+    cell: &Cell,
+    compute: &Compute,
+) -> Outcome {
+    let suite = registry.get(plan.suite).expect("a plan's suite is registered");
+    let outcome = run_one(archive, plan, suite, cell, compute);
+    let status = match &outcome {
+        Outcome::Failed(r) => Some(("failed", r)),
+        Outcome::Skipped(r) => Some(("skipped", r)),
+        _ => None,
+    };
+    if let Some((status, reason)) = status
+        && let Err(e) = archive.cell(&cell.id).fail(status, reason)
+    {
+        return Outcome::Disk(e);
+    }
+    outcome
 }
 
 /// Runs every unfinished cell of `plan` into `opts.out`, level by level of the DAG, at most
@@ -191,18 +241,7 @@ pub fn run(
     let _lock = archive.lock()?;
     // Finished cells of other archives with the same id (same inputs, same code version):
     // copied in whole, after their checksums are checked, instead of being run again.
-    let sources: Vec<Archive> = opts.reuse.iter().map(Archive::new).collect();
-    let mut imported: BTreeMap<String, usize> = BTreeMap::new();
-    for cell in &plan.cells {
-        if archive.cell(&cell.id).is_done() {
-            continue;
-        }
-        if let Some(src) = sources.iter().find(|a| a.cell(&cell.id).is_done() && a.finished_intact(&cell.id))
-        {
-            archive.import_cell(src, &cell.id, &cell.train_id)?;
-            *imported.entry(src.root.display().to_string()).or_default() += 1;
-        }
-    }
+    let imported = import_finished(&archive, plan, &opts.reuse)?;
     for (src, n) in &imported {
         eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
     }

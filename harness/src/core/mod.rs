@@ -11,6 +11,7 @@ pub mod plan;
 pub mod provenance;
 pub mod report;
 pub mod settings;
+pub mod slurm;
 pub mod spec;
 pub mod stats;
 pub mod suite;
