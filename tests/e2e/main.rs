@@ -7,4 +7,5 @@ mod dag;
 mod fake_suite;
 mod panda;
 mod run;
+mod slurm;
 mod support;

@@ -206,7 +206,7 @@ fn panda_demo_cells_run_at_most_jobs_at_once() {
 }
 
 /// The spec as written: every method on 2 tasks at the smoke profile.
-const EVERY_METHOD: &str = "{name: x, suite: panda, profile: smoke, task_sets: [[close_door, open_box]], methods: [expert, naive, amalgamation, target, velocity], lambda: [0.5], seeds: [0]}\n";
+pub const EVERY_METHOD: &str = "{name: x, suite: panda, profile: smoke, task_sets: [[close_door, open_box]], methods: [expert, naive, amalgamation, target, velocity], lambda: [0.5], seeds: [0]}\n";
 
 /// Demos -> experts -> students -> evaluation on 2 tasks: one episode row per evaluation
 /// episode, success rates equal to their episodes' mean, the students' experts shared, and
