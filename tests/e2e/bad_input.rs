@@ -382,3 +382,21 @@ fn bad_flags_are_bad_input() {
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("not an archive"), "{}", stderr(&o));
 }
+
+/// Every sweep file the repository ships is a valid spec (a renamed profile or setting
+/// breaks none of them silently).
+#[test]
+fn every_shipped_sweep_validates() {
+    let sb = Sandbox::new();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../sweeps");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap().flatten() {
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "yaml") {
+            let o = sb.run(&["validate", p.to_str().unwrap()]);
+            assert_eq!(o.status.code(), Some(0), "{}: {}", p.display(), stderr(&o));
+            n += 1;
+        }
+    }
+    assert!(n >= 10, "{n} sweep files");
+}
