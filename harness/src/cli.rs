@@ -71,6 +71,10 @@ pub enum Command {
         /// Copy no cell from other archives.
         #[arg(long, conflicts_with = "reuse")]
         no_reuse: bool,
+        /// Run nothing: write the tables, manifest and report from the cells finished so far
+        /// (an interrupted run's results; the unfinished cells show as not run).
+        #[arg(long)]
+        tables_only: bool,
         /// Where the cells run: this machine's thread pool, or Slurm job arrays (one per
         /// dependency level) over the same archive, which must be on a shared file system.
         #[arg(long, value_enum, default_value_t = Launcher::Local)]
@@ -346,6 +350,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             profile,
             reuse,
             no_reuse,
+            tables_only,
             launcher,
             slurm: sargs,
         } => {
@@ -371,6 +376,26 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                     reuse
                 }
             };
+            if tables_only {
+                let a = Archive::new(&out);
+                let suite = registry.get(p.suite).expect("a plan's suite is registered");
+                let m = {
+                    let _lock = a.lock().map_err(Failure::archive)?;
+                    a.write_tables(&s, &p, suite).map_err(Failure::archive)?
+                };
+                eprintln!(
+                    "{}: tables of {} cells written ({} not finished)",
+                    out.display(),
+                    p.cells.len(),
+                    m.failed.len() + m.skipped.len()
+                );
+                if !no_report {
+                    let dir = default_report_dir(&out);
+                    let files = report::write(&a, &dir, registry).map_err(Failure::archive)?;
+                    eprintln!("report: {} files in {}", files.len(), dir.display());
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
             if launcher == Launcher::Slurm {
                 if sargs.max_parallel == Some(0) || sargs.cpus_per_task == 0 {
                     return Err(Failure::input("--max-parallel and --cpus-per-task must be at least 1"));

@@ -357,3 +357,22 @@ fn plan_prints_cells_and_json() {
     assert_eq!(velocity["lambda"]["value"], 0.5);
     assert!(!sb.path("results").exists(), "plan wrote something");
 }
+
+/// `run --tables-only` runs nothing: the tables and report of the finished cells, the rest
+/// listed as not run.
+#[test]
+fn tables_only_writes_what_finished_and_runs_nothing() {
+    let sb = Sandbox::new();
+    sb.write("a.yaml", &tiny_spec("t", "methods: [naive]\nseeds: [0]\n"));
+    assert!(sb.run(&["run", "a.yaml", "--out", "arch", "--no-report"]).status.success());
+    sb.write("b.yaml", &tiny_spec("t", "methods: [naive, velocity]\nlambda: [1]\nseeds: [0]\n"));
+    let o = sb.run(&["run", "b.yaml", "--out", "arch", "--tables-only"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stderr(&o).contains("tables of 4 cells written (3 not finished)"), "{}", stderr(&o));
+    assert!(!sb.path("arch/models").read_dir().map(|d| d.count() > 2).unwrap_or(false), "nothing trained");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(sb.path("arch/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["failed"].as_array().unwrap().len(), 3, "{manifest}");
+    assert!(sb.path("reports/arch/metrics.csv").is_file());
+    assert!(sb.run(&["verify", "arch"]).status.success());
+}
