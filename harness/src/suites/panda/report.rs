@@ -383,6 +383,86 @@ fn per_seed(g: &Group<'_>) -> TableData {
     TableData { caption: format!("Per training seed, {}: success rates (%).", group_title(g)), header, rows }
 }
 
+/// The episodes two rows share, paired by (task, training seed, episode seed): per task,
+/// `(a, b)` outcomes. Tasks where they share none are left out.
+pub fn paired(g: &Group<'_>, a: &Row<'_>, b: &Row<'_>) -> (Vec<String>, stats::Pairs) {
+    let mut tasks = Vec::new();
+    let mut pairs = Vec::new();
+    for (i, t) in g.tasks.iter().enumerate() {
+        let (Some(ma), Some(mb)) = (a.per_task[i].and_then(|m| m.on(t)), b.per_task[i].and_then(|m| m.on(t)))
+        else {
+            continue;
+        };
+        let mut p = Vec::new();
+        for (seed, ea) in ma {
+            let Some(eb) = mb.get(seed) else { continue };
+            let by: BTreeMap<u64, bool> = eb.iter().copied().collect();
+            p.extend(ea.iter().filter_map(|(s, x)| by.get(s).map(|y| (*x, *y))));
+        }
+        if !p.is_empty() {
+            tasks.push(t.clone());
+            pairs.push(p);
+        }
+    }
+    (tasks, pairs)
+}
+
+/// `+3.1 [-0.5, 6.8]; 1 of 8 tasks`: B - A on the task average with its paired bootstrap
+/// interval, and how many tasks differ by McNemar's exact test after Holm's correction.
+fn paired_entry(g: &Group<'_>, a: &Row<'_>, b: &Row<'_>) -> String {
+    let (tasks, pairs) = paired(g, a, b);
+    if tasks.len() != g.tasks.len() {
+        return "–".into();
+    }
+    let (d, (lo, hi)) = stats::paired_bootstrap_difference(&pairs, 0.95);
+    let p: Vec<f64> = pairs
+        .iter()
+        .map(|ps| {
+            stats::mcnemar_exact(
+                ps.iter().filter(|x| x.0 && !x.1).count(),
+                ps.iter().filter(|x| !x.0 && x.1).count(),
+            )
+        })
+        .collect();
+    let sig = stats::holm(&p).iter().filter(|&&q| q < 0.05).count();
+    format!("{:+.1} [{:+.1}, {:+.1}]; {sig} of {} tasks", 100.0 * d, 100.0 * lo, 100.0 * hi, tasks.len())
+}
+
+/// Every row against the experts' row and against the naive student, on the same episodes.
+fn paired_table(g: &Group<'_>) -> Option<TableData> {
+    let base: Vec<&Row<'_>> =
+        g.rows.iter().filter(|r| (r.method == "expert" || r.method == "naive") && r.complete()).collect();
+    if base.is_empty() || g.rows.len() < 2 {
+        return None;
+    }
+    let mut header = vec!["Method".to_string()];
+    header.extend(base.iter().map(|b| format!("B - {}", b.name)));
+    let rows = g
+        .rows
+        .iter()
+        .filter(|r| r.complete())
+        .map(|r| {
+            let mut cells = vec![r.name.clone()];
+            cells.extend(
+                base.iter().map(|b| if std::ptr::eq(*b, r) { "–".into() } else { paired_entry(g, b, r) }),
+            );
+            cells
+        })
+        .collect();
+    Some(TableData {
+        caption: format!(
+            "Paired differences, {}: each row (B) against the experts and the naive student (A) on the \
+             same evaluation episodes (task, training seed, episode seed): the task average's \
+             difference in points with its 95% paired bootstrap interval ({BOOTSTRAP_RESAMPLES} \
+             seeded resamples of episode pairs within tasks), and the tasks whose success differs by \
+             McNemar's exact test after Holm's correction (family-wise 5%).",
+            group_title(g)
+        ),
+        header,
+        rows,
+    })
+}
+
 fn lambda_label(r: &Row<'_>) -> Option<String> {
     match r.method {
         "naive" => Some("0".into()),
@@ -560,8 +640,14 @@ pub fn tables(view: &ReportView<'_>, models: &[Model]) -> Vec<ReportFile> {
     let both = |f: &dyn Fn(Style) -> Vec<TableData>| -> (String, String) {
         (markdown(&title, &f(Style::Markdown)), latex(&f(Style::Latex)))
     };
-    let (md, tex) =
-        both(&|st| groups.iter().flat_map(|g| [table1(g, &published, st), per_seed(g)]).collect());
+    let (md, tex) = both(&|st| {
+        groups
+            .iter()
+            .flat_map(|g| {
+                [Some(table1(g, &published, st)), Some(per_seed(g)), paired_table(g)].into_iter().flatten()
+            })
+            .collect()
+    });
     out.push(("success_table.md".to_string(), md.into_bytes()));
     out.push(("success_table.tex".to_string(), tex.into_bytes()));
     out.push(("success_table.csv".to_string(), csv(&groups, &published).into_bytes()));
@@ -658,6 +744,25 @@ mod tests {
         assert!(
             t.caption.contains("10 evaluation episodes") && t.caption.contains("2 training seeds (0, 1)")
         );
+    }
+
+    #[test]
+    fn paired_differences_join_the_same_episodes() {
+        let models = fixture();
+        let gs = groups(&models);
+        let g = &gs[0];
+        // Velocity 0.5 (row 2) against naive (row 1): a 18/20 vs 12/20, b 14/20 vs 6/20; the
+        // fixture's successes are the first k episodes, so every naive success is one of
+        // velocity's: b = 0 and c = 6 and 8 discordant pairs.
+        let (tasks, pairs) = paired(g, &g.rows[1], &g.rows[2]);
+        assert_eq!(tasks, ["a", "b"]);
+        assert_eq!(pairs[0].len(), 20);
+        assert_eq!(pairs[1].iter().filter(|p| !p.0 && p.1).count(), 8);
+        let e = paired_entry(g, &g.rows[1], &g.rows[2]);
+        assert!(e.starts_with("+35.0 ["), "{e}");
+        let t = paired_table(g).unwrap();
+        assert_eq!(t.header, ["Method", "B - Expert (single-task)", "B - Naive multi-task"]);
+        assert_eq!(t.rows[1][2], "–", "naive against itself");
     }
 
     #[test]
