@@ -71,8 +71,8 @@ pub enum Command {
         /// Copy no cell from other archives.
         #[arg(long, conflicts_with = "reuse")]
         no_reuse: bool,
-        /// Run nothing: write the tables, manifest and report from the cells finished so far
-        /// (an interrupted run's results; the unfinished cells show as not run).
+        /// Run nothing: write the tables, manifest and report from the cells finished so far,
+        /// here or (copied, as a run does) beside it; the unfinished cells show as not run.
         #[arg(long)]
         tables_only: bool,
         /// Where the cells run: this machine's thread pool, or Slurm job arrays (one per
@@ -379,8 +379,14 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             if tables_only {
                 let a = Archive::new(&out);
                 let suite = registry.get(p.suite).expect("a plan's suite is registered");
+                let sources =
+                    if no_reuse || !reuse.is_empty() { reuse.clone() } else { engine::default_sources(&out) };
                 let m = {
                     let _lock = a.lock().map_err(Failure::archive)?;
+                    // Copying finished cells from sibling archives is not running them.
+                    for (src, n) in engine::import_finished(&a, &p, &sources).map_err(Failure::archive)? {
+                        eprintln!("{n} finished cells copied from {src}");
+                    }
                     a.write_tables(&s, &p, suite).map_err(Failure::archive)?
                 };
                 eprintln!(

@@ -225,6 +225,13 @@ fn pct(x: f64) -> String {
     format!("{:.0}", 100.0 * x)
 }
 
+/// A rate in percent: whole when it is (100 episodes), else one decimal (1 of 200 is 0.5,
+/// not a 0 that could be the best of its column).
+fn pct_rate(x: f64) -> String {
+    let v = 100.0 * x;
+    if (v - v.round()).abs() < 1e-9 { format!("{v:.0}") } else { format!("{v:.1}") }
+}
+
 fn pct1(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
@@ -307,7 +314,7 @@ fn table1(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
                 Some((k, n)) => {
                     let (lo, hi) = stats::wilson(k, n, 0.95);
                     let p = k as f64 / n.max(1) as f64;
-                    entry(style, pct(p), (pct(lo), pct(hi)), best[i] == Some(p))
+                    entry(style, pct_rate(p), (pct(lo), pct(hi)), best[i] == Some(p))
                 }
             });
         }
@@ -367,7 +374,7 @@ fn per_seed(g: &Group<'_>) -> TableData {
                     Some(eps) => {
                         let p = eps.iter().filter(|e| e.1).count() as f64 / eps.len().max(1) as f64;
                         rates.push(p);
-                        cells.push(pct(p));
+                        cells.push(pct_rate(p));
                     }
                     None => cells.push("–".into()),
                 }
