@@ -86,6 +86,8 @@ impl Figure for Bars {
                     String::new()
                 }
             })
+            .light_line_style(WHITE.mix(0.0))
+            .y_label_formatter(&|y| format!("{y:.0}"))
             .y_desc("success (%)")
             .label_style((FONT, 14))
             .axis_desc_style((FONT, 16))
@@ -180,6 +182,7 @@ impl Figure for Lines {
                 ticks.iter().find(|(t, _)| (t - x).abs() < 1e-6).map(|t| t.1.clone()).unwrap_or_default()
             })
             .light_line_style(WHITE.mix(0.0))
+            .y_label_formatter(&|y| format!("{y:.0}"))
             .y_desc("average success over tasks (%)")
             .x_desc(&self.x_desc)
             .label_style((FONT, 14))
