@@ -284,6 +284,7 @@ impl Figure for Curves {
             c.configure_mesh()
                 .x_labels(5)
                 .y_labels(5)
+                .light_line_style(WHITE.mix(0.0))
                 .x_desc("step")
                 .y_desc("loss")
                 .label_style((FONT, 12))
