@@ -196,23 +196,21 @@ pub fn finished_states(jobs: &JobLog) -> BTreeMap<String, TaskState> {
     }
     // Without accounting, sacct answers nothing (and may still exit 0): ask the controller.
     if by_task.is_empty() {
-        {
-            for id in &ids {
-                let Ok(o) = Command::new("scontrol").args(["-o", "show", "job", id]).output() else {
+        for id in &ids {
+            let Ok(o) = Command::new("scontrol").args(["-o", "show", "job", id]).output() else {
+                continue;
+            };
+            for line in String::from_utf8_lossy(&o.stdout).lines() {
+                let kv: BTreeMap<&str, &str> =
+                    line.split_whitespace().filter_map(|w| w.split_once('=')).collect();
+                let (Some(j), Some(i)) =
+                    (kv.get("ArrayJobId"), kv.get("ArrayTaskId").and_then(|i| i.parse().ok()))
+                else {
                     continue;
                 };
-                for line in String::from_utf8_lossy(&o.stdout).lines() {
-                    let kv: BTreeMap<&str, &str> =
-                        line.split_whitespace().filter_map(|w| w.split_once('=')).collect();
-                    let (Some(j), Some(i)) =
-                        (kv.get("ArrayJobId"), kv.get("ArrayTaskId").and_then(|i| i.parse().ok()))
-                    else {
-                        continue;
-                    };
-                    let state = kv.get("JobState").unwrap_or(&"UNKNOWN").to_string();
-                    let reason = kv.get("Reason").unwrap_or(&"").to_string();
-                    by_task.insert((j.to_string(), i), (state, reason));
-                }
+                let state = kv.get("JobState").unwrap_or(&"UNKNOWN").to_string();
+                let reason = kv.get("Reason").unwrap_or(&"").to_string();
+                by_task.insert((j.to_string(), i), (state, reason));
             }
         }
     }
@@ -232,6 +230,16 @@ pub fn finished_states(jobs: &JobLog) -> BTreeMap<String, TaskState> {
         }
     }
     out
+}
+
+/// Submits with `sbatch --parsable ARGS`; the job id it prints.
+fn sbatch(args: &[String]) -> Result<String, SlurmError> {
+    let out = run(Command::new("sbatch").args(args))?;
+    let id = out.trim().split(';').next().unwrap_or_default().to_string();
+    if id.is_empty() {
+        return Err(SlurmError::Slurm("sbatch printed no job id".into()));
+    }
+    Ok(id)
 }
 
 fn script(path: &Path, body: &str) -> Result<(), ArchiveError> {
@@ -309,6 +317,7 @@ pub fn submit(
         .canonicalize()
         .map_err(|source| ArchiveError::Io { path: archive.root.clone(), source })?;
     let n = log.jobs.len();
+    let logs = sdir.canonicalize().unwrap_or(sdir.clone()).join("logs");
     let mut base = vec!["--parsable".to_string(), format!("--cpus-per-task={}", sub.cpus_per_task)];
     if let Some(p) = &opts.partition {
         base.push(format!("--partition={p}"));
@@ -348,19 +357,12 @@ pub fn submit(
         args.push(format!("--job-name=fd-{}-l{level}", spec.name));
         let throttle = opts.max_parallel.map(|m| format!("%{m}")).unwrap_or_default();
         args.push(format!("--array=0-{}{throttle}", cells.len() - 1));
-        args.push(format!(
-            "--output={}/logs/%A_%a.out",
-            sdir.canonicalize().unwrap_or(sdir.clone()).display()
-        ));
+        args.push(format!("--output={}/%A_%a.out", logs.display()));
         if !after.is_empty() {
             args.push(format!("--dependency=afterany:{}", after.join(":")));
         }
         args.push(sh.display().to_string());
-        let id =
-            run(Command::new("sbatch").args(&args))?.trim().split(';').next().unwrap_or_default().to_string();
-        if id.is_empty() {
-            return Err(SlurmError::Slurm("sbatch printed no job id".into()));
-        }
+        let id = sbatch(&args)?;
         log.jobs.push(JobRecord {
             job_id: id.clone(),
             kind: "array".into(),
@@ -388,14 +390,10 @@ pub fn submit(
     let mut args = base;
     args.retain(|a| !a.starts_with("--cpus-per-task"));
     args.push(format!("--job-name=fd-{}-finalize", spec.name));
-    args.push(format!(
-        "--output={}/logs/finalize-%j.out",
-        sdir.canonicalize().unwrap_or(sdir.clone()).display()
-    ));
+    args.push(format!("--output={}/finalize-%j.out", logs.display()));
     args.push(format!("--dependency=afterany:{}", after.join(":")));
     args.push(sh.display().to_string());
-    let id =
-        run(Command::new("sbatch").args(&args))?.trim().split(';').next().unwrap_or_default().to_string();
+    let id = sbatch(&args)?;
     log.jobs.push(JobRecord {
         job_id: id.clone(),
         kind: "finalize".into(),

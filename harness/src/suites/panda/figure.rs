@@ -47,6 +47,38 @@ fn colour(method: &str, rank: usize) -> RGBColor {
 
 const FONT: &str = "sans-serif";
 
+type Chart<'a, DB, Y> = ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, Y>>;
+
+/// The series legend every figure here uses: top right, boxed, `size` px text.
+fn legend<'a, DB: DrawingBackend + 'a, Y: Ranged>(c: &mut Chart<'a, DB, Y>, size: u32) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    c.configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font((FONT, size))
+        .draw()
+        .map_err(e)
+}
+
+/// A vertical interval bar at `x` from `lo` to `hi`.
+fn interval<'a, DB: DrawingBackend + 'a>(
+    c: &mut Chart<'a, DB, plotters::coord::types::RangedCoordf64>,
+    x: f64,
+    lo: f64,
+    hi: f64,
+    col: RGBColor,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    c.draw_series(std::iter::once(PathElement::new(vec![(x, lo), (x, hi)], col.stroke_width(1))))
+        .map(|_| ())
+        .map_err(e)
+}
+
 /// Grouped bars: categories on x, one bar per series, each with its interval.
 struct Bars {
     title: String,
@@ -106,21 +138,10 @@ impl Figure for Bars {
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], col.filled()));
             for (i, v) in vals.iter().enumerate() {
                 let Some((_, lo, hi)) = *v else { continue };
-                let xm = x0(i) + w * 0.45;
-                c.draw_series(std::iter::once(PathElement::new(
-                    vec![(xm, 100.0 * lo), (xm, 100.0 * hi)],
-                    BLACK.stroke_width(1),
-                )))
-                .map_err(e)?;
+                interval(&mut c, x0(i) + w * 0.45, 100.0 * lo, 100.0 * hi, BLACK)?;
             }
         }
-        c.configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font((FONT, 14))
-            .draw()
-            .map_err(e)?;
+        legend(&mut c, 14)?;
         root.present().map_err(e)
     }
 }
@@ -228,21 +249,11 @@ impl Figure for Lines {
             }
             if l.stars || l.dashed {
                 for p in &l.points {
-                    c.draw_series(std::iter::once(PathElement::new(
-                        vec![(p.0, p.2), (p.0, p.3)],
-                        col.stroke_width(1),
-                    )))
-                    .map_err(e)?;
+                    interval(&mut c, p.0, p.2, p.3, col)?;
                 }
             }
         }
-        c.configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font((FONT, 14))
-            .draw()
-            .map_err(e)?;
+        legend(&mut c, 14)?;
         root.present().map_err(e)
     }
 }
@@ -303,13 +314,7 @@ impl Figure for Curves {
                 .map_err(e)?
                 .label("validation")
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], orange.stroke_width(2)));
-            c.configure_series_labels()
-                .position(SeriesLabelPosition::UpperRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font((FONT, 12))
-                .draw()
-                .map_err(e)?;
+            legend(&mut c, 12)?;
         }
         root.present().map_err(e)
     }

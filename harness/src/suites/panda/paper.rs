@@ -43,17 +43,11 @@ pub fn published() -> Vec<Published> {
         .collect()
 }
 
-/// The paper's 8 tasks in Table I's column order.
-pub const TABLE1_TASKS: [&str; 8] = [
-    "unplug_charger",
-    "close_door",
-    "open_box",
-    "open_fridge",
-    "take_frame_off_hanger",
-    "open_oven",
-    "put_books_on_bookshelf",
-    "take_shoes_out_of_box",
-];
+/// The paper's 8 tasks in Table I's column order: the suite's first 8 (its task list is in
+/// the paper's order; `tasks/tests/suite.rs` holds it to that).
+pub fn table1_tasks() -> Vec<&'static str> {
+    tasks::suite::TASKS[..8].iter().map(|t| t.name()).collect()
+}
 
 /// The published rate of `method` (with `lambda` for velocity) on `task` (or `average`) of
 /// the paper's 8-task set, from Table I, else Table II.
@@ -99,7 +93,7 @@ mod tests {
             let line = TABLES_TEX.lines().find(|l| l.trim_start().starts_with(prefix)).expect(prefix);
             let nums = numbers(line);
             assert_eq!(nums.len(), 9, "{line}");
-            for (task, want) in TABLE1_TASKS.iter().copied().chain(["average"]).zip(&nums) {
+            for (task, want) in table1_tasks().into_iter().chain(["average"]).zip(&nums) {
                 let got = all
                     .iter()
                     .find(|p| p.table == "table1" && p.method == method && p.task == task)

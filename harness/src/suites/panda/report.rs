@@ -17,7 +17,7 @@ use std::collections::BTreeMap;
 
 use polars::prelude::DataType;
 
-use super::paper::{self, Published, TABLE1_TASKS};
+use super::paper::{self, Published, table1_tasks};
 use crate::core::archive::ArchiveError;
 use crate::core::plan::MethodName;
 use crate::core::report::frame::{self, ModelKey};
@@ -183,9 +183,10 @@ pub fn groups(models: &[Model]) -> Vec<Group<'_>> {
     keys.into_iter()
         .map(|(set, variant)| {
             let mut tasks: Vec<String> = set.split(',').map(str::to_string).collect();
-            let paper = tasks.len() == 8 && TABLE1_TASKS.iter().all(|t| tasks.iter().any(|x| x == t));
+            let paper8 = table1_tasks();
+            let paper = tasks.len() == 8 && paper8.iter().all(|t| tasks.iter().any(|x| x == t));
             if paper {
-                tasks = TABLE1_TASKS.iter().map(|t| t.to_string()).collect();
+                tasks = paper8.iter().map(|t| t.to_string()).collect();
             }
             let expert_of = |t: &str| {
                 let mut c = models.iter().filter(|m| m.is(MethodName::Expert) && m.key.task_set == t);
@@ -785,10 +786,10 @@ mod tests {
 
     #[test]
     fn paper_rows_follow_the_papers_task_set() {
-        let tasks: Vec<(&str, u64, usize)> = TABLE1_TASKS.iter().map(|t| (*t, 0u64, 5usize)).collect();
-        let set = TABLE1_TASKS.join(",");
+        let tasks: Vec<(&str, u64, usize)> = table1_tasks().into_iter().map(|t| (t, 0u64, 5usize)).collect();
+        let set = table1_tasks().join(",");
         let mut models: Vec<Model> =
-            TABLE1_TASKS.iter().map(|t| model("expert", t, None, &[(*t, 0, 5)])).collect();
+            table1_tasks().into_iter().map(|t| model("expert", t, None, &[(t, 0, 5)])).collect();
         models.push(model("naive", &set, None, &tasks));
         let published = paper::published();
         let gs = groups(&models);
