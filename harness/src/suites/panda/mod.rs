@@ -50,6 +50,7 @@ const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "demo_seed", kind: Kind::Count { min: 0 }, scope: Scope::Data, smoke: I(0), default: I(0), doc: "panda: seed of the demo episodes (attempt i is episode_seed(seed, i))" },
     SettingDef { name: "cloud_points", kind: Kind::CountIn { min: 1, max: 65_536 }, scope: Scope::Data, smoke: I(512), default: I(4096), doc: "panda: points per observation cloud (PFP: 4096)" },
     SettingDef { name: "camera_resolution", kind: Kind::CountIn { min: 8, max: 1024 }, scope: Scope::Data, smoke: I(48), default: I(128), doc: "panda: pixels per side of each of the five cameras (PFP: 128)" },
+    SettingDef { name: "crop_floor", kind: Kind::Number { min: -0.05, max: 0.5, min_open: false, max_open: false }, scope: Scope::Data, smoke: F(0.005), default: F(-0.05), doc: "panda: lowest z (m) of the cloud's workspace box, the table top at 0 (PFP: -0.05, the table top kept; above 0 the table is cropped out)" },
     SettingDef { name: "pointnet_width", kind: count(1, 4096), scope: Scope::Shared, smoke: I(8), default: I(64), doc: "panda: PointNet's first 1x1 conv width c (its convs: c, 2c, pointnet_out; PFP: 64)" },
     SettingDef { name: "pointnet_out", kind: count(1, 8192), scope: Scope::Shared, smoke: I(32), default: I(1024), doc: "panda: PointNet's last conv width, max-pooled (PFP: 1024)" },
     SettingDef { name: "feature_dim", kind: count(1, 8192), scope: Scope::Shared, smoke: I(16), default: I(256), doc: "panda: cloud feature F after Mish-Linear 2F, Mish-Linear F (PFP: 256)" },
@@ -60,6 +61,7 @@ const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "horizon", kind: count(4, 256), scope: Scope::Shared, smoke: I(32), default: I(32), doc: "panda: predicted poses, a multiple of 4 (PFP: 32)" },
     SettingDef { name: "stride", kind: count(1, 32), scope: Scope::Shared, smoke: I(3), default: I(3), doc: "panda: demo steps between observations and between poses; each pose is reached in this many control steps (PFP: 3)" },
     SettingDef { name: "epochs", kind: Kind::Count { min: 0 }, scope: Scope::Shared, smoke: I(0), default: I(0), doc: "panda: when > 0, steps = epochs x windows / batch_size (PFP: 1500)" },
+    SettingDef { name: "xyz_scale", kind: Kind::Number { min: 0.01, max: 100.0, min_open: false, max_open: false }, scope: Scope::Shared, smoke: F(4.0), default: F(1.0), doc: "panda: xyz of clouds, proprioception and poses, centred, are multiplied by this before the net (PFP: 1)" },
     SettingDef { name: "student_scale", kind: count(1, 16), scope: STUDENTS, smoke: I(1), default: I(1), doc: "panda: students' U-Net is this many times wider (the paper's larger student at K = 16)" },
     SettingDef { name: "eval_episodes", kind: count(1, 100_000), scope: EVAL, smoke: I(2), default: I(100), doc: "panda: evaluation episodes per model and task (paper: 100)" },
     SettingDef { name: "eval_seed", kind: Kind::Count { min: 0 }, scope: EVAL, smoke: I(0), default: I(0), doc: "panda: evaluation seed stream (episode i is eval_seed(seed, i))" },
@@ -74,10 +76,10 @@ const PROFILES: &[Profile] = &[
         ("epochs", I(1500)), ("batch_size", I(128)), ("lr", F(3e-5)), ("beta1", F(0.95)), ("warmup_steps", I(5000)),
         ("ema_decay", F(0.9999)), ("ema_power", F(0.75)), ("sample_steps", I(50)),
     ]},
-    Profile { name: "cpu", smoke: false, doc: "sized for a 2-core CPU: 256 points, 64 px, PointNet 32-64-128, feature 64, U-Net [32, 64, 128], batch 32", set: &[
-        ("cloud_points", I(256)), ("camera_resolution", I(64)),
+    Profile { name: "cpu", smoke: false, doc: "sized for a 2-core CPU: 256 points above the table top, 64 px, PointNet 32-64-128, feature 64, U-Net [32, 64, 128], batch 32, lr 1e-3, xyz scaled by 4", set: &[
+        ("cloud_points", I(256)), ("camera_resolution", I(64)), ("crop_floor", F(0.005)), ("xyz_scale", F(4.0)),
         ("pointnet_width", I(32)), ("pointnet_out", I(128)), ("feature_dim", I(64)), ("unet_width", I(32)), ("time_dim", I(64)),
-        ("steps", I(3000)), ("batch_size", I(32)), ("lr", F(3e-4)), ("beta1", F(0.95)), ("warmup_steps", I(200)),
+        ("steps", I(3000)), ("batch_size", I(32)), ("lr", F(1e-3)), ("beta1", F(0.95)), ("warmup_steps", I(200)),
         ("ema_decay", F(0.999)), ("ema_power", F(0.75)), ("sample_steps", I(4)), ("ka_hidden", I(64)),
     ]},
     Profile { name: "smoke", smoke: true, doc: "the whole chain in seconds: 5 demos, 512 points from 48 px, a tiny net, 30 steps, 2 episodes", set: &[
@@ -91,12 +93,20 @@ pub fn demo_config(s: &Settings) -> DemoConfig {
         n: s.count("demos"),
         validation: s.count("validation_demos"),
         seed: s.count("demo_seed") as u64,
-        cloud: CloudConfig {
-            points: s.count("cloud_points"),
-            resolution: s.count("camera_resolution"),
-            ..Default::default()
-        },
+        cloud: cloud_config(s),
     }
+}
+
+/// The observation clouds of a cell's settings (demos and evaluation alike): points,
+/// camera resolution and the workspace floor; PFP's crop and voxel otherwise.
+pub fn cloud_config(s: &Settings) -> CloudConfig {
+    let mut c = CloudConfig {
+        points: s.count("cloud_points"),
+        resolution: s.count("camera_resolution"),
+        ..Default::default()
+    };
+    c.crop_min[2] = s.number("crop_floor");
+    c
 }
 
 /// A digest of what a task is: its scene at a fixed base pose (geometry, joints), its

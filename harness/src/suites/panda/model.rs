@@ -7,8 +7,8 @@
 //! `c + (i + 1) stride` (clamped at the end: the last frame repeated). A target pose is the
 //! action the expert commanded at that step (PFP predicts its robot state; here the
 //! commanded pose, which the evaluator's execution rule then replays step for step). xyz of
-//! clouds, proprioception and poses are centred on [`CENTER`] and the gripper shifted by
-//! -0.5 (PFP's normalisation, not scaled).
+//! clouds, proprioception and poses are centred on [`CENTER`], multiplied by `xyz_scale`
+//! (PFP: 1, not scaled), and the gripper shifted by -0.5 ([`Frame`]).
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -17,7 +17,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use tasks::sim::{Action, CloudConfig};
+use tasks::sim::Action;
 use tasks::suite::eval::{EvalConfig, evaluate};
 use tasks::suite::obs::Observation;
 use tasks::suite::policy::{Policy, Query, proprio_pose};
@@ -82,32 +82,63 @@ pub fn net_config(s: &Settings, student: bool, extra_cond: usize) -> PfpConfig {
     }
 }
 
-fn center_xyz(v: &mut [f32]) {
-    for p in v.chunks_exact_mut(3) {
-        for (x, c) in p.iter_mut().zip(CENTER) {
-            *x -= c;
+/// How world coordinates become the net's: xyz centred on [`CENTER`] and multiplied by
+/// `xyz_scale` (clouds, proprioception and poses alike; PFP: 1), the gripper shifted by -0.5.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Frame {
+    pub xyz_scale: f32,
+}
+
+impl Default for Frame {
+    /// PFP's: centred, not scaled.
+    fn default() -> Self {
+        Frame { xyz_scale: 1.0 }
+    }
+}
+
+impl Frame {
+    pub fn of(s: &Settings) -> Self {
+        Frame { xyz_scale: s.number("xyz_scale") as f32 }
+    }
+
+    fn xyz(&self, v: &mut [f32]) {
+        for p in v.chunks_exact_mut(3) {
+            for (x, c) in p.iter_mut().zip(CENTER) {
+                *x = (*x - c) * self.xyz_scale;
+            }
         }
     }
-}
 
-/// A proprioception or pose vector, normalised.
-pub fn normalize_pose(p: &[f32; 10]) -> [f32; 10] {
-    let mut v = *p;
-    center_xyz(&mut v[..3]);
-    v[9] -= 0.5;
-    v
-}
-
-/// One observation row: per step the centred cloud, then the normalised proprioception.
-pub fn obs_row<'a>(steps: impl Iterator<Item = (&'a [f32], &'a [f32; 10])>) -> Vec<f32> {
-    let mut row = Vec::new();
-    for (cloud, proprio) in steps {
-        let start = row.len();
-        row.extend_from_slice(cloud);
-        center_xyz(&mut row[start..]);
-        row.extend_from_slice(&normalize_pose(proprio));
+    /// A proprioception or pose vector, normalised.
+    pub fn pose(&self, p: &[f32; 10]) -> [f32; 10] {
+        let mut v = *p;
+        self.xyz(&mut v[..3]);
+        v[9] -= 0.5;
+        v
     }
-    row
+
+    /// A normalised pose back in the world frame.
+    pub fn world(&self, p: &[f32]) -> Vec<f64> {
+        let mut v: Vec<f64> = p.iter().map(|&x| x as f64).collect();
+        for (x, c) in v.iter_mut().zip(CENTER) {
+            *x = *x / self.xyz_scale as f64 + c as f64;
+        }
+        v[9] += 0.5;
+        v
+    }
+
+    /// One observation row: per step the normalised cloud, then the normalised
+    /// proprioception.
+    pub fn obs_row<'a>(&self, steps: impl Iterator<Item = (&'a [f32], &'a [f32; 10])>) -> Vec<f32> {
+        let mut row = Vec::new();
+        for (cloud, proprio) in steps {
+            let start = row.len();
+            row.extend_from_slice(cloud);
+            self.xyz(&mut row[start..]);
+            row.extend_from_slice(&self.pose(proprio));
+        }
+        row
+    }
 }
 
 /// The shape of a window.
@@ -136,12 +167,19 @@ impl WindowShape {
 }
 
 /// Adds every window of `demo` to `set` as task `task` with `task_id`.
-pub fn add_windows(set: &mut TrainSet, task: usize, demo: &DemoRows, shape: WindowShape, task_id: &[f32]) {
+pub fn add_windows(
+    set: &mut TrainSet,
+    task: usize,
+    demo: &DemoRows,
+    shape: WindowShape,
+    frame: Frame,
+    task_id: &[f32],
+) {
     let len = demo.action.len();
     for c in 0..len.saturating_sub(1) {
         let (obs, pred) = shape.frames(c, len);
-        let row = obs_row(obs.iter().map(|&f| (demo.cloud[f].as_slice(), &demo.proprio[f])));
-        let target: Vec<f32> = pred.iter().flat_map(|&f| normalize_pose(&demo.action[f])).collect();
+        let row = frame.obs_row(obs.iter().map(|&f| (demo.cloud[f].as_slice(), &demo.proprio[f])));
+        let target: Vec<f32> = pred.iter().flat_map(|&f| frame.pose(&demo.action[f])).collect();
         let r = set.add_obs(&row);
         set.push_ref(task, &target, r, task_id);
     }
@@ -174,6 +212,8 @@ pub struct Learned<'a> {
     pub task_id: Vec<f32>,
     pub device: Device,
     pub name: String,
+    /// The coordinates the net was trained in (PFP's by default; [`Learned::in_frame`]).
+    pub frame: Frame,
     seeds: Vec<u64>,
 }
 
@@ -185,7 +225,12 @@ impl<'a> Learned<'a> {
         device: Device,
         name: String,
     ) -> Self {
-        Learned { net, sampler, task_id, device, name, seeds: Vec::new() }
+        Learned { net, sampler, task_id, device, name, frame: Frame::default(), seeds: Vec::new() }
+    }
+
+    /// The same policy for a net trained in `frame`.
+    pub fn in_frame(self, frame: Frame) -> Self {
+        Learned { frame, ..self }
     }
 }
 
@@ -222,7 +267,7 @@ impl Policy for Learned<'_> {
             let h: &[Observation] = q.history;
             let start = h.len().saturating_sub(cfg.obs_steps);
             let steps = &h[start..];
-            rows.extend(obs_row(steps.iter().map(|o| (flatten(&o.cloud), &o.proprio))));
+            rows.extend(self.frame.obs_row(steps.iter().map(|o| (flatten(&o.cloud), &o.proprio))));
             let mut rng = query_rng(self.seeds[q.slot], q.step);
             x0.extend((0..d).map(|_| rng.sample::<f32, _>(StandardNormal)));
         }
@@ -241,14 +286,7 @@ impl Policy for Learned<'_> {
                 let here = proprio_pose(&q.history[q.history.len() - 1].proprio);
                 out.last[i * d..(i + 1) * d]
                     .chunks_exact(A)
-                    .map(|p| {
-                        let mut v: Vec<f64> = p.iter().map(|&x| x as f64).collect();
-                        for (x, c) in v.iter_mut().zip(CENTER) {
-                            *x += c as f64;
-                        }
-                        v[9] += 0.5;
-                        Action::from_slice(&v, &here)
-                    })
+                    .map(|p| Action::from_slice(&self.frame.world(p), &here))
                     .collect()
             })
             .collect()
@@ -266,11 +304,7 @@ pub fn eval_config(s: &Settings) -> EvalConfig {
         obs_horizon: s.count("obs_steps"),
         action_horizon: s.count("action_horizon"),
         pose_steps: s.count("stride"),
-        cloud: CloudConfig {
-            points: s.count("cloud_points"),
-            resolution: s.count("camera_resolution"),
-            ..Default::default()
-        },
+        cloud: super::cloud_config(s),
         record: false,
     }
 }
@@ -288,7 +322,7 @@ pub fn evaluate_on(
     let seed = s.count("eval_seed") as u64;
     let episodes: Vec<(u64, u64)> =
         (0..s.count("eval_episodes") as u64).map(|i| (i, suite::eval_seed(seed, i))).collect();
-    let mut policy = Learned::new(net, s.sampler(), task_id, device.clone(), name);
+    let mut policy = Learned::new(net, s.sampler(), task_id, device.clone(), name).in_frame(Frame::of(s));
     let runs = evaluate(task, &episodes, &mut policy, &eval_config(s))
         .map_err(|e| CellError::Other(e.to_string()))?;
     Ok(runs.into_iter().map(|r| r.record).collect())
@@ -456,6 +490,7 @@ fn train_model(
     let ad = cx.compute.autodiff();
     let seed = cell.seed.ok_or_else(|| CellError::Other("a panda model needs a training seed".into()))?;
     let shape = WindowShape::of(s);
+    let frame = Frame::of(s);
     let demos = demos_of(cx)?;
     let k = cell.tasks.len();
     let (mut data, mut val) = (
@@ -473,7 +508,7 @@ fn train_model(
                     cfg.points
                 )));
             }
-            add_windows(if d.validation { &mut val } else { &mut data }, i, d, shape, &id);
+            add_windows(if d.validation { &mut val } else { &mut data }, i, d, shape, frame, &id);
         }
     }
     log.push(format!("{} training windows, {} validation windows", data.len(), val.len()));
@@ -638,6 +673,7 @@ pub fn step_cost(
 mod tests {
     use super::*;
     use crate::learn::pfp::tests::tiny;
+    use tasks::sim::CloudConfig;
     use crate::learn::sampler::{Solver, TimeGrid};
     use rand::SeedableRng;
 
@@ -658,7 +694,7 @@ mod tests {
             cloud: vec![vec![0.5, 0.0, 0.2]; 6],
         };
         let mut set = TrainSet::new(40, 2 * (3 + 10), 0);
-        add_windows(&mut set, 0, &demo, w, &[]);
+        add_windows(&mut set, 0, &demo, w, Frame::default(), &[]);
         assert_eq!(set.len(), 5);
         // Centred: the cloud's point at CENTER is 0; the gripper shifted by -0.5.
         assert!(set.obs_row(0)[..3].iter().all(|&x| x.abs() < 1e-6));
@@ -670,6 +706,34 @@ mod tests {
 
     /// The learned policy gives the same trajectories in one lock-step batch as one episode at
     /// a time: each query's noise is its episode's, and the net's rows do not mix.
+    #[test]
+    fn frame_scales_every_xyz_alike_and_inverts() {
+        let f = Frame { xyz_scale: 4.0 };
+        let pose = [0.6, -0.1, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0];
+        let n = f.pose(&pose);
+        assert!((n[0] - 0.4).abs() < 1e-6 && (n[1] + 0.4).abs() < 1e-6 && (n[2] - 0.4).abs() < 1e-6);
+        assert_eq!(&n[3..9], &pose[3..9], "rotation columns are not scaled");
+        assert_eq!(n[9], 0.5);
+        let back = f.world(&n);
+        for (b, p) in back.iter().zip(pose) {
+            assert!((b - p as f64).abs() < 1e-6, "{back:?} vs {pose:?}");
+        }
+        // A cloud point at the pose's position lands where the pose does.
+        let cloud = [0.6f32, -0.1, 0.3];
+        let row = f.obs_row(std::iter::once((&cloud[..], &pose)));
+        assert_eq!(&row[..3], &n[..3]);
+        assert_eq!(&row[3..], &n[..]);
+    }
+
+    #[test]
+    fn demos_and_evaluation_see_the_same_clouds() {
+        for p in ["cpu", "paper", "smoke"] {
+            let s = profile_settings(p).unwrap();
+            assert_eq!(eval_config(&s).cloud, super::super::demo_config(&s).cloud, "profile {p}");
+            assert_eq!(eval_config(&s).cloud.crop_min[2], s.number("crop_floor"));
+        }
+    }
+
     #[test]
     fn learned_policy_lock_step_equals_one_at_a_time() {
         let dev = Device::flex();
