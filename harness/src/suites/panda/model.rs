@@ -673,9 +673,9 @@ pub fn step_cost(
 mod tests {
     use super::*;
     use crate::learn::pfp::tests::tiny;
-    use tasks::sim::CloudConfig;
     use crate::learn::sampler::{Solver, TimeGrid};
     use rand::SeedableRng;
+    use tasks::sim::CloudConfig;
 
     #[test]
     fn windows_follow_pfp_padding() {
@@ -704,8 +704,6 @@ mod tests {
         assert!((set.action[9] - 2.5).abs() < 1e-6);
     }
 
-    /// The learned policy gives the same trajectories in one lock-step batch as one episode at
-    /// a time: each query's noise is its episode's, and the net's rows do not mix.
     #[test]
     fn frame_scales_every_xyz_alike_and_inverts() {
         let f = Frame { xyz_scale: 4.0 };
@@ -734,6 +732,8 @@ mod tests {
         }
     }
 
+    /// The learned policy gives the same trajectories in one lock-step batch as one episode at
+    /// a time: each query's noise is its episode's, and the net's rows do not mix.
     #[test]
     fn learned_policy_lock_step_equals_one_at_a_time() {
         let dev = Device::flex();
