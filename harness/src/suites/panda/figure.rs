@@ -231,18 +231,28 @@ impl Figure for Lines {
             } else {
                 c.draw_series(LineSeries::new(pts.clone(), col.stroke_width(2))).map_err(e)?
             };
-            let published = l.published;
-            let stars = l.stars;
+            // Each legend swatch is drawn as its series is: a star, a hollow circle (the
+            // published values), two dashes or a solid line. Every arm is one element type
+            // (a filled polygon and a stroked path, either possibly empty).
+            let (published, stars, dashed) = (l.published, l.stars, l.dashed);
             anno.label(l.name.as_str()).legend(move |(x, y)| {
-                if stars {
-                    EmptyElement::at((x + 8, y)) + Polygon::new(star(7.0), col.filled())
+                let bar = |a: i32, b: i32| vec![(a, -2), (b, -2), (b, 2), (a, 2)];
+                let (at, fill, path): (_, _, Vec<(i32, i32)>) = if stars {
+                    ((x + 8, y), star(7.0), vec![])
                 } else if published {
-                    EmptyElement::at((x + 8, y))
-                        + Polygon::new(vec![(-5, -5), (5, -5), (5, 5), (-5, 5)], col.filled())
+                    let ring = (0..=16).map(|i| {
+                        let a = std::f64::consts::TAU * i as f64 / 16.0;
+                        ((5.0 * a.cos()).round() as i32, (5.0 * a.sin()).round() as i32)
+                    });
+                    ((x + 8, y), vec![], ring.collect())
+                } else if dashed {
+                    ((x, y), bar(0, 7), vec![(11, 0), (18, 0)])
                 } else {
-                    EmptyElement::at((x, y))
-                        + Polygon::new(vec![(0, -2), (18, -2), (18, 2), (0, 2)], col.filled())
-                }
+                    ((x, y), bar(0, 18), vec![])
+                };
+                EmptyElement::at(at)
+                    + Polygon::new(fill, col.filled())
+                    + PathElement::new(path, col.stroke_width(if dashed { 4 } else { 2 }))
             });
             if !l.stars && !l.published && !l.dashed {
                 c.draw_series(pts.iter().map(|&p| Circle::new(p, 4, col.filled()))).map_err(e)?;
