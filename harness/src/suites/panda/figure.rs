@@ -402,6 +402,18 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
         dashed: false,
         published: false,
     }];
+    // A schedule λ(t) has no place on the λ axis: it is a level across it, as the
+    // experts' average is, in its own colour.
+    for (i, (name, _, a)) in cols.iter().filter(|c| c.1.is_none()).enumerate() {
+        lines.push(Line {
+            name: format!("velocity, λ(t) = {name}"),
+            colour: colour("velocity", i + 1),
+            points: vec![pts(a, -0.2), pts(a, 4.2)],
+            stars: false,
+            dashed: true,
+            published: false,
+        });
+    }
     if let Some(x) = experts {
         lines.push(Line {
             name: "single-task experts' average".into(),
