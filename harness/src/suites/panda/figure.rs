@@ -49,18 +49,109 @@ const FONT: &str = "sans-serif";
 
 type Chart<'a, DB, Y> = ChartContext<'a, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, Y>>;
 
-/// The series legend every figure here uses: top right, boxed, `size` px text.
-fn legend<'a, DB: DrawingBackend + 'a, Y: Ranged>(c: &mut Chart<'a, DB, Y>, size: u32) -> Result<(), String>
+/// A pixel rectangle of something a figure drew (corners in either order).
+type Ink = [(i32, i32); 2];
+
+/// The series legend every figure here uses: boxed, `size` px text for `labels` (the
+/// series' labels, in order), in the first corner (upper right, upper left, lower right,
+/// lower left) whose box covers none of `ink`; where every corner covers some, the one
+/// that covers the fewest.
+fn legend<'a, DB: DrawingBackend + 'a, Y: Ranged>(
+    c: &mut Chart<'a, DB, Y>,
+    size: u32,
+    labels: &[&str],
+    ink: &[Ink],
+) -> Result<(), String>
 where
     DB::ErrorType: 'static,
 {
+    let area = c.plotting_area();
+    let (ax, ay) = area.get_base_pixel();
+    let (aw, ah) = area.dim_in_pixel();
+    let style = TextStyle::from((FONT, size).into_font());
+    let (mut tw, mut th) = (0u32, size);
+    for l in labels {
+        let (w, h) = area.estimate_text_size(l, &style).map_err(e)?;
+        (tw, th) = (tw.max(w), th.max(h));
+    }
+    // plotters' own layout: 30 px of swatch, a 10 px margin all round, lines 1.25 high.
+    let w = tw as i32 + 30 + 20;
+    let h = ((labels.len().max(1) - 1) as f64 * 1.25 * th as f64) as i32 + th as i32 + 20;
+    let position = match corner((ax, ay), (aw as i32, ah as i32), (w, h), ink) {
+        Corner::UpperRight => SeriesLabelPosition::UpperRight,
+        Corner::UpperLeft => SeriesLabelPosition::UpperLeft,
+        Corner::LowerRight => SeriesLabelPosition::LowerRight,
+        Corner::LowerLeft => SeriesLabelPosition::LowerLeft,
+    };
     c.configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
+        .position(position)
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font((FONT, size))
         .draw()
         .map_err(e)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Corner {
+    UpperRight,
+    UpperLeft,
+    LowerRight,
+    LowerLeft,
+}
+
+/// Where a `size` box goes in the plotting area at `base` of `dim` pixels (5 px in from
+/// its edges, as plotters places it): the first corner, in `Corner`'s order, whose box
+/// (with 3 px to spare) covers the fewest `ink` rectangles.
+fn corner(base: (i32, i32), dim: (i32, i32), size: (i32, i32), ink: &[Ink]) -> Corner {
+    let (right, bottom) = (dim.0 - size.0 - 5, dim.1 - size.1 - 5);
+    let covered = |(x, y): (i32, i32)| {
+        let (x0, y0) = (base.0 + x - 3, base.1 + y - 3);
+        let (x1, y1) = (x0 + size.0 + 6, y0 + size.1 + 6);
+        ink.iter()
+            .filter(|[a, b]| {
+                a.0.min(b.0) <= x1 && a.0.max(b.0) >= x0 && a.1.min(b.1) <= y1 && a.1.max(b.1) >= y0
+            })
+            .count()
+    };
+    let corners = [
+        (Corner::UpperRight, (right, 5)),
+        (Corner::UpperLeft, (5, 5)),
+        (Corner::LowerRight, (right, bottom)),
+        (Corner::LowerLeft, (5, bottom)),
+    ];
+    // min_by_key keeps the first of equal counts.
+    corners.into_iter().min_by_key(|(_, at)| covered(*at)).map_or(Corner::UpperRight, |(c, _)| c)
+}
+
+/// The ink of a line figure's series: each point's marker and interval and, along every
+/// segment of a drawn line (not between stars or published marks), the band from its
+/// lower to its upper bound, sampled.
+fn line_ink<DB: DrawingBackend>(
+    c: &Chart<'_, DB, plotters::coord::types::RangedCoordf64>,
+    l: &Line,
+) -> Vec<Ink> {
+    let px = |x: f64, y: f64| c.backend_coord(&(x, y));
+    let r = if l.stars { 11 } else { 6 };
+    let mut ink: Vec<Ink> = l
+        .points
+        .iter()
+        .map(|p| {
+            let (a, b) = (px(p.0, p.1.min(p.2)), px(p.0, p.1.max(p.3)));
+            [(a.0 - r, a.1 + r), (b.0 + r, b.1 - r)]
+        })
+        .collect();
+    if !l.stars && !l.published {
+        for s in l.points.windows(2) {
+            for i in 0..=32 {
+                let f = i as f64 / 32.0;
+                let mix = |a: f64, b: f64| a + f * (b - a);
+                let x = mix(s[0].0, s[1].0);
+                ink.push([px(x, mix(s[0].2, s[1].2)), px(x, mix(s[0].3, s[1].3))]);
+            }
+        }
+    }
+    ink
 }
 
 /// A vertical interval bar at `x` from `lo` to `hi`.
@@ -127,6 +218,7 @@ impl Figure for Bars {
             .map_err(e)?;
         let k = self.series.len().max(1) as f64;
         let w = 0.8 / k;
+        let mut ink = Vec::new();
         for (s, (name, col, vals)) in self.series.iter().enumerate() {
             let x0 = |i: usize| i as f64 + 0.1 + s as f64 * w;
             c.draw_series(vals.iter().enumerate().filter_map(|(i, v)| {
@@ -137,11 +229,14 @@ impl Figure for Bars {
             .label(name.as_str())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], col.filled()));
             for (i, v) in vals.iter().enumerate() {
-                let Some((_, lo, hi)) = *v else { continue };
+                let Some((p, lo, hi)) = *v else { continue };
                 interval(&mut c, x0(i) + w * 0.45, 100.0 * lo, 100.0 * hi, BLACK)?;
+                let top = 100.0 * p.max(hi);
+                ink.push([c.backend_coord(&(x0(i), 0.0)), c.backend_coord(&(x0(i) + w * 0.9, top))]);
             }
         }
-        legend(&mut c, 14)?;
+        let labels: Vec<&str> = self.series.iter().map(|s| s.0.as_str()).collect();
+        legend(&mut c, 14, &labels, &ink)?;
         root.present().map_err(e)
     }
 }
@@ -263,7 +358,9 @@ impl Figure for Lines {
                 }
             }
         }
-        legend(&mut c, 14)?;
+        let ink: Vec<Ink> = self.lines.iter().flat_map(|l| line_ink(&c, l)).collect();
+        let labels: Vec<&str> = self.lines.iter().map(|l| l.name.as_str()).collect();
+        legend(&mut c, 14, &labels, &ink)?;
         root.present().map_err(e)
     }
 }
@@ -324,7 +421,16 @@ impl Figure for Curves {
                 .map_err(e)?
                 .label("validation")
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], orange.stroke_width(2)));
-            legend(&mut c, 12)?;
+            let ink: Vec<Ink> = train
+                .iter()
+                .chain(val.iter())
+                .filter(|p| p.1 > 0.0)
+                .map(|p| {
+                    let q = c.backend_coord(p);
+                    [(q.0 - 2, q.1 - 2), (q.0 + 2, q.1 + 2)]
+                })
+                .collect();
+            legend(&mut c, 12, &["training", "validation"], &ink)?;
         }
         root.present().map_err(e)
     }
@@ -580,4 +686,39 @@ pub fn figures(view: &ReportView<'_>, models: &[Model]) -> Result<Vec<ReportFile
         out.extend(render("loss_curves", &f).map_err(fail)?);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn legend_goes_to_the_first_free_corner() {
+        // A 1000 x 500 area at (60, 40) and a 200 x 100 legend.
+        let (base, dim, size) = ((60, 40), (1000, 500), (200, 100));
+        assert_eq!(corner(base, dim, size, &[]), Corner::UpperRight);
+        // A mark in the upper right (the paper's value at K = 8) moves it left.
+        let upper_right = [(60 + 950, 40 + 50), (60 + 955, 40 + 55)];
+        assert_eq!(corner(base, dim, size, &[upper_right]), Corner::UpperLeft);
+        // Both upper corners taken: the lower right.
+        let upper_left = [(60 + 20, 40 + 20), (60 + 30, 40 + 30)];
+        assert_eq!(corner(base, dim, size, &[upper_right, upper_left]), Corner::LowerRight);
+        // A bar that rises through the whole right side counts in both right corners.
+        let bar = [(60 + 900, 40 + 500), (60 + 920, 40 + 10)];
+        assert_eq!(corner(base, dim, size, &[bar, upper_left]), Corner::LowerLeft);
+        // Ink just outside a box's 3 px margin does not count.
+        let near = [(60 + 1000 - 200 - 5 - 4, 40 + 50), (60 + 1000 - 200 - 5 - 4, 40 + 50)];
+        assert_eq!(corner(base, dim, size, &[near]), Corner::UpperRight);
+        // Every corner covered: the one covering the fewest, the first of a tie. Here the
+        // upper right covers 3 (two marks and the bar), the upper left 1, the lower
+        // right 1 (the bar) and the lower left 2.
+        let lower_left = [(70, 520), (80, 530)];
+        let ink = [upper_right, upper_right, upper_left, bar, lower_left, lower_left];
+        assert_eq!(corner(base, dim, size, &ink), Corner::UpperLeft);
+        assert_eq!(corner(base, dim, size, &ink[1..]), Corner::UpperLeft);
+        assert_eq!(
+            corner(base, dim, size, &[upper_right, bar, lower_left, upper_left, upper_left]),
+            Corner::LowerRight
+        );
+    }
 }
