@@ -2,7 +2,7 @@
 # lambda(t) that favours the experts' velocity early in the flow (t near 0) and the
 # demos late, against the constant lambda = 0.5 of Eq. 6 and the naive student, on the
 # paper's 8 tasks. Experts, naive and lambda = 0.5 are Table I's cells (copied from
-# results/table1 when it has them).
+# results/table1 when it has them). Two training seeds, as Table I.
 name: lambda_schedule
 suite: panda
 profile: cpu
@@ -12,4 +12,4 @@ lambda: [0.5]
 lambda_schedules:
   - {kind: linear, start: 1.0, end: 0.0}
   - {kind: cosine, start: 1.0, end: 0.0}
-seeds: [0]
+seeds: [0, 1]
