@@ -167,6 +167,129 @@ pub fn levels(plan: &Plan) -> BTreeMap<&str, usize> {
     depth
 }
 
+/// The cells of a run still to start, in the order they are taken: a cell is ready when
+/// every dependency of it in the run has been attempted; of the ready cells the one with the
+/// longest chain of dependents in the run goes first (so the demos and experts that whole
+/// students wait on are not held up behind a naive student), then the one with more
+/// dependencies (a distilling student, with its experts, costs more than a naive one, so it
+/// starts before a naive one fills the last core), then plan order.
+struct ReadyQueue {
+    state: Mutex<QueueState>,
+    changed: std::sync::Condvar,
+    /// Per cell (an index into the run's cells): the cells that depend on it.
+    dependents: Vec<Vec<usize>>,
+    /// Per cell: its sort key, smallest first.
+    key: Vec<(std::cmp::Reverse<usize>, std::cmp::Reverse<usize>, usize)>,
+}
+
+struct QueueState {
+    /// Per cell: dependencies in the run not yet attempted.
+    waiting: Vec<usize>,
+    ready: std::collections::BTreeSet<((std::cmp::Reverse<usize>, std::cmp::Reverse<usize>, usize), usize)>,
+    in_flight: usize,
+    /// Cells not taken yet (ready or waiting).
+    untaken: usize,
+    stopped: bool,
+}
+
+impl ReadyQueue {
+    fn new(plan: &Plan, todo: &[&Cell]) -> Self {
+        use std::cmp::Reverse;
+        let index: BTreeMap<&str, usize> = todo.iter().enumerate().map(|(i, c)| (c.id.as_str(), i)).collect();
+        let mut dependents = vec![Vec::new(); todo.len()];
+        let mut waiting = vec![0; todo.len()];
+        for (i, c) in todo.iter().enumerate() {
+            for d in &c.dependencies {
+                if let Some(&j) = index.get(d.id.as_str()) {
+                    dependents[j].push(i);
+                    waiting[i] += 1;
+                }
+            }
+        }
+        // Plans are in topological order, so dependents come later: heights from the back.
+        let position: BTreeMap<&str, usize> =
+            plan.cells.iter().enumerate().map(|(i, c)| (c.id.as_str(), i)).collect();
+        let mut order: Vec<usize> = (0..todo.len()).collect();
+        order.sort_by_key(|&i| position[todo[i].id.as_str()]);
+        let mut height = vec![0usize; todo.len()];
+        for &i in order.iter().rev() {
+            height[i] = dependents[i].iter().map(|&j| height[j] + 1).max().unwrap_or(0);
+        }
+        let key: Vec<_> = (0..todo.len())
+            .map(|i| (Reverse(height[i]), Reverse(todo[i].dependencies.len()), position[todo[i].id.as_str()]))
+            .collect();
+        let ready = (0..todo.len()).filter(|&i| waiting[i] == 0).map(|i| (key[i], i)).collect();
+        ReadyQueue {
+            state: Mutex::new(QueueState {
+                waiting,
+                ready,
+                in_flight: 0,
+                untaken: todo.len(),
+                stopped: false,
+            }),
+            changed: std::sync::Condvar::new(),
+            dependents,
+            key,
+        }
+    }
+
+    /// The next cell to run; `None` when no cell is left to start (or the run is stopped).
+    /// While cells wait on others in flight, a caller that is a worker of a rayon pool runs
+    /// that pool's pending jobs (the parallel work of the cells in flight) instead of
+    /// blocking its thread.
+    fn take(&self) -> Option<usize> {
+        loop {
+            let mut st = self.state.lock().expect("lock");
+            if st.stopped {
+                return None;
+            }
+            if let Some(first) = st.ready.pop_first() {
+                st.in_flight += 1;
+                st.untaken -= 1;
+                return Some(first.1);
+            }
+            if st.untaken == 0 || st.in_flight == 0 {
+                return None;
+            }
+            drop(st);
+            if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                let st = self.state.lock().expect("lock");
+                // Woken by `done`, or after a while to look for pool work again.
+                let _ = self.changed.wait_timeout(st, std::time::Duration::from_millis(20)).expect("lock");
+            }
+        }
+    }
+
+    /// Cell `i` has been attempted; `stop`: start nothing more.
+    fn done(&self, i: usize, stop: bool) {
+        // Not `expect`: this runs in a drop, maybe while unwinding.
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        st.in_flight -= 1;
+        st.stopped |= stop;
+        for &j in &self.dependents[i] {
+            st.waiting[j] -= 1;
+            if st.waiting[j] == 0 {
+                let k = self.key[j];
+                st.ready.insert((k, j));
+            }
+        }
+        self.changed.notify_all();
+    }
+}
+
+/// A cell taken from a [`ReadyQueue`]: reported attempted when dropped.
+struct Taken<'a> {
+    queue: &'a ReadyQueue,
+    cell: usize,
+    stop: bool,
+}
+
+impl Drop for Taken<'_> {
+    fn drop(&mut self) {
+        self.queue.done(self.cell, self.stop);
+    }
+}
+
 /// What became of one cell.
 pub enum Outcome {
     Ran,
@@ -269,47 +392,49 @@ pub fn run(
             path: opts.out.clone(),
             message: format!("cannot start threads: {e}"),
         })?;
-    let depth = levels(plan);
-    let max_depth = todo.iter().map(|c| depth[c.id.as_str()]).max().unwrap_or(0);
     let outcomes: Mutex<BTreeMap<String, Outcome>> = Mutex::new(BTreeMap::new());
-    for level in 0..=max_depth {
-        let wave: Vec<&Cell> = todo.iter().copied().filter(|c| depth[c.id.as_str()] == level).collect();
-        // `jobs` loops, spawned inside the pool, each take the next cell of the level until
-        // none is left: at most `jobs` cells are in flight, one per loop, and a worker that
-        // waits inside a cell's parallel work (burn, demo episodes) helps with the other
-        // cells' inner work, since no cell is queued as a job of its own. (Cells as jobs of
-        // the pool nest: a waiting worker starts the next cell, and every cell of a level is
-        // begun before any finishes.)
-        let queue = Mutex::new(wave.iter().copied());
-        pool.scope(|scope| {
-            for _ in 0..opts.jobs.max(1).min(wave.len()) {
-                scope.spawn(|_| {
-                    loop {
-                        // Its own statement: a guard in a `while let` head would be held
-                        // for the whole cell, and the loops would take turns.
-                        let next = queue.lock().expect("lock").next();
-                        let Some(cell) = next else { break };
-                        let t0 = Instant::now();
-                        let outcome = run_one(&archive, plan, suite, cell, &opts.compute);
-                        let label = match &outcome {
-                            Outcome::Ran => "ok",
-                            Outcome::Reused => "reused",
-                            Outcome::Failed(reason) => {
-                                let _ = archive.cell(&cell.id).fail("failed", reason);
-                                "FAILED"
-                            }
-                            Outcome::Skipped(reason) => {
-                                let _ = archive.cell(&cell.id).fail("skipped", reason);
-                                "skipped"
-                            }
-                            Outcome::Disk(_) => "ERROR",
-                        };
-                        progress.finished(cell, label, t0.elapsed().as_secs_f64());
-                        outcomes.lock().expect("lock").insert(cell.id.clone(), outcome);
-                    }
-                });
-            }
-        });
+    let queue = ReadyQueue::new(plan, &todo);
+    // `jobs` loops, spawned inside the pool, each take the most urgent ready cell until none
+    // is left: at most `jobs` cells are in flight, one per loop, and a worker that waits
+    // inside a cell's parallel work (burn, demo episodes) helps with the other cells' inner
+    // work, since no cell is queued as a job of its own. (Cells as jobs of the pool nest: a
+    // waiting worker starts the next cell, and every ready cell is begun before any
+    // finishes.) A cell is ready once each of its dependencies has been attempted, so an
+    // expert starts as soon as its own demos are done, not when every demo set is.
+    pool.scope(|scope| {
+        for _ in 0..opts.jobs.max(1).min(todo.len()) {
+            scope.spawn(|_| {
+                while let Some(i) = queue.take() {
+                    // Marks the cell attempted however this iteration ends; a panic here
+                    // (outside the cell, which is isolated) stops the run instead of leaving
+                    // the other loops waiting for it.
+                    let mut taken = Taken { queue: &queue, cell: i, stop: true };
+                    let cell = todo[i];
+                    let t0 = Instant::now();
+                    let outcome = run_one(&archive, plan, suite, cell, &opts.compute);
+                    let label = match &outcome {
+                        Outcome::Ran => "ok",
+                        Outcome::Reused => "reused",
+                        Outcome::Failed(reason) => {
+                            let _ = archive.cell(&cell.id).fail("failed", reason);
+                            "FAILED"
+                        }
+                        Outcome::Skipped(reason) => {
+                            let _ = archive.cell(&cell.id).fail("skipped", reason);
+                            "skipped"
+                        }
+                        Outcome::Disk(_) => "ERROR",
+                    };
+                    progress.finished(cell, label, t0.elapsed().as_secs_f64());
+                    // A disk error stops the run: nothing new starts, the cells in flight end.
+                    taken.stop = matches!(outcome, Outcome::Disk(_));
+                    outcomes.lock().expect("lock").insert(cell.id.clone(), outcome);
+                    drop(taken);
+                }
+            });
+        }
+    });
+    {
         let mut o = outcomes.lock().expect("lock");
         let disk = o.iter().find(|(_, v)| matches!(v, Outcome::Disk(_))).map(|(k, _)| k.clone());
         if let Some(id) = disk
@@ -441,6 +566,37 @@ mod tests {
         let third = run(&spec, &plan, &registry(), &opts).unwrap();
         assert_eq!((third.ran, third.reused, third.cached), (0, 1, 2));
         assert!(dir_s.is_done());
+    }
+
+    #[test]
+    fn the_ready_queue_runs_what_others_wait_on_first_and_naive_last() {
+        let text = "name: x\nsuite: panda\nprofile: smoke\ntask_sets: [[close_door, open_box]]\n\
+                    methods: [expert, naive, amalgamation, target, velocity]\nlambda: [0.5]\nseeds: [0]\n";
+        let spec = crate::core::spec::parse(text, std::path::Path::new("x.yaml"), &registry()).unwrap();
+        let plan = crate::core::plan::plan(&spec, &registry());
+        let todo: Vec<&Cell> = plan.cells.iter().collect();
+        let queue = ReadyQueue::new(&plan, &todo);
+        // One loop: cells in the order they are taken.
+        let mut order = Vec::new();
+        while let Some(i) = queue.take() {
+            order.push(todo[i].job.name());
+            queue.done(i, false);
+        }
+        assert_eq!(
+            order,
+            ["demos", "demos", "expert", "expert", "amalgamation", "target", "velocity", "naive"]
+        );
+        // Two cells in flight: the second demo set is taken before the first expert is ready.
+        let queue = ReadyQueue::new(&plan, &todo);
+        let (a, b) = (queue.take().unwrap(), queue.take().unwrap());
+        assert_eq!((todo[a].job.name(), todo[b].job.name()), ("demos", "demos"));
+        queue.done(a, false);
+        let c = queue.take().unwrap();
+        assert_eq!(todo[c].job.name(), "expert");
+        assert!(todo[c].dependencies.iter().any(|d| d.id == todo[a].id));
+        // A stop (a disk error) starts nothing more.
+        queue.done(b, true);
+        assert_eq!(queue.take(), None);
     }
 
     #[test]

@@ -65,8 +65,8 @@ pub enum Kind {
 pub enum Scope {
     /// Training and evaluation of every model, experts included.
     Shared,
-    /// Only the students of these methods.
-    Students(&'static [MethodName]),
+    /// Only the models of these methods (students, or experts alone).
+    Methods(&'static [MethodName]),
     /// Evaluation of every model, and the training of these methods (target distillation
     /// samples its experts while it trains). A change retrains nobody else: the trained
     /// weights are reused and only evaluated again.
@@ -106,10 +106,10 @@ pub const fn unit_open() -> Kind {
     Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: true }
 }
 
-use MethodName::{Amalgamation, Naive, Target, Velocity};
-use Scope::{Eval, Shared, Students};
+use MethodName::{Amalgamation, Expert, Naive, Target, Velocity};
+use Scope::{Eval, Methods, Shared};
 const SAMPLER: Scope = Eval { trains: &[Target] };
-const ALL_STUDENTS: Scope = Students(&[Naive, Amalgamation, Target, Velocity]);
+const ALL_STUDENTS: Scope = Methods(&[Naive, Amalgamation, Target, Velocity]);
 use Value::{Bool as B, Float as F, Int as I, Str as S};
 
 /// The settings of training and sampling that every suite with methods shares (a spec may
@@ -117,6 +117,7 @@ use Value::{Bool as B, Float as F, Int as I, Str as S};
 #[rustfmt::skip] // a table: one setting a line
 pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "steps", kind: POS, scope: Shared, smoke: I(150), default: I(1500), doc: "optimiser steps per model" },
+    SettingDef { name: "expert_steps", kind: NONNEG, scope: Methods(&[Expert]), smoke: I(0), default: I(0), doc: "optimiser steps of each expert when > 0 (0: `steps`); students keep `steps`" },
     SettingDef { name: "batch_size", kind: POS, scope: Shared, smoke: I(128), default: I(256), doc: "examples per step" },
     SettingDef { name: "lr", kind: positive(1e4), scope: Shared, smoke: F(3e-3), default: F(3e-3), doc: "AdamW learning rate (the paper's PFP runs: 3e-5)" },
     SettingDef { name: "weight_decay", kind: Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: false }, scope: Shared, smoke: F(1e-6), default: F(1e-6), doc: "AdamW weight decay (paper: 1e-6)" },
@@ -133,9 +134,9 @@ pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "sample_steps", kind: POS, scope: SAMPLER, smoke: I(20), default: I(50), doc: "ODE steps per sample (PFP: 50)" },
     SettingDef { name: "divergence_threshold", kind: positive(f64::MAX), scope: Shared, smoke: F(1e6), default: F(1e6), doc: "a loss above this fails the cell as diverged" },
     SettingDef { name: "condition", kind: Kind::Choice(&["none", "task_id"]), scope: ALL_STUDENTS, smoke: S("none"), default: S("none"), doc: "students' conditioning (paper: none)" },
-    SettingDef { name: "target_samples_per_state", kind: POS, scope: Students(&[Target]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
-    SettingDef { name: "ka_weight", kind: Kind::Number { min: 0.0, max: 1e6, min_open: false, max_open: false }, scope: Students(&[Amalgamation]), smoke: F(10.0), default: F(10.0), doc: "amalgamation: weight of MMD + reconstruction (reference: 10)" },
-    SettingDef { name: "ka_hidden", kind: POS, scope: Students(&[Amalgamation]), smoke: I(32), default: I(32), doc: "amalgamation: width h of the common feature space" },
+    SettingDef { name: "target_samples_per_state", kind: POS, scope: Methods(&[Target]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
+    SettingDef { name: "ka_weight", kind: Kind::Number { min: 0.0, max: 1e6, min_open: false, max_open: false }, scope: Methods(&[Amalgamation]), smoke: F(10.0), default: F(10.0), doc: "amalgamation: weight of MMD + reconstruction (reference: 10)" },
+    SettingDef { name: "ka_hidden", kind: POS, scope: Methods(&[Amalgamation]), smoke: I(32), default: I(32), doc: "amalgamation: width h of the common feature space" },
 ];
 
 /// A named set of settings values: a column of the table (`smoke` or `default`) with some
@@ -284,7 +285,7 @@ impl Settings {
             (Reader::Data, Scope::Data) => true,
             (Reader::Data, _) | (Reader::Model(_), Scope::Data) => false,
             (Reader::Model(_), Scope::Shared | Scope::Eval { .. }) => true,
-            (Reader::Model(m), Scope::Students(methods)) => methods.contains(&m),
+            (Reader::Model(m), Scope::Methods(methods)) => methods.contains(&m),
         })
     }
 
@@ -295,7 +296,7 @@ impl Settings {
             (Reader::Data, Scope::Data) => true,
             (Reader::Data, _) | (Reader::Model(_), Scope::Data) => false,
             (Reader::Model(_), Scope::Shared) => true,
-            (Reader::Model(m), Scope::Students(methods) | Scope::Eval { trains: methods }) => {
+            (Reader::Model(m), Scope::Methods(methods) | Scope::Eval { trains: methods }) => {
                 methods.contains(&m)
             }
         })
@@ -334,9 +335,16 @@ impl Settings {
         }
     }
 
-    pub fn optim(&self) -> OptimConfig {
+    /// The optimiser of a model of `method`: `steps`, or `expert_steps` for an expert when
+    /// that is set.
+    pub fn optim(&self, method: MethodName) -> OptimConfig {
+        let expert_steps = self.count("expert_steps");
         OptimConfig {
-            steps: self.count("steps"),
+            steps: if method == MethodName::Expert && expert_steps > 0 {
+                expert_steps
+            } else {
+                self.count("steps")
+            },
             batch_size: self.count("batch_size"),
             lr: self.number("lr"),
             weight_decay: self.number("weight_decay"),
@@ -409,7 +417,7 @@ mod tests {
                 };
                 assert!(check(d, &raw).is_ok(), "{} profile value {raw}", d.name);
             }
-            let _ = (s.optim(), s.sampler());
+            let _ = (s.optim(MethodName::Expert), s.optim(MethodName::Naive), s.sampler());
         }
     }
 
@@ -434,6 +442,22 @@ mod tests {
         // Only target distillation trains with the sampler.
         assert!(!s.training_of(Reader::Model(MethodName::Naive)).contains_key("sample_steps"));
         assert!(s.training_of(Reader::Model(MethodName::Target)).contains_key("sample_steps"));
+        // `expert_steps` is the experts' alone: in their ids, not in a student's.
+        assert!(expert.contains_key("expert_steps"));
+        assert!(!s.relevant_to(Reader::Model(MethodName::Naive)).contains_key("expert_steps"));
+        assert!(!s.relevant_to(Reader::Model(MethodName::Velocity)).contains_key("expert_steps"));
+    }
+
+    #[test]
+    fn expert_steps_set_the_experts_steps_only() {
+        let mut s = Settings::profile(ALL, false);
+        s.set("steps", Value::Int(300));
+        assert_eq!((s.optim(MethodName::Expert).steps, s.optim(MethodName::Naive).steps), (300, 300));
+        s.set("expert_steps", Value::Int(600));
+        assert_eq!(s.optim(MethodName::Expert).steps, 600);
+        for m in [MethodName::Naive, MethodName::Amalgamation, MethodName::Target, MethodName::Velocity] {
+            assert_eq!(s.optim(m).steps, 300, "{m:?}");
+        }
     }
 
     #[test]

@@ -514,7 +514,8 @@ fn train_model(
     log.push(format!("{} training windows, {} validation windows", data.len(), val.len()));
     let expert_cfg = PfpConfig { extra_cond: 0, ..net_config(s, false, 0) };
     let teachers = experts_of(cx, &expert_cfg, plain)?;
-    let mut optim = s.optim();
+    let method = cell.job.method().ok_or_else(|| CellError::Other("a data cell trains no model".into()))?;
+    let mut optim = s.optim(method);
     let epochs = s.count("epochs");
     if epochs > 0 {
         optim.steps = (epochs * data.len()).div_ceil(optim.batch_size).max(1);
@@ -641,7 +642,10 @@ pub fn step_cost(
     let cfg = net_config(&s, false, 0);
     let batch = batch.unwrap_or(s.count("batch_size")).max(1);
     let data = random_windows(&cfg, batch, &mut seeded(0, "step cost data"));
-    let optim = crate::learn::train::OptimConfig { batch_size: batch, ..s.optim() };
+    let optim = crate::learn::train::OptimConfig {
+        batch_size: batch,
+        ..s.optim(crate::core::plan::MethodName::Expert)
+    };
     let threads = compute.threads();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
     let seconds_per_step = pool.install(|| {
