@@ -179,13 +179,16 @@ struct ReadyQueue {
     /// Per cell (an index into the run's cells): the cells that depend on it.
     dependents: Vec<Vec<usize>>,
     /// Per cell: its sort key, smallest first.
-    key: Vec<(std::cmp::Reverse<usize>, std::cmp::Reverse<usize>, usize)>,
+    key: Vec<Key>,
 }
+
+/// Longest chain of dependents, most dependencies, then plan order (smallest first).
+type Key = (std::cmp::Reverse<usize>, std::cmp::Reverse<usize>, usize);
 
 struct QueueState {
     /// Per cell: dependencies in the run not yet attempted.
     waiting: Vec<usize>,
-    ready: std::collections::BTreeSet<((std::cmp::Reverse<usize>, std::cmp::Reverse<usize>, usize), usize)>,
+    ready: std::collections::BTreeSet<(Key, usize)>,
     in_flight: usize,
     /// Cells not taken yet (ready or waiting).
     untaken: usize,
@@ -193,7 +196,8 @@ struct QueueState {
 }
 
 impl ReadyQueue {
-    fn new(plan: &Plan, todo: &[&Cell]) -> Self {
+    /// `todo`: the run's cells in plan order (a topological order).
+    fn new(todo: &[&Cell]) -> Self {
         use std::cmp::Reverse;
         let index: BTreeMap<&str, usize> = todo.iter().enumerate().map(|(i, c)| (c.id.as_str(), i)).collect();
         let mut dependents = vec![Vec::new(); todo.len()];
@@ -206,18 +210,13 @@ impl ReadyQueue {
                 }
             }
         }
-        // Plans are in topological order, so dependents come later: heights from the back.
-        let position: BTreeMap<&str, usize> =
-            plan.cells.iter().enumerate().map(|(i, c)| (c.id.as_str(), i)).collect();
-        let mut order: Vec<usize> = (0..todo.len()).collect();
-        order.sort_by_key(|&i| position[todo[i].id.as_str()]);
+        // Dependents come later in plan order: heights from the back.
         let mut height = vec![0usize; todo.len()];
-        for &i in order.iter().rev() {
+        for i in (0..todo.len()).rev() {
             height[i] = dependents[i].iter().map(|&j| height[j] + 1).max().unwrap_or(0);
         }
-        let key: Vec<_> = (0..todo.len())
-            .map(|i| (Reverse(height[i]), Reverse(todo[i].dependencies.len()), position[todo[i].id.as_str()]))
-            .collect();
+        let key: Vec<Key> =
+            (0..todo.len()).map(|i| (Reverse(height[i]), Reverse(todo[i].dependencies.len()), i)).collect();
         let ready = (0..todo.len()).filter(|&i| waiting[i] == 0).map(|i| (key[i], i)).collect();
         ReadyQueue {
             state: Mutex::new(QueueState {
@@ -393,7 +392,7 @@ pub fn run(
             message: format!("cannot start threads: {e}"),
         })?;
     let outcomes: Mutex<BTreeMap<String, Outcome>> = Mutex::new(BTreeMap::new());
-    let queue = ReadyQueue::new(plan, &todo);
+    let queue = ReadyQueue::new(&todo);
     // `jobs` loops, spawned inside the pool, each take the most urgent ready cell until none
     // is left: at most `jobs` cells are in flight, one per loop, and a worker that waits
     // inside a cell's parallel work (burn, demo episodes) helps with the other cells' inner
@@ -575,7 +574,7 @@ mod tests {
         let spec = crate::core::spec::parse(text, std::path::Path::new("x.yaml"), &registry()).unwrap();
         let plan = crate::core::plan::plan(&spec, &registry());
         let todo: Vec<&Cell> = plan.cells.iter().collect();
-        let queue = ReadyQueue::new(&plan, &todo);
+        let queue = ReadyQueue::new(&todo);
         // One loop: cells in the order they are taken.
         let mut order = Vec::new();
         while let Some(i) = queue.take() {
@@ -587,7 +586,7 @@ mod tests {
             ["demos", "demos", "expert", "expert", "amalgamation", "target", "velocity", "naive"]
         );
         // Two cells in flight: the second demo set is taken before the first expert is ready.
-        let queue = ReadyQueue::new(&plan, &todo);
+        let queue = ReadyQueue::new(&todo);
         let (a, b) = (queue.take().unwrap(), queue.take().unwrap());
         assert_eq!((todo[a].job.name(), todo[b].job.name()), ("demos", "demos"));
         queue.done(a, false);
