@@ -4,7 +4,7 @@
 //! base out, the table top in), voxel-downsampled and then sampled to a fixed count, as PointFlowMatch
 //! does with its RGB-D cameras.
 
-use std::collections::HashMap;
+use std::sync::OnceLock;
 
 use nalgebra::{Matrix3, Vector3};
 use rand::{Rng, SeedableRng};
@@ -88,7 +88,10 @@ impl Camera {
 /// The five cameras; the wrist camera follows the hand.
 #[derive(Clone, Debug)]
 pub struct CameraRig {
-    pub fixed: Vec<Camera>,
+    fixed: Vec<Camera>,
+    /// The fixed cameras' ray directions at the last resolution asked for: they do not move,
+    /// so a rig computes them once per resolution instead of once per cloud.
+    fixed_rays: OnceLock<(usize, Vec<Vec<[f64; 3]>>)>,
 }
 
 impl Default for CameraRig {
@@ -100,11 +103,17 @@ impl Default for CameraRig {
                 Camera::looking_at("right_shoulder", [-0.05, -0.55, 0.85], [0.5, 0.0, 0.1], 55.0),
                 Camera::looking_at("overhead", [0.45, 0.0, 1.5], [0.45, 0.0, 0.0], 55.0),
             ],
+            fixed_rays: OnceLock::new(),
         }
     }
 }
 
 impl CameraRig {
+    /// The four cameras that do not move.
+    pub fn fixed(&self) -> &[Camera] {
+        &self.fixed
+    }
+
     /// The wrist camera now: on the hand, beside the fingers, looking along the tcp's z.
     pub fn wrist(sim: &Sim) -> Camera {
         let t = sim.tcp();
@@ -117,14 +126,23 @@ impl CameraRig {
 
     /// Every camera's hits, merged, cropped; before down-sampling.
     pub fn raw_points(&self, sim: &mut Sim, cfg: &CloudConfig) -> Vec<[f64; 3]> {
-        let mut cams = self.fixed.clone();
-        cams.push(Self::wrist(sim));
+        let res = cfg.resolution;
+        let cached = self.fixed_rays.get_or_init(|| (res, self.fixed.iter().map(|c| c.rays(res)).collect()));
+        let fresh;
+        let fixed_rays = if cached.0 == res {
+            &cached.1
+        } else {
+            fresh = self.fixed.iter().map(|c| c.rays(res)).collect::<Vec<_>>();
+            &fresh
+        };
+        let wrist = Self::wrist(sim);
+        let wrist_rays = wrist.rays(res);
+        let cams = self.fixed.iter().zip(fixed_rays).chain(std::iter::once((&wrist, &wrist_rays)));
         let mut pts = Vec::new();
-        for cam in &cams {
-            let dirs = cam.rays(cfg.resolution);
+        for (cam, dirs) in cams {
             let pnt = [cam.pos.x, cam.pos.y, cam.pos.z];
-            let (geoms, dist) = sim.data.multi_ray(&pnt, &dirs, None, true, None, 4.0, None);
-            for ((g, d), dir) in geoms.iter().zip(&dist).zip(&dirs) {
+            let (geoms, dist) = sim.data.multi_ray(&pnt, dirs, None, true, None, 4.0, None);
+            for ((g, d), dir) in geoms.iter().zip(&dist).zip(dirs) {
                 if g.is_none() || *d < 0.0 {
                     continue;
                 }
@@ -148,26 +166,13 @@ impl CameraRig {
 
 /// Voxel-grid centroids in a fixed order (sorted by voxel index), then `n` of them drawn
 /// without replacement (or all of them plus draws with replacement when there are fewer).
+///
+/// The voxels are found by sorting (voxel, point index) pairs, not by hashing: a run of equal
+/// voxels holds its points in input order, so each centroid is summed in the same order as a
+/// map filled point by point would sum it (the same bits), at a third of the cost.
 pub fn downsample(raw: &[[f64; 3]], voxel: f64, n: usize, seed: u64) -> Vec<[f32; 3]> {
-    let mut cells: HashMap<[i64; 3], ([f64; 3], usize)> = HashMap::new();
-    for p in raw {
-        let key =
-            [(p[0] / voxel).floor() as i64, (p[1] / voxel).floor() as i64, (p[2] / voxel).floor() as i64];
-        let e = cells.entry(key).or_insert(([0.0; 3], 0));
-        for k in 0..3 {
-            e.0[k] += p[k];
-        }
-        e.1 += 1;
-    }
-    let mut keys: Vec<_> = cells.keys().copied().collect();
-    keys.sort_unstable();
-    let centroids: Vec<[f32; 3]> = keys
-        .iter()
-        .map(|k| {
-            let (s, c) = cells[k];
-            [(s[0] / c as f64) as f32, (s[1] / c as f64) as f32, (s[2] / c as f64) as f32]
-        })
-        .collect();
+    let keys: Vec<[i64; 3]> = raw.iter().map(|p| [0, 1, 2].map(|k| (p[k] / voxel).floor() as i64)).collect();
+    let centroids = voxel_centroids(raw, &keys);
     if centroids.is_empty() || n == 0 {
         return vec![[0.0; 3]; n];
     }
@@ -182,6 +187,51 @@ pub fn downsample(raw: &[[f64; 3]], voxel: f64, n: usize, seed: u64) -> Vec<[f32
     let mut out: Vec<[f32; 3]> = idx[..take].iter().map(|&i| centroids[i]).collect();
     while out.len() < n {
         out.push(centroids[rng.random_range(0..centroids.len())]);
+    }
+    out
+}
+
+/// One centroid per distinct key, in ascending key order, each the mean of its points taken
+/// in input order. When the keys' spans fit in 32 bits (per-axis offsets from the minimum;
+/// a workspace box at 1 cm needs about 23), key and point index are packed into one `u64`
+/// and the sort is a sort of integers; otherwise (key, index) pairs are sorted.
+fn voxel_centroids(raw: &[[f64; 3]], keys: &[[i64; 3]]) -> Vec<[f32; 3]> {
+    if keys.is_empty() {
+        return Vec::new();
+    }
+    let lo = [0, 1, 2].map(|k| keys.iter().map(|v| v[k]).min().unwrap_or(0));
+    let hi = [0, 1, 2].map(|k| keys.iter().map(|v| v[k]).max().unwrap_or(0));
+    let bits = [0, 1, 2].map(|k| 64 - hi[k].abs_diff(lo[k]).leading_zeros());
+    let order: Vec<usize> = if bits.iter().sum::<u32>() <= 32 && raw.len() <= u32::MAX as usize {
+        let mut packed: Vec<u64> = keys
+            .iter()
+            .enumerate()
+            .map(|(i, v)| {
+                let key = (0..3).fold(0u64, |key, k| (key << bits[k]) | v[k].abs_diff(lo[k]));
+                (key << 32) | i as u64
+            })
+            .collect();
+        packed.sort_unstable();
+        packed.into_iter().map(|x| (x & u64::from(u32::MAX)) as usize).collect()
+    } else {
+        let mut pairs: Vec<([i64; 3], usize)> = keys.iter().copied().zip(0..).collect();
+        pairs.sort_unstable();
+        pairs.into_iter().map(|(_, i)| i).collect()
+    };
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < order.len() {
+        let key = keys[order[i]];
+        let (mut sum, mut count) = ([0.0f64; 3], 0usize);
+        while i < order.len() && keys[order[i]] == key {
+            let p = &raw[order[i]];
+            for k in 0..3 {
+                sum[k] += p[k];
+            }
+            count += 1;
+            i += 1;
+        }
+        out.push([0, 1, 2].map(|k| (sum[k] / count as f64) as f32));
     }
     out
 }
