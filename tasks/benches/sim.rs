@@ -8,6 +8,7 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use tasks::sim::camera::{voxel_centroids, voxel_centroids_by_map};
 use tasks::sim::{Action, CameraRig, CloudConfig, SUBSTEPS};
 use tasks::suite::eval::{EvalConfig, evaluate};
 use tasks::suite::obs::observe;
@@ -55,6 +56,27 @@ fn bench(c: &mut Criterion) {
         b.iter(|| black_box(rig.cloud(&mut ep.sim, &small, 0)))
     });
 
+    // The cpu profile's clouds (256 points above the table top) at its camera resolution and
+    // at the one before it, and the voxel grid by sorting against the map it replaced.
+    let cpu = |resolution| {
+        let mut c = CloudConfig { resolution, points: 256, ..Default::default() };
+        c.crop_min[2] = 0.005;
+        c
+    };
+    for res in [48, 64] {
+        let c = cpu(res);
+        g.bench_function(format!("point cloud (cpu profile: 5 cameras {res}x{res}, 256 points)"), |b| {
+            b.iter(|| black_box(rig.cloud(&mut ep.sim, &c, 0)))
+        });
+    }
+    let raw_cpu = rig.raw_points(&mut ep.sim, &cpu(48));
+    g.bench_function("voxel grid of a cpu-profile cloud, sorted", |b| {
+        b.iter(|| black_box(voxel_centroids(black_box(&raw_cpu), 0.01)))
+    });
+    g.bench_function("voxel grid of a cpu-profile cloud, hash map (before)", |b| {
+        b.iter(|| black_box(voxel_centroids_by_map(black_box(&raw_cpu), 0.01)))
+    });
+
     let mut ep = scene();
     g.bench_function("observation (cloud 5 x 128x128 -> 4096 points + proprioception)", |b| {
         b.iter(|| black_box(observe(&mut ep.sim, &rig, Some(&cfg), 3, 0)))
@@ -98,6 +120,28 @@ fn bench(c: &mut Criterion) {
         ctl / raw,
         cloud / raw,
         episode / raw
+    );
+    let [c48, c64] = [48, 64].map(|res| {
+        let c = cpu(res);
+        time(100, &mut || {
+            black_box(rig.cloud(&mut ep.sim, &c, 0));
+        })
+    });
+    let sorted = time(400, &mut || {
+        black_box(voxel_centroids(&raw_cpu, 0.01));
+    });
+    let map = time(400, &mut || {
+        black_box(voxel_centroids_by_map(&raw_cpu, 0.01));
+    });
+    println!(
+        "cpu-profile cloud: 48 px {:.2} ms, 64 px {:.2} ms ({:.2}x); voxel grid of {} points: sorted {:.0} us, map {:.0} us ({:.2}x faster)",
+        c48 * 1e3,
+        c64 * 1e3,
+        c64 / c48,
+        raw_cpu.len(),
+        sorted * 1e6,
+        map * 1e6,
+        map / sorted
     );
 
     // The evaluator's throughput: 100 lock-step expert episodes of close_door with

@@ -171,8 +171,7 @@ impl CameraRig {
 /// voxels holds its points in input order, so each centroid is summed in the same order as a
 /// map filled point by point would sum it (the same bits), at a third of the cost.
 pub fn downsample(raw: &[[f64; 3]], voxel: f64, n: usize, seed: u64) -> Vec<[f32; 3]> {
-    let keys: Vec<[i64; 3]> = raw.iter().map(|p| [0, 1, 2].map(|k| (p[k] / voxel).floor() as i64)).collect();
-    let centroids = voxel_centroids(raw, &keys);
+    let centroids = voxel_centroids(raw, voxel);
     if centroids.is_empty() || n == 0 {
         return vec![[0.0; 3]; n];
     }
@@ -191,11 +190,17 @@ pub fn downsample(raw: &[[f64; 3]], voxel: f64, n: usize, seed: u64) -> Vec<[f32
     out
 }
 
-/// One centroid per distinct key, in ascending key order, each the mean of its points taken
-/// in input order. When the keys' spans fit in 32 bits (per-axis offsets from the minimum;
-/// a workspace box at 1 cm needs about 23), key and point index are packed into one `u64`
-/// and the sort is a sort of integers; otherwise (key, index) pairs are sorted.
-fn voxel_centroids(raw: &[[f64; 3]], keys: &[[i64; 3]]) -> Vec<[f32; 3]> {
+/// The voxel of a point: its cell index along each axis.
+fn voxel_key(p: &[f64; 3], voxel: f64) -> [i64; 3] {
+    [0, 1, 2].map(|k| (p[k] / voxel).floor() as i64)
+}
+
+/// One centroid per occupied voxel, in ascending voxel order, each the mean of its points
+/// taken in input order. When the voxels' spans fit in 32 bits (per-axis offsets from the
+/// minimum; a workspace box at 1 cm needs about 23), voxel and point index are packed into
+/// one `u64` and the sort is a sort of integers; otherwise (voxel, index) pairs are sorted.
+pub fn voxel_centroids(raw: &[[f64; 3]], voxel: f64) -> Vec<[f32; 3]> {
+    let keys: Vec<[i64; 3]> = raw.iter().map(|p| voxel_key(p, voxel)).collect();
     if keys.is_empty() {
         return Vec::new();
     }
@@ -234,4 +239,77 @@ fn voxel_centroids(raw: &[[f64; 3]], keys: &[[i64; 3]]) -> Vec<[f32; 3]> {
         out.push([0, 1, 2].map(|k| (sum[k] / count as f64) as f32));
     }
     out
+}
+
+/// [`voxel_centroids`] as it was first written, with a map filled point by point: the
+/// reference the tests hold the sorting version to, bit for bit, and the baseline of
+/// `cargo bench --bench sim`.
+#[doc(hidden)]
+pub fn voxel_centroids_by_map(raw: &[[f64; 3]], voxel: f64) -> Vec<[f32; 3]> {
+    let mut cells: std::collections::HashMap<[i64; 3], ([f64; 3], usize)> = Default::default();
+    for p in raw {
+        let e = cells.entry(voxel_key(p, voxel)).or_insert(([0.0; 3], 0));
+        for k in 0..3 {
+            e.0[k] += p[k];
+        }
+        e.1 += 1;
+    }
+    let mut keys: Vec<_> = cells.keys().copied().collect();
+    keys.sort_unstable();
+    keys.iter()
+        .map(|k| {
+            let (s, c) = cells[k];
+            [0, 1, 2].map(|i| (s[i] / c as f64) as f32)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `n` points spread over `span` metres around `centre`, many sharing voxels.
+    fn points(n: usize, centre: f64, span: f64, seed: u64) -> Vec<[f64; 3]> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| [0, 1, 2].map(|_| centre + span * (rng.random::<f64>() - 0.5))).collect()
+    }
+
+    #[test]
+    fn sorted_voxels_equal_the_map_bit_for_bit() {
+        let cases = [
+            (points(20_000, 0.4, 0.2, 1), 0.01), // 2.5 points a voxel: packed keys
+            (points(500, -3.0, 0.05, 2), 0.01),  // negative, a few voxels
+            (points(200, 0.0, 1e12, 3), 0.01),   // spans past 32 bits: the pair sort
+            (vec![[0.123, -0.5, 1.0]; 7], 0.01), // one voxel
+            (Vec::new(), 0.01),
+        ];
+        for (raw, voxel) in &cases {
+            let (a, b) = (voxel_centroids(raw, *voxel), voxel_centroids_by_map(raw, *voxel));
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(&b) {
+                assert_eq!(x.map(f32::to_bits), y.map(f32::to_bits));
+            }
+        }
+    }
+
+    #[test]
+    fn a_voxels_centroid_is_the_mean_of_its_points_and_voxels_come_in_order() {
+        let raw = [[0.011, 0.0, 0.0], [0.019, 0.0, 0.0], [-0.005, 0.0, 0.0], [0.0, 0.0, 0.025]];
+        let c = voxel_centroids(&raw, 0.01);
+        assert_eq!(c, vec![[-0.005, 0.0, 0.0], [0.0, 0.0, 0.025], [0.015, 0.0, 0.0]]);
+    }
+
+    #[test]
+    fn downsampling_draws_without_replacement_until_the_voxels_run_out() {
+        let raw = points(4000, 0.5, 0.5, 4);
+        let voxels = voxel_centroids(&raw, 0.1).len();
+        let few = downsample(&raw, 0.1, voxels / 2, 9);
+        let mut distinct: Vec<_> = few.iter().map(|p| p.map(f32::to_bits)).collect();
+        distinct.sort_unstable();
+        distinct.dedup();
+        assert_eq!(distinct.len(), voxels / 2);
+        assert_eq!(downsample(&raw, 0.1, voxels * 2, 9).len(), voxels * 2);
+        assert_eq!(downsample(&[], 0.1, 3, 9), vec![[0.0; 3]; 3]);
+        assert_eq!(downsample(&raw, 0.1, 5, 9), downsample(&raw, 0.1, 5, 9));
+    }
 }
