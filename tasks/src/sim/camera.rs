@@ -109,11 +109,6 @@ impl Default for CameraRig {
 }
 
 impl CameraRig {
-    /// The four cameras that do not move.
-    pub fn fixed(&self) -> &[Camera] {
-        &self.fixed
-    }
-
     /// The wrist camera now: on the hand, beside the fingers, looking along the tcp's z.
     pub fn wrist(sim: &Sim) -> Camera {
         let t = sim.tcp();
@@ -166,10 +161,7 @@ impl CameraRig {
 
 /// Voxel-grid centroids in a fixed order (sorted by voxel index), then `n` of them drawn
 /// without replacement (or all of them plus draws with replacement when there are fewer).
-///
-/// The voxels are found by sorting (voxel, point index) pairs, not by hashing: a run of equal
-/// voxels holds its points in input order, so each centroid is summed in the same order as a
-/// map filled point by point would sum it (the same bits), at a third of the cost.
+/// The centroids are [`voxel_centroids`]'s.
 pub fn downsample(raw: &[[f64; 3]], voxel: f64, n: usize, seed: u64) -> Vec<[f32; 3]> {
     let centroids = voxel_centroids(raw, voxel);
     if centroids.is_empty() || n == 0 {
