@@ -375,4 +375,13 @@ fn tables_only_writes_what_finished_and_runs_nothing() {
     assert_eq!(manifest["failed"].as_array().unwrap().len(), 3, "{manifest}");
     assert!(sb.path("reports/arch/metrics.csv").is_file());
     assert!(sb.run(&["verify", "arch"]).status.success());
+    // The report names what is missing under its title; finished, it no longer does.
+    let md = std::fs::read_to_string(sb.path("reports/arch/metrics.md")).unwrap();
+    let note = md.lines().nth(2).unwrap_or_default();
+    assert!(note.starts_with("Unfinished: 3 of the plan's 4 cells have no result"), "{md}");
+    assert_eq!(note.matches("(not run)").count(), 3, "{md}");
+    assert!(note.contains("velocity"), "{md}");
+    assert!(sb.run(&["run", "b.yaml", "--out", "arch"]).status.success());
+    let md = std::fs::read_to_string(sb.path("reports/arch/metrics.md")).unwrap();
+    assert!(!md.contains("Unfinished"), "{md}");
 }

@@ -171,3 +171,33 @@ pub fn table_strs(
 ) -> Result<Vec<Option<String>>, ArchiveError> {
     strs(&t.df, column).map_err(polars_err(archive, name))
 }
+
+/// A cell of the plan with no result (`cells.parquet`'s status is not `ok`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Unfinished {
+    pub label: String,
+    /// The training seed; none for a data cell.
+    pub seed: Option<u64>,
+    /// `failed` (which includes "not run") or `skipped`.
+    pub status: String,
+    pub reason: String,
+}
+
+/// The cells without a result, in plan order, and how many cells the plan has.
+pub fn unfinished(archive: &Archive) -> Result<(Vec<Unfinished>, usize), ArchiveError> {
+    let df = archive.read_table("cells")?;
+    let read = || -> PolarsResult<Vec<Unfinished>> {
+        let (label, seed, kind) = (strs(&df, "label")?, uints(&df, "seed")?, strs(&df, "kind")?);
+        let (status, reason) = (strs(&df, "status")?, strs(&df, "reason")?);
+        Ok((0..df.height())
+            .filter(|&i| status[i].as_deref() != Some("ok"))
+            .map(|i| Unfinished {
+                label: label[i].clone().unwrap_or_default(),
+                seed: seed[i].filter(|_| kind[i].as_deref() == Some("model")),
+                status: status[i].clone().unwrap_or_default(),
+                reason: reason[i].clone().unwrap_or_default(),
+            })
+            .collect())
+    };
+    Ok((read().map_err(polars_err(archive, "cells"))?, df.height()))
+}

@@ -304,6 +304,8 @@ pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<P
     })?;
     let rows = frame::metrics(archive, &manifest)?;
     let summary = summarize(&rows);
+    let (unfinished, total) = frame::unfinished(archive)?;
+    let note = unfinished_note(&unfinished, total);
     let mut files = Vec::new();
     let mut put = |name: &str, bytes: &[u8]| -> Result<(), ArchiveError> {
         let p = out.join(name);
@@ -314,9 +316,67 @@ pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<P
     put("metrics.csv", csv(&summary).as_bytes())?;
     let view = ReportView { archive, manifest: &manifest, summary: &summary };
     for (name, bytes) in suite.report(&view)? {
+        let bytes = match &note {
+            Some(n) => with_note(&name, bytes, n),
+            None => bytes,
+        };
         put(&name, &bytes)?;
     }
     Ok(files)
+}
+
+/// The line every Markdown and LaTeX file of a report carries under its title when cells
+/// of the archive's plan have no result (a run stopped early, `run --tables-only`, a failed
+/// cell): which, and why. None when every cell finished, so a complete archive's report is
+/// unchanged by it.
+pub fn unfinished_note(cells: &[frame::Unfinished], total: usize) -> Option<String> {
+    if cells.is_empty() {
+        return None;
+    }
+    let list: Vec<String> = cells
+        .iter()
+        .map(|c| {
+            let seed = c.seed.map(|s| format!(", seed {s}")).unwrap_or_default();
+            let reason = c.reason.lines().next().unwrap_or("").trim();
+            let why = if reason == "not run" {
+                reason.to_string()
+            } else if reason.is_empty() {
+                c.status.clone()
+            } else if reason.chars().count() > 80 {
+                format!("{}: {}…", c.status, reason.chars().take(80).collect::<String>())
+            } else {
+                format!("{}: {reason}", c.status)
+            };
+            format!("{}{seed} ({why})", c.label)
+        })
+        .collect();
+    Some(format!(
+        "Unfinished: {} of the plan's {total} cells have no result, so their rows (and the \
+         comparisons that need them) are missing here: {}.",
+        cells.len(),
+        list.join("; ")
+    ))
+}
+
+/// `bytes` of the report file `name` with `note` under its title: a paragraph in Markdown,
+/// a comment in LaTeX; other files as they are.
+pub fn with_note(name: &str, bytes: Vec<u8>, note: &str) -> Vec<u8> {
+    let (title, insert) = if name.ends_with(".md") {
+        ("# ", format!("\n{note}\n"))
+    } else if name.ends_with(".tex") {
+        ("%", format!("% {note}\n"))
+    } else {
+        return bytes;
+    };
+    let text = match String::from_utf8(bytes) {
+        Ok(t) => t,
+        Err(e) => return e.into_bytes(),
+    };
+    match text.split_once('\n') {
+        Some((first, rest)) if first.starts_with(title) => format!("{first}\n{insert}{rest}").into_bytes(),
+        _ if title == "# " => format!("{note}\n\n{text}").into_bytes(),
+        _ => format!("{insert}{text}").into_bytes(),
+    }
 }
 
 #[cfg(test)]
@@ -341,5 +401,38 @@ mod tests {
         assert!((a.mean - 2.0).abs() < 1e-12);
         assert!((a.half.unwrap() - 4.302653 / 3f64.sqrt()).abs() < 1e-5);
         assert_eq!(aggregate(&[5.0]).half, None);
+    }
+
+    #[test]
+    fn unfinished_cells_are_named_under_each_title() {
+        let cell = |label: &str, seed, status: &str, reason: &str| frame::Unfinished {
+            label: label.into(),
+            seed,
+            status: status.into(),
+            reason: reason.into(),
+        };
+        assert_eq!(unfinished_note(&[], 9), None);
+        let long = format!("training diverged\n{}", "x".repeat(200));
+        let note = unfinished_note(
+            &[
+                cell("naive", Some(1), "failed", "not run"),
+                cell("demos[a]", None, "failed", &long),
+                cell("velocity[0.5]", Some(1), "skipped", "dependency demos[a] failed"),
+            ],
+            9,
+        )
+        .unwrap();
+        assert_eq!(
+            note,
+            "Unfinished: 3 of the plan's 9 cells have no result, so their rows (and the comparisons \
+             that need them) are missing here: naive, seed 1 (not run); demos[a] (failed: training \
+             diverged); velocity[0.5], seed 1 (skipped: dependency demos[a] failed)."
+        );
+        let put = |name: &str, text: &str| String::from_utf8(with_note(name, text.into(), "N.")).unwrap();
+        assert_eq!(put("t.md", "# T\n\ncap\n"), "# T\n\nN.\n\ncap\n");
+        assert_eq!(put("t.md", "| a |\n"), "N.\n\n| a |\n");
+        assert_eq!(put("t.tex", "% gen\n\\begin\n"), "% gen\n% N.\n\\begin\n");
+        assert_eq!(put("t.tex", "\\begin\n"), "% N.\n\\begin\n");
+        assert_eq!(put("t.csv", "a,b\n"), "a,b\n");
     }
 }
