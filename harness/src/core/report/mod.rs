@@ -304,8 +304,14 @@ pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<P
     })?;
     let rows = frame::metrics(archive, &manifest)?;
     let summary = summarize(&rows);
-    let (unfinished, total) = frame::unfinished(archive)?;
-    let note = unfinished_note(&unfinished, total);
+    // The manifest lists the unfinished cells' ids; their labels and reasons are read only
+    // when there are any.
+    let note = if manifest.failed.is_empty() && manifest.skipped.is_empty() {
+        None
+    } else {
+        let (unfinished, total) = frame::unfinished(archive)?;
+        unfinished_note(&unfinished, total)
+    };
     let mut files = Vec::new();
     let mut put = |name: &str, bytes: &[u8]| -> Result<(), ArchiveError> {
         let p = out.join(name);
