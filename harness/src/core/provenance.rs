@@ -57,8 +57,13 @@ pub fn machine() -> BTreeMap<String, String> {
         m.insert("hostname".into(), h.trim().into());
     }
     // What decides libtorch's kernels, and so the bits of its results (`learn::KERNEL_ENV`).
-    if let Some(model) = std::fs::read_to_string("/proc/cpuinfo").ok().as_deref().and_then(cpu_model) {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    if let Some(model) = cpu_model(&cpuinfo) {
         m.insert("cpu".into(), model);
+    }
+    // Two CPUs of one `model name` ("AMD EPYC") may differ in the kernels they get.
+    if let Some(id) = cpu_id(&cpuinfo) {
+        m.insert("cpu_id".into(), id);
     }
     m.insert("simd".into(), simd());
     let env: Vec<String> = crate::learn::KERNEL_ENV
@@ -75,6 +80,23 @@ fn cpu_model(cpuinfo: &str) -> Option<String> {
         .lines()
         .find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == "model name"))
         .map(|(_, v)| v.trim().to_string())
+}
+
+/// The first processor's `vendor_id`, `cpu family`, `model` and `stepping` of a
+/// `/proc/cpuinfo`, as "AuthenticAMD family 23 model 49 stepping 0"; `None` without a family.
+fn cpu_id(cpuinfo: &str) -> Option<String> {
+    let first = cpuinfo.split("\n\n").next().unwrap_or("");
+    let field = |name: &str| {
+        first.lines().find_map(|l| l.split_once(':').filter(|(k, _)| k.trim() == name)).map(|(_, v)| v.trim())
+    };
+    let family = field("cpu family")?;
+    let mut id = format!("{} family {family}", field("vendor_id").unwrap_or("?"));
+    for name in ["model", "stepping"] {
+        if let Some(v) = field(name) {
+            id.push_str(&format!(" {name} {v}"));
+        }
+    }
+    Some(id)
 }
 
 /// The vector extensions this CPU has, of those that change which kernels run.
@@ -108,6 +130,14 @@ mod tests {
                     processor\t: 1\nmodel name\t: other\n";
         assert_eq!(cpu_model(info).as_deref(), Some("AMD EPYC"));
         assert_eq!(cpu_model("processor\t: 0\n"), None);
+    }
+
+    #[test]
+    fn the_cpu_id_is_the_first_processors_vendor_family_model_and_stepping() {
+        let info = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n\
+                    model name\t: AMD EPYC\nstepping\t: 1\n\nprocessor\t: 1\ncpu family\t: 23\n";
+        assert_eq!(cpu_id(info).as_deref(), Some("AuthenticAMD family 26 model 2 stepping 1"));
+        assert_eq!(cpu_id("processor\t: 0\nmodel name\t: AMD EPYC\n"), None);
     }
 
     #[test]

@@ -74,13 +74,16 @@ impl Backend {
 }
 
 /// The environment variables that choose libtorch's CPU kernels: ATen's own vectorised ops
-/// (`ATEN_CPU_CAPABILITY`), MKL's BLAS (`MKL_CBWR`, its conditional numerical
-/// reproducibility) and oneDNN's convolutions (`ONEDNN_MAX_CPU_ISA`). Unset, libtorch picks
-/// kernels by the CPU it finds, and the bits of a result change with them (README, "The same
-/// cell on every CPU"), so the manifest records their values beside the CPU's model and
-/// vector extensions. The harness sets none of them: setting them changes the bits on this
-/// project's own machine too (measured), so a pinned run would not repeat the unpinned ones.
-pub const KERNEL_ENV: [&str; 3] = ["ATEN_CPU_CAPABILITY", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA"];
+/// (`ATEN_CPU_CAPABILITY`), MKL's BLAS (`MKL_ENABLE_INSTRUCTIONS`, the highest instruction
+/// set it may dispatch to, and `MKL_CBWR`, its conditional numerical reproducibility) and
+/// oneDNN's convolutions (`ONEDNN_MAX_CPU_ISA`). Unset, libtorch picks kernels by the CPU it
+/// finds, and the bits of a result change with them (README, "The same cell on every CPU"),
+/// so the manifest records their values beside the CPU's model, family and vector extensions.
+/// The harness sets none of them. Measured: `MKL_CBWR` changes the bits on an AVX2 machine
+/// too; on an AVX-512 machine `ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2
+/// MKL_ENABLE_INSTRUCTIONS=AVX2` gave the successes an unpinned AVX2 machine had given.
+pub const KERNEL_ENV: [&str; 4] =
+    ["ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA"];
 
 /// Where networks run: the one place the backend is chosen. Training uses the same device
 /// with autodiff (burn's own autodiff on every backend, so the gradients are computed by the
