@@ -79,9 +79,10 @@ impl Backend {
 /// oneDNN's convolutions (`ONEDNN_MAX_CPU_ISA`). Unset, libtorch picks kernels by the CPU it
 /// finds, and the bits of a result change with them (README, "The same cell on every CPU"),
 /// so the manifest records their values beside the CPU's model, family and vector extensions.
-/// The harness sets none of them. Measured: `MKL_CBWR` changes the bits on an AVX2 machine
-/// too; on an AVX-512 machine `ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2
-/// MKL_ENABLE_INSTRUCTIONS=AVX2` gave the successes an unpinned AVX2 machine had given.
+/// The binary sets none of them; the launcher (`./flowdistill`) sets `ATEN_CPU_CAPABILITY=avx2
+/// ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2` on a CPU with AVX-512 where they are
+/// unset: measured there, they gave four expert cells the successes an unpinned AVX2 machine
+/// had given. `MKL_CBWR` is left alone: it changes the bits on an AVX2 machine too.
 pub const KERNEL_ENV: [&str; 4] =
     ["ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA"];
 
