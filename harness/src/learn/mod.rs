@@ -82,7 +82,7 @@ impl Backend {
 /// The binary sets none of them; the launcher (`./flowdistill`) sets `ATEN_CPU_CAPABILITY=avx2
 /// ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2` on a CPU with AVX-512 where they are
 /// unset: measured there, they gave four expert cells the successes an unpinned AVX2 machine
-/// had given. `MKL_CBWR` is left alone: it changes the bits on an AVX2 machine too.
+/// had given. `MKL_CBWR` is not set: the pins with it changed the bits on an AVX2 machine.
 pub const KERNEL_ENV: [&str; 4] =
     ["ATEN_CPU_CAPABILITY", "MKL_ENABLE_INSTRUCTIONS", "MKL_CBWR", "ONEDNN_MAX_CPU_ISA"];
 
