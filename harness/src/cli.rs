@@ -58,6 +58,14 @@ pub enum Command {
         /// Do not write the report after the run.
         #[arg(long)]
         no_report: bool,
+        /// Report folder [default: reports/<name> beside the results/ folder that holds
+        /// the archive, else beside the archive]
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Write into an --out that holds another spec's or suite's archive (its tables are
+        /// replaced), and over a report folder of another archive.
+        #[arg(long)]
+        force: bool,
         /// Which burn backend runs the networks (libtorch ones: see README, "Backends and speed")
         #[arg(long, value_enum, default_value_t = Backend::Flex)]
         backend: Backend,
@@ -96,12 +104,16 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Regenerate tables and figures from an archive.
+    /// Regenerate tables and figures from an archive (a light one too).
     Report {
         archive: PathBuf,
-        /// Output folder [default: reports/<archive name>]
+        /// Output folder [default: reports/<name> beside the results/ folder that holds the
+        /// archive, else beside the archive]
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Write over a folder that holds another archive's report.
+        #[arg(long)]
+        force: bool,
     },
     /// Compare two archives: success per task on paired episodes (exact McNemar, Holm, a
     /// paired bootstrap of the task average) and metrics paired by training seed (paired t).
@@ -113,8 +125,19 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Check an archive's tables and cell files against their checksums.
+    /// Check an archive's tables and cell files against their checksums (a light archive's
+    /// pruned files against their record; an interrupted run's finished cells by their own).
     Verify { archive: PathBuf },
+    /// Make a light archive: remove the heavy files (demo files, model weights, Slurm logs),
+    /// recording each one's path, size and blake3 in the manifest. Tables, results, logs,
+    /// loss curves and episodes stay, so report, compare, status and verify still work.
+    Prune {
+        archive: PathBuf,
+        /// Keep the latest training checkpoint of each unfinished cell, so that the light
+        /// archive carries those trainings on to another machine.
+        #[arg(long)]
+        keep_checkpoints: bool,
+    },
     /// Time and peak memory of the Panda policy's training step at a profile's size, on random
     /// data: to choose a batch that fits a machine before a long run.
     StepCost {
@@ -265,7 +288,8 @@ impl Failure {
     /// An archive error: bad input when the path is not an archive, else a failure (a
     /// damaged archive, a full disk, a permission).
     fn archive(e: ArchiveError) -> Self {
-        let code = if matches!(e, ArchiveError::NotAnArchive { .. }) { 2 } else { 1 };
+        let code =
+            if matches!(e, ArchiveError::NotAnArchive { .. } | ArchiveError::Refused { .. }) { 2 } else { 1 };
         Self { code, message: e.to_string() }
     }
 }
@@ -295,7 +319,7 @@ fn finalize(a: &Archive, registry: &Registry) -> Result<ExitCode, Failure> {
         let _lock = a.lock().map_err(Failure::archive)?;
         a.write_tables(&s, &p, suite).map_err(Failure::archive)?
     };
-    let files = report::write(a, Path::new(&sub.report_dir), registry).map_err(Failure::archive)?;
+    let files = report::write(a, Path::new(&sub.report_dir), registry, false).map_err(Failure::archive)?;
     eprintln!(
         "{}: tables written; {} failed, {} skipped; report: {} files in {}",
         a.root.display(),
@@ -311,14 +335,25 @@ fn finalize(a: &Archive, registry: &Registry) -> Result<ExitCode, Failure> {
     })
 }
 
-fn default_report_dir(archive: &Path) -> PathBuf {
-    let name = archive
-        .canonicalize()
-        .ok()
-        .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
-        .or_else(|| archive.file_name().map(|n| n.to_string_lossy().into_owned()))
-        .unwrap_or_else(|| "archive".into());
-    PathBuf::from("reports").join(name)
+/// Where an archive's report goes by default: `reports/NAME` beside the `results/` folder
+/// that holds `results/NAME`, else `reports/NAME` beside the archive itself, so that an
+/// archive outside a checkout never writes into the checkout's `reports/`.
+pub fn default_report_dir(archive: &Path) -> PathBuf {
+    let full = std::path::absolute(archive).unwrap_or_else(|_| archive.to_path_buf());
+    let full = full.canonicalize().unwrap_or(full);
+    let name = full.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "archive".into());
+    let parent = full.parent().unwrap_or(Path::new("."));
+    let base = match parent.file_name() {
+        Some(n) if n == "results" => parent.parent().unwrap_or(parent),
+        _ => parent,
+    };
+    let dir = base.join("reports").join(name);
+    // Shown relative to the current folder when it lies under it.
+    let here = std::env::current_dir().ok().and_then(|c| c.canonicalize().ok());
+    match here.and_then(|h| dir.strip_prefix(&h).ok().map(Path::to_path_buf)) {
+        Some(rel) => rel,
+        None => dir,
+    }
 }
 
 fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
@@ -337,7 +372,15 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             } else {
                 let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
                 let copy = engine::borrowable(&p, &out, &engine::default_sources(&out));
-                print!("{}", render_plan(&p, &out, &copy));
+                let here = Archive::new(&out);
+                let to_run = p
+                    .cells
+                    .iter()
+                    .filter(|c| !here.cell(&c.id).is_done() && !copy.contains_key(&c.id))
+                    .map(|c| c.id.clone())
+                    .collect();
+                let rebuild = engine::rebuilds(&here, &p, &to_run);
+                print!("{}", render_plan(&p, &out, &copy, &rebuild));
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -346,6 +389,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             out,
             jobs,
             no_report,
+            report: report_out,
+            force,
             backend,
             profile,
             reuse,
@@ -360,6 +405,13 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let s = load_spec(&spec, registry, profile.as_deref())?;
             let p = plan::plan(&s, registry);
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
+            // Refused before anything runs: another spec's archive in --out, another
+            // archive's report where this one's would go.
+            Archive::new(&out).check_owner(p.suite, &s.name, force).map_err(Failure::archive)?;
+            let report_dir = report_out.unwrap_or_else(|| default_report_dir(&out));
+            if !no_report {
+                report::check_target(&report_dir, p.suite, &s.name, force).map_err(Failure::archive)?;
+            }
             let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
             let jobs = jobs.unwrap_or(cpus);
             let compute = Compute::new(backend, (cpus / jobs).max(1)).map_err(Failure::input)?;
@@ -383,11 +435,10 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                     if no_reuse || !reuse.is_empty() { reuse.clone() } else { engine::default_sources(&out) };
                 let m = {
                     let _lock = a.lock().map_err(Failure::archive)?;
-                    // Copying finished cells from sibling archives is not running them.
-                    for (src, n) in engine::import_finished(&a, &p, &sources).map_err(Failure::archive)? {
-                        eprintln!("{n} finished cells copied from {src}");
-                    }
-                    a.write_tables(&s, &p, suite).map_err(Failure::archive)?
+                    // Checking and copying finished cells (from sibling archives) is not
+                    // running them.
+                    engine::prepare(&a, &s, &p, suite, &sources).map_err(Failure::archive)?;
+                    a.read_manifest().map_err(Failure::archive)?
                 };
                 eprintln!(
                     "{}: tables of {} cells written ({} not finished)",
@@ -396,9 +447,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                     m.failed.len() + m.skipped.len()
                 );
                 if !no_report {
-                    let dir = default_report_dir(&out);
-                    let files = report::write(&a, &dir, registry).map_err(Failure::archive)?;
-                    eprintln!("report: {} files in {}", files.len(), dir.display());
+                    let files = report::write(&a, &report_dir, registry, force).map_err(Failure::archive)?;
+                    eprintln!("report: {} files in {}", files.len(), report_dir.display());
                 }
                 return Ok(ExitCode::SUCCESS);
             }
@@ -406,7 +456,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                 if sargs.max_parallel == Some(0) || sargs.cpus_per_task == 0 {
                     return Err(Failure::input("--max-parallel and --cpus-per-task must be at least 1"));
                 }
-                let report_dir = std::env::current_dir().unwrap_or_default().join(default_report_dir(&out));
+                let report_dir = std::path::absolute(&report_dir).unwrap_or(report_dir);
                 let opts = slurm::SlurmOptions {
                     partition: sargs.partition,
                     max_parallel: sargs.max_parallel,
@@ -443,7 +493,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let opts = RunOptions { out: out.clone(), jobs, compute, reuse };
             let summary = engine::run(&s, &p, registry, &opts).map_err(Failure::archive)?;
             eprintln!(
-                "{}: {} cells ({} run, {} evaluated with reused weights, {} already finished ({} copied from other archives), {} failed, {} skipped) in {:.1} s",
+                "{}: {} cells ({} run, {} evaluated with reused weights, {} already finished ({} copied from other archives), {} failed, {} skipped; {} rebuilt) in {:.1} s",
                 out.display(),
                 summary.total,
                 summary.ran,
@@ -452,12 +502,13 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                 summary.imported,
                 summary.failed.len(),
                 summary.skipped.len(),
+                summary.rebuilt.len(),
                 summary.seconds
             );
             if !no_report {
-                let dir = default_report_dir(&out);
-                let files = report::write(&Archive::new(&out), &dir, registry).map_err(Failure::archive)?;
-                eprintln!("report: {} files in {}", files.len(), dir.display());
+                let files = report::write(&Archive::new(&out), &report_dir, registry, force)
+                    .map_err(Failure::archive)?;
+                eprintln!("report: {} files in {}", files.len(), report_dir.display());
             }
             for (what, id, reason) in &summary.failed {
                 eprintln!("failed: {what} [{id}]: {reason}");
@@ -471,9 +522,10 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                 Ok(ExitCode::from(1))
             }
         }
-        Command::Report { archive, out } => {
+        Command::Report { archive, out, force } => {
             let out = out.unwrap_or_else(|| default_report_dir(&archive));
-            let files = report::write(&Archive::new(&archive), &out, registry).map_err(Failure::archive)?;
+            let files =
+                report::write(&Archive::new(&archive), &out, registry, force).map_err(Failure::archive)?;
             for f in files {
                 println!("{}", f.display());
             }
@@ -507,10 +559,6 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let cell = p
                 .cell(&id)
                 .ok_or_else(|| Failure::input(format!("{}: no cell {id} in its plan", archive.display())))?;
-            if a.cell(&id).is_done() {
-                eprintln!("{}: already finished", engine::describe(cell));
-                return Ok(ExitCode::SUCCESS);
-            }
             let _lock = slurm::lock_cell(&a, &id).map_err(Failure::slurm)?;
             let threads = std::env::var("SLURM_CPUS_PER_TASK")
                 .ok()
@@ -523,6 +571,14 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let t0 = std::time::Instant::now();
             let what = engine::describe(cell);
             match engine::run_single(&a, &p, registry, cell, &compute) {
+                engine::Outcome::Cached => {
+                    eprintln!("{what}: already finished");
+                    Ok(ExitCode::SUCCESS)
+                }
+                engine::Outcome::Rebuilt(how) => {
+                    eprintln!("{how}: {what} [{id}]");
+                    Ok(ExitCode::SUCCESS)
+                }
                 engine::Outcome::Ran | engine::Outcome::Reused => {
                     eprintln!("ok: {what} [{id}] ({:.1} s)", t0.elapsed().as_secs_f64());
                     Ok(ExitCode::SUCCESS)
@@ -541,13 +597,18 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
         Command::Finalize { archive } => finalize(&Archive::new(&archive), registry),
         Command::Status { archive, json } => {
             let a = Archive::new(&archive);
-            if !a.manifest_path().is_file() && !a.root.join("slurm/submission.json").is_file() {
+            let cells = if a.manifest_path().is_file() || a.root.join("slurm/submission.json").is_file() {
+                slurm::status(&a, registry).map_err(Failure::slurm)?
+            } else if a.root.join("cells").is_dir() {
+                // No manifest yet (a run interrupted before it wrote one): what the cell
+                // folders say.
+                cells_without_manifest(&a)
+            } else {
                 return Err(Failure::input(format!(
-                    "{}: not an archive (no manifest.json, and no Slurm submission)",
+                    "{}: not an archive (no manifest.json, no cells/, and no Slurm submission)",
                     archive.display()
                 )));
-            }
-            let cells = slurm::status(&a, registry).map_err(Failure::slurm)?;
+            };
             let mut counts: std::collections::BTreeMap<&str, usize> = Default::default();
             for c in &cells {
                 *counts.entry(c.state.as_str()).or_default() += 1;
@@ -575,10 +636,46 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Prune { archive, keep_checkpoints } => {
+            let a = Archive::new(&archive);
+            let before = crate::core::archive::dir_bytes(&a.root);
+            let p = a.prune(keep_checkpoints).map_err(Failure::archive)?;
+            println!(
+                "{}: {} files pruned ({} bytes), {} of {} bytes left ({:.1}%)",
+                archive.display(),
+                p.files,
+                p.bytes,
+                p.left,
+                before,
+                100.0 * p.left as f64 / before.max(1) as f64
+            );
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Verify { archive } => {
-            let problems = Archive::new(&archive).verify().map_err(Failure::archive)?;
+            let a = Archive::new(&archive);
+            let problems = match a.verify() {
+                Ok(p) => p,
+                Err(ArchiveError::NotAnArchive { .. }) if a.root.join("cells").is_dir() => {
+                    let (n, problems) = a.verify_cells();
+                    if problems.is_empty() {
+                        println!(
+                            "{}: ok so far: no manifest.json yet (a run interrupted or still running); {n} finished cells match their records",
+                            archive.display()
+                        );
+                        return Ok(ExitCode::SUCCESS);
+                    }
+                    problems
+                }
+                Err(e) => return Err(Failure::archive(e)),
+            };
             if problems.is_empty() {
-                println!("{}: ok", archive.display());
+                let m = a.read_manifest().map_err(Failure::archive)?;
+                let light = if m.pruned.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (light: {} files pruned, as recorded)", m.pruned.len())
+                };
+                println!("{}: ok{light}", archive.display());
                 Ok(ExitCode::SUCCESS)
             } else {
                 for p in problems {
@@ -590,11 +687,54 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
     }
 }
 
-/// The plan as a table for people.
+/// The state of each cell folder of an archive that has no manifest: finished (its record
+/// checks), failed (its `failed.json`), or begun and not finished (`missing`).
+fn cells_without_manifest(a: &Archive) -> Vec<slurm::CellStatus> {
+    let mut ids: Vec<String> = std::fs::read_dir(a.root.join("cells"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !n.starts_with('.'))
+        .collect();
+    ids.sort();
+    let none = std::collections::BTreeMap::new();
+    ids.into_iter()
+        .map(|id| {
+            let dir = a.cell(&id);
+            let label = crate::core::archive::read_json::<serde_json::Value>(&dir.path("cell.json"))
+                .ok()
+                .and_then(|v| {
+                    v.get("label").or_else(|| v.get("method")).and_then(|m| m.as_str()).map(str::to_string)
+                })
+                .unwrap_or_else(|| "?".into());
+            let (state, reason) = if dir.is_done() {
+                match a.check_cell(&id, None, &none, false) {
+                    Ok(_) => ("finished", None),
+                    Err(why) => ("failed", Some(format!("its record does not check: {why}"))),
+                }
+            } else if let Some(f) = dir.read_failure() {
+                ("failed", Some(format!("{}: {}", f.status, f.reason)))
+            } else {
+                ("missing", Some("begun, not finished".to_string()))
+            };
+            slurm::CellStatus { id, cell: label, state: state.into(), reason, job: None }
+        })
+        .collect()
+}
+
 /// The plan as a table: one line per cell with its status against the archive `out`
 /// (`done` there, `copy <archive>` when a sibling archive has it finished, else `run`); the
 /// task list is last, since a student's is long.
-pub fn render_plan(p: &plan::Plan, out: &Path, copy: &std::collections::BTreeMap<String, PathBuf>) -> String {
+/// A finished cell of a light archive whose pruned artifacts a cell to run needs shows as
+/// `rebuild` (`rebuild`), and comes before them.
+pub fn render_plan(
+    p: &plan::Plan,
+    out: &Path,
+    copy: &std::collections::BTreeMap<String, PathBuf>,
+    rebuild: &std::collections::BTreeSet<String>,
+) -> String {
     let here = Archive::new(out);
     let mut s = format!(
         "spec {} ({} suite): {} cells; status against {}\n",
@@ -611,7 +751,9 @@ pub fn render_plan(p: &plan::Plan, out: &Path, copy: &std::collections::BTreeMap
             if !c.aliases.is_empty() {
                 method.push_str(&format!(" (= {})", c.aliases.join(", ")));
             }
-            let status = if here.cell(&c.id).is_done() {
+            let status = if rebuild.contains(&c.id) {
+                "rebuild".to_string()
+            } else if here.cell(&c.id).is_done() {
                 "done".to_string()
             } else if let Some(src) = copy.get(&c.id) {
                 format!("copy {}", src.display())
@@ -646,7 +788,16 @@ pub fn render_plan(p: &plan::Plan, out: &Path, copy: &std::collections::BTreeMap
         rows.iter().filter(|r| r[5] == "done").count(),
         rows.iter().filter(|r| r[5].starts_with("copy")).count(),
     );
-    s.push_str(&format!("{done} done, {copied} to copy, {} to run\n", rows.len() - done - copied));
+    let rebuilt = rows.iter().filter(|r| r[5] == "rebuild").count();
+    s.push_str(&format!(
+        "{done} done, {copied} to copy, {} to run{}\n",
+        rows.len() - done - copied - rebuilt,
+        if rebuilt > 0 {
+            format!(", {rebuilt} to rebuild (done, their pruned artifacts computed again)")
+        } else {
+            String::new()
+        }
+    ));
     for n in &p.notes {
         s.push_str(&format!("note: {n}\n"));
     }

@@ -103,7 +103,8 @@ fn a_three_level_dag_runs_in_order_resumes_after_sigkill_and_skips_dependents_of
     child.wait().unwrap();
     let finished_before = done();
     assert!((4..10).contains(&finished_before), "killed after {finished_before} cells");
-    assert!(!out.join("manifest.json").exists(), "the child finished before it was killed");
+    // (The run wrote its manifest before its first cell, so the killed archive is one.)
+    assert!(out.join("manifest.json").exists(), "an interrupted run's archive has a manifest");
     let (_, p) = spec_and_plan();
     let archive = Archive::new(&out);
     let before: BTreeMap<String, Vec<u8>> = p
@@ -171,7 +172,7 @@ fn a_three_level_dag_runs_in_order_resumes_after_sigkill_and_skips_dependents_of
     // The suite's table and report come through the same code as the toy's.
     assert_eq!(manifest.tables["fake_demos"].rows, 3);
     let report = dir.path().join("report");
-    let files = harness::core::report::write(&archive, &report, &registry()).unwrap();
+    let files = harness::core::report::write(&archive, &report, &registry(), false).unwrap();
     assert!(files.iter().any(|f| f.ends_with("fake.md")) && files.iter().any(|f| f.ends_with("metrics.csv")));
 
     // A rerun does nothing new; the failed cell is tried again and fails again.

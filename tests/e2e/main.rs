@@ -2,6 +2,7 @@
 //! temporary directory, and the library where a test needs a suite of its own (the fake
 //! suite of `fake_suite/`). Split by subject; shared helpers in `support`.
 
+mod archive;
 mod bad_input;
 mod dag;
 mod fake_suite;

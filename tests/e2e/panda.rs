@@ -129,7 +129,10 @@ fn panda_sweep_collects_demo_cells_once_with_the_same_bytes_every_time() {
     // One archive format: the manifest, cells.parquet and the suite's table.
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(sb.path("a/manifest.json")).unwrap()).unwrap();
-    assert_eq!((manifest["suite"].as_str(), manifest["format"].as_u64()), (Some("panda"), Some(2)));
+    assert_eq!(
+        (manifest["suite"].as_str(), manifest["format"].as_u64()),
+        (Some("panda"), Some(u64::from(harness::core::archive::FORMAT)))
+    );
     assert_eq!(manifest["plan"]["cells"][0]["method"], "demos");
     assert!(manifest["plan"]["cells"][0]["seed"].is_null(), "demo cells have no training seed");
     let archive = harness::core::archive::Archive::new(sb.path("a"));

@@ -263,7 +263,8 @@ fn a_run_killed_with_sigkill_resumes_to_the_same_archive() {
     }
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
-    assert!(!sb.path("arch/manifest.json").exists(), "the run finished before it was killed");
+    let done = files_under(&sb.path("arch/cells")).iter().filter(|p| p.ends_with("result.json")).count();
+    assert!(done < 7, "the run finished before it was killed");
 
     let o = sb.run(&["run", "spec.yaml", "--out", "arch", "--jobs", "1", "--no-report"]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -304,7 +305,7 @@ fn a_diverging_cell_fails_alone_and_the_run_says_which() {
     let manifest = std::fs::read_to_string(sb.path("arch/manifest.json")).unwrap();
     let m: serde_json::Value = serde_json::from_str(&manifest).unwrap();
     assert_eq!(m["failed"].as_array().unwrap().len(), 1);
-    assert_eq!(m["format"], 2);
+    assert_eq!(m["format"], harness::core::archive::FORMAT);
     assert!(sb.run(&["verify", "arch"]).status.success());
     // The swept settings are typed columns of every table; the failure is in cells.parquet.
     let cells = table(&sb.path("arch"), "cells");

@@ -176,11 +176,18 @@ fn slurm_runs_toy_and_panda_sweeps_like_the_local_launcher() {
     std::fs::remove_dir_all(sb.path(&format!("sl/cells/{removed}"))).unwrap();
     let st2 = states(&status(&sb, &cluster, "sl"));
     assert_eq!(st2[&removed].0, "missing", "{st2:?}");
-    // Resubmit: only the cancelled, skipped and removed cells run; finished ones are kept.
+    // Resubmit: the cancelled, skipped and removed cells run, and the finished dependents of
+    // the removed one are submitted to be checked against what it gives when it has run
+    // again (the same bits: they stay finished, their results untouched, below).
     let re = run_in(&sb, &cluster, &["run", "toy.yaml", "--out", "sl", "--launcher", "slurm", "--no-reuse"]);
     assert_eq!(re.status.code(), Some(0), "{}", stderr(&re));
-    let want = failed.len() + 1;
-    assert!(stderr(&re).contains(&format!("{want} submitted")), "{}", stderr(&re));
+    let submitted: usize = stderr(&re)
+        .split(" submitted)")
+        .next()
+        .and_then(|s| s.rsplit(", ").next())
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no count submitted: {}", stderr(&re)));
+    assert!(submitted > failed.len(), "{}", stderr(&re));
     cluster.drain("toy resubmission", || {});
     let st = status(&sb, &cluster, "sl");
     assert_eq!(st["counts"]["finished"], 10, "{st}");
@@ -201,19 +208,27 @@ fn slurm_runs_toy_and_panda_sweeps_like_the_local_launcher() {
     );
     assert!(sb.run(&["verify", "sl"]).status.success());
 
-    // --- A Panda smoke sweep (demos, experts, every student), with a running cell seen.
-    sb.write("x.yaml", crate::panda::EVERY_METHOD);
+    // --- A Panda smoke sweep (demos, experts, every student), with a running training
+    // cancelled after a checkpoint. The Slurm run saves checkpoints, the local one does not:
+    // `checkpoint_every` is in no id, so they are the same cells.
+    let spec = crate::panda::EVERY_METHOD.replace("seeds: [0]}", "seeds: [0], settings: {steps: 200}}");
+    sb.write("x.yaml", &spec);
+    sb.write("xs.yaml", &spec.replace("steps: 200}", "steps: 200, checkpoint_every: 10}"));
     let local = sb.run(&["run", "x.yaml", "--out", "plocal", "--no-reuse"]);
     assert!(local.status.success(), "{}", stderr(&local));
-    let sub = run_in(&sb, &cluster, &["run", "x.yaml", "--out", "psl", "--launcher", "slurm", "--no-reuse"]);
+    let sub = run_in(&sb, &cluster, &["run", "xs.yaml", "--out", "psl", "--launcher", "slurm", "--no-reuse"]);
     assert_eq!(sub.status.code(), Some(0), "{}", stderr(&sub));
     assert_eq!(array_ids(&stderr(&sub)).len(), 3, "demos, experts, students: {}", stderr(&sub));
-    // Kill a running task (scancel): the cell is left unfinished, with Slurm's reason.
+    // Kill a running training task (scancel) once it has saved a checkpoint: the cell is left
+    // unfinished, with Slurm's reason, and its checkpoint.
     let t0 = Instant::now();
     let killed = loop {
         let v = status(&sb, &cluster, "psl");
-        let running = v["cells"].as_array().unwrap().iter().find(|c| c["state"] == "running").cloned();
-        if let Some(c) = running {
+        let running = v["cells"].as_array().unwrap().iter().find(|c| {
+            c["state"] == "running"
+                && sb.path(&format!("psl/cells/{}/train-checkpoint.bin", c["id"].as_str().unwrap())).is_file()
+        });
+        if let Some(c) = running.cloned() {
             let job = c["job"].as_str().unwrap().to_string();
             assert!(cluster.cmd("scancel", &[&job]).status.success());
             std::thread::sleep(Duration::from_millis(1500));
@@ -233,11 +248,24 @@ fn slurm_runs_toy_and_panda_sweeps_like_the_local_launcher() {
     assert!(
         !files_under(&sb.path(&format!("psl/cells/{killed}"))).iter().any(|p| p.ends_with("result.json"))
     );
-    let re = run_in(&sb, &cluster, &["run", "x.yaml", "--out", "psl", "--launcher", "slurm", "--no-reuse"]);
+    assert!(sb.path(&format!("psl/cells/{killed}/train-checkpoint.bin")).is_file());
+    let re = run_in(&sb, &cluster, &["run", "xs.yaml", "--out", "psl", "--launcher", "slurm", "--no-reuse"]);
     assert_eq!(re.status.code(), Some(0), "{}", stderr(&re));
     cluster.drain("panda resubmission", || {});
     let st = status(&sb, &cluster, "psl");
     assert_eq!(st["counts"]["finished"], 8, "{st}");
+    // The cancelled training resumed from its checkpoint (two segments) to the bits the
+    // uninterrupted local run gave.
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(sb.path(&format!("psl/cells/{killed}/result.json"))).unwrap())
+            .unwrap();
+    let segments = r["training_segments"].as_array().map(Vec::len).unwrap_or(0);
+    assert_eq!(segments, 2, "resumed once: {r}");
+    assert_eq!(
+        std::fs::read(sb.path(&format!("psl/cells/{killed}/model.safetensors"))).unwrap(),
+        std::fs::read(sb.path(&format!("plocal/cells/{killed}/model.safetensors"))).unwrap(),
+        "the resumed training's weights are the uninterrupted one's"
+    );
     for f in ["success_table.csv", "success_table.md", "metrics.csv"] {
         assert_eq!(
             std::fs::read(sb.path(&format!("reports/psl/{f}"))).unwrap(),

@@ -20,8 +20,16 @@ use super::settings::Value;
 use super::spec::Spec;
 use super::suite::{CellOutput, Metric, Suite};
 
-/// The archive's format version, in every manifest.
-pub const FORMAT: u32 = 2;
+/// The file name of a model cell's latest training checkpoint.
+pub const TRAIN_CHECKPOINT: &str = "train-checkpoint.bin";
+
+/// The archive's format version, in every manifest. Format 3 adds the digests that chain
+/// every file to the manifest (`Manifest::cells`, `CellResult::models` and `::inputs`,
+/// `TrainedModel::weights_blake3`) and light archives (`Manifest::pruned`); format 2
+/// archives are still read (their result files are then checked file by file only).
+pub const FORMAT: u32 = 3;
+/// The formats this version reads.
+pub const READS: [u32; 2] = [2, 3];
 
 /// Errors of the archive, with the path involved.
 #[derive(Debug, thiserror::Error)]
@@ -35,6 +43,10 @@ pub enum ArchiveError {
     /// The path is not an archive at all (bad input, not a damaged archive).
     #[error("{path}: {message}")]
     NotAnArchive { path: PathBuf, message: String },
+    /// The request does not fit the archive (another suite's or spec's archive, a report
+    /// folder of another archive): bad input, nothing was written.
+    #[error("{path}: {message}")]
+    Refused { path: PathBuf, message: String },
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ArchiveError + '_ {
@@ -160,7 +172,7 @@ impl Columns {
 
 /// A trained model as the archive keeps it under the cell's training id: its weights, its
 /// loss curve and how long it trained.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct TrainedModel {
     #[serde(skip)]
     pub checkpoint: Vec<u8>,
@@ -169,6 +181,14 @@ pub struct TrainedModel {
     #[serde(default)]
     pub val_curve: Vec<(usize, f64)>,
     pub train_seconds: f64,
+    /// blake3 of the weights file beside this record (written by the archive; none in
+    /// records written before format 3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights_blake3: Option<String>,
+    /// What it was trained on: its cell's [`CellResult::inputs`], by the dependencies'
+    /// training ids (written by the archive).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub inputs: BTreeMap<String, String>,
 }
 
 /// `result.json`: what a finished cell measured, and the checksum of each of its files.
@@ -190,10 +210,142 @@ pub struct CellResult {
     pub threads: Option<usize>,
     /// blake3 of every other file in the cell's folder, by name.
     pub files: BTreeMap<String, String>,
+    /// blake3 of the shared files the cell wrote or evaluated (`models/<train id>.*`), by
+    /// their path in the archive.
+    #[serde(default)]
+    pub models: BTreeMap<String, String>,
+    /// What the cell consumed: for each dependency (by id), the [`CellResult::artifact_digest`]
+    /// it had when this cell read it. A cell whose dependency has since other files is not
+    /// finished.
+    #[serde(default)]
+    pub inputs: BTreeMap<String, String>,
+    /// A model that resumed from training checkpoints: each segment of its training (where
+    /// it started, and the revision, backend, threads and CPU that ran it). Empty for a
+    /// training that ran in one go.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub training_segments: Vec<Segment>,
+    /// A rebuilt artifact's result (`rebuilt/<id>/`): how each artifact compares with the one
+    /// the archive recorded, and where each was computed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rebuild: Option<Rebuild>,
+}
+
+/// How a cell's artifacts computed again compare with the recorded ones.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rebuild {
+    /// Per artifact (file name): the recorded blake3 and the rebuilt one.
+    pub artifacts: BTreeMap<String, (String, String)>,
+    /// The backend, threads and CPU of the recorded computation, and of this one.
+    pub recorded: BTreeMap<String, String>,
+    pub here: BTreeMap<String, String>,
+}
+
+impl Rebuild {
+    /// Every artifact rebuilt to the recorded bytes.
+    pub fn identical(&self) -> bool {
+        self.artifacts.values().all(|(a, b)| a == b)
+    }
+    /// `rebuilt identical`, or `rebuilt different (...)` naming the artifacts that differ and
+    /// both machines.
+    pub fn describe(&self) -> String {
+        if self.identical() {
+            return "rebuilt identical".into();
+        }
+        let differ: Vec<&str> =
+            self.artifacts.iter().filter(|(_, (a, b))| a != b).map(|(n, _)| n.as_str()).collect();
+        let show = |m: &BTreeMap<String, String>| {
+            m.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+        };
+        format!(
+            "rebuilt different: {} (recorded: {}; here: {})",
+            differ.join(", "),
+            show(&self.recorded),
+            show(&self.here)
+        )
+    }
+}
+
+/// One stretch of a model's training between a start or resume and a checkpoint or the end.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Segment {
+    pub from_step: usize,
+    pub revision: String,
+    pub backend: String,
+    pub threads: usize,
+    pub cpu: String,
+}
+
+/// What the engine records in a cell's result beside the suite's output.
+#[derive(Debug, Clone, Default)]
+pub struct Recorded {
+    pub backend: String,
+    pub threads: Option<usize>,
+    pub models: BTreeMap<String, String>,
+    pub inputs: BTreeMap<String, String>,
+    pub segments: Vec<Segment>,
+}
+
+/// The magic bytes of a training checkpoint file (`cells/<id>/train-checkpoint.bin`).
+const CKPT_MAGIC: &[u8; 8] = b"FDCKPT01";
+
+/// The header of a training checkpoint file: which inputs it was trained on (`tag`), the
+/// steps done, and the training segments so far. The learner's state follows it, opaque here.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointHeader {
+    pub tag: String,
+    pub step: usize,
+    pub segments: Vec<Segment>,
+    /// blake3 of the state that follows.
+    pub blake3: String,
 }
 
 fn flex() -> String {
     "flex".into()
+}
+
+impl CellResult {
+    /// The digest of what the cell gives its dependents: the names and blake3s of its files
+    /// and of the shared weights it lists, less its resolved cell and what holds timings (its
+    /// log, the models' records), so that a cell computed again to the same bits gives the
+    /// same digest.
+    pub fn artifact_digest(&self) -> String {
+        let mut h = blake3::Hasher::new();
+        // `cell.json` is a function of the id but for the settings of no id
+        // (`checkpoint_every`): it is what the cell is, not what it gives.
+        for (name, hash) in self.files.iter().filter(|(n, _)| !matches!(n.as_str(), "log.txt" | "cell.json"))
+        {
+            h.update(format!("cell/{name}\0{hash}\n").as_bytes());
+        }
+        for (path, hash) in self.models.iter().filter(|(p, _)| !p.ends_with(".json")) {
+            h.update(format!("{path}\0{hash}\n").as_bytes());
+        }
+        h.finalize().to_hex().to_string()
+    }
+
+    /// The first metric that is not a finite number, described.
+    pub fn non_finite(&self) -> Option<String> {
+        non_finite(&self.metrics)
+    }
+}
+
+/// The first of `metrics` that is not a finite number, described: a result is finite or its
+/// cell failed.
+pub fn non_finite(metrics: &[Metric]) -> Option<String> {
+    metrics.iter().find(|m| !m.value.is_finite()).map(|m| {
+        format!(
+            "metric {}{} is {} (not finite)",
+            m.metric,
+            m.task.as_deref().map(|t| format!(" of {t}")).unwrap_or_default(),
+            m.value
+        )
+    })
+}
+
+/// A file a light archive no longer holds (`flowdistill prune`): its size and blake3.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PrunedFile {
+    pub bytes: u64,
+    pub blake3: String,
 }
 
 /// Why a cell has no result: it failed, or a dependency did and it was skipped.
@@ -215,6 +367,43 @@ impl CellDir {
     }
     pub fn failure_path(&self) -> PathBuf {
         self.0.join("failed.json")
+    }
+    /// The latest training checkpoint of an unfinished model cell.
+    pub fn train_checkpoint_path(&self) -> PathBuf {
+        self.0.join(TRAIN_CHECKPOINT)
+    }
+    /// Writes a training checkpoint (header, then the learner's `state`) atomically.
+    pub fn put_train_checkpoint(&self, header: &CheckpointHeader, state: &[u8]) -> Result<(), ArchiveError> {
+        let json = serde_json::to_vec(header).expect("headers serialise");
+        let mut bytes = Vec::with_capacity(16 + json.len() + state.len());
+        bytes.extend_from_slice(CKPT_MAGIC);
+        bytes.extend_from_slice(&(json.len() as u64).to_le_bytes());
+        bytes.extend_from_slice(&json);
+        bytes.extend_from_slice(state);
+        atomic_write(&self.train_checkpoint_path(), &bytes)
+    }
+    /// The training checkpoint here, checked: its header and its state (whose blake3 the
+    /// header records). `Ok(None)` when there is none; `Err` for one that does not check.
+    pub fn read_train_checkpoint(&self) -> Result<Option<(CheckpointHeader, Vec<u8>)>, String> {
+        let path = self.train_checkpoint_path();
+        let bytes = match fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(format!("{}: {e}", path.display())),
+        };
+        let bad = |why: &str| format!("{}: {why}", path.display());
+        if bytes.len() < 16 || &bytes[..8] != CKPT_MAGIC {
+            return Err(bad("not a training checkpoint"));
+        }
+        let n = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
+        let json = bytes.get(16..16usize.saturating_add(n)).ok_or_else(|| bad("truncated"))?;
+        let header: CheckpointHeader = serde_json::from_slice(json).map_err(|e| bad(&e.to_string()))?;
+        let state = bytes[16 + n..].to_vec();
+        let got = blake3::hash(&state).to_hex().to_string();
+        if got != header.blake3 {
+            return Err(bad(&format!("state has blake3 {got}, its header records {}", header.blake3)));
+        }
+        Ok(Some((header, state)))
     }
     /// Finished: the result is written last.
     pub fn is_done(&self) -> bool {
@@ -249,15 +438,21 @@ impl CellDir {
     }
     /// Writes a finished cell: checkpoint, log, then the result (the "done" marker) with
     /// the checksums of every file in the folder.
+    /// The training checkpoint of an unfinished cell goes (a finished cell resumes nothing).
+    ///
+    /// `rec` is what the engine adds to the suite's output.
     pub fn finish(
         &self,
         out: &CellOutput,
         curve: Vec<(usize, f64)>,
-        backend: &str,
-        threads: Option<usize>,
+        rec: Recorded,
     ) -> Result<CellResult, ArchiveError> {
         if let Some(m) = &out.trained {
             self.put("model.safetensors", &m.checkpoint)?;
+        }
+        let ckpt = self.train_checkpoint_path();
+        if ckpt.exists() {
+            fs::remove_file(&ckpt).map_err(io(&ckpt))?;
         }
         let mut log = out.log.join("\n");
         log.push('\n');
@@ -276,9 +471,13 @@ impl CellDir {
             curve,
             train_seconds: out.train_seconds,
             eval_seconds: out.eval_seconds,
-            backend: backend.to_string(),
-            threads,
+            backend: rec.backend,
+            threads: rec.threads,
             files,
+            models: rec.models,
+            inputs: rec.inputs,
+            training_segments: rec.segments,
+            rebuild: None,
         };
         write_json(&self.result_path(), &result)?;
         Ok(result)
@@ -341,6 +540,33 @@ pub struct Manifest {
     pub failed: Vec<String>,
     pub skipped: Vec<String>,
     pub tables: BTreeMap<String, TableEntry>,
+    /// blake3 of each finished cell's `result.json`, by cell id (format 3): with the tables'
+    /// checksums, what chains every file of the archive to this manifest.
+    #[serde(default)]
+    pub cells: BTreeMap<String, String>,
+    /// The files `flowdistill prune` removed, by path in the archive: a light archive.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub pruned: BTreeMap<String, PrunedFile>,
+    /// The blake3 of this manifest as it was before it was pruned: the archive it is the
+    /// light copy of (see [`Archive::identity`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pruned_from: Option<String>,
+    /// blake3 of each rebuilt artifact's `result.json` (`rebuilt/<id>/`), by cell id.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub rebuilt: BTreeMap<String, String>,
+}
+
+impl Manifest {
+    /// The bytes this manifest is written as.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut bytes = serde_json::to_vec_pretty(self).expect("archive values serialise");
+        bytes.push(b'\n');
+        bytes
+    }
+    /// The manifest it was before pruning: `pruned` and `pruned_from` taken out.
+    fn unpruned(&self) -> Manifest {
+        Manifest { pruned: BTreeMap::new(), pruned_from: None, ..self.clone() }
+    }
 }
 
 impl Archive {
@@ -350,32 +576,203 @@ impl Archive {
     pub fn cell(&self, id: &str) -> CellDir {
         CellDir(self.root.join("cells").join(id))
     }
+    /// `rebuilt/<id>/`: the artifacts of a finished cell of a light archive computed again
+    /// because a cell that runs needs them; its own `result.json` lists them, with how they
+    /// compare with the recorded ones ([`CellResult::rebuild`]).
+    pub fn rebuilt(&self, id: &str) -> CellDir {
+        CellDir(self.root.join("rebuilt").join(id))
+    }
+    /// The checked result of `rebuilt/<id>/`, when there is one that checks.
+    pub fn read_rebuilt(
+        &self,
+        id: &str,
+        pruned: &BTreeMap<String, PrunedFile>,
+        need_files: bool,
+    ) -> Option<CellResult> {
+        let r = self.check_result_at(&format!("rebuilt/{id}"), None, pruned, need_files).ok()?.0;
+        r.rebuild.is_some().then_some(r)
+    }
+    /// The digest cell `id` gives a dependent that reads its rebuilt artifacts: the recorded
+    /// one when every artifact was rebuilt identical, else the rebuilt files' own.
+    pub fn rebuilt_digest(&self, recorded: &CellResult, rebuilt: &CellResult) -> String {
+        if rebuilt.rebuild.as_ref().is_some_and(Rebuild::identical) {
+            recorded.artifact_digest()
+        } else {
+            rebuilt.artifact_digest()
+        }
+    }
+    /// The ids that have a rebuilt folder with a result, in name order.
+    pub fn rebuilt_ids(&self) -> Vec<String> {
+        let mut ids: Vec<String> = fs::read_dir(self.root.join("rebuilt"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| !n.starts_with('.') && self.rebuilt(n).is_done())
+            .collect();
+        ids.sort();
+        ids
+    }
     /// `models/<train id>.safetensors` and `.json`: trained weights shared by the cells
     /// that differ only in how they are evaluated. The JSON is written last.
     fn model_paths(&self, train_id: &str) -> (PathBuf, PathBuf) {
         let dir = self.root.join("models");
         (dir.join(format!("{train_id}.safetensors")), dir.join(format!("{train_id}.json")))
     }
-    pub fn read_model(&self, train_id: &str) -> Result<Option<TrainedModel>, ArchiveError> {
+    /// The trained model of `train_id`, when its record and weights are here and the weights
+    /// match the blake3 the record gives them. `Err` with the reason for weights that are
+    /// there but do not match (or a record that cannot be read): never used, trained again.
+    pub fn read_model(
+        &self,
+        train_id: &str,
+        inputs: &BTreeMap<String, String>,
+    ) -> Result<Option<TrainedModel>, String> {
         let (weights, meta) = self.model_paths(train_id);
         if !(weights.is_file() && meta.is_file()) {
             return Ok(None);
         }
-        let mut m: TrainedModel = read_json(&meta)?;
-        m.checkpoint = fs::read(&weights).map_err(io(&weights))?;
+        let mut m: TrainedModel = read_json(&meta).map_err(|e| e.to_string())?;
+        m.checkpoint = fs::read(&weights).map_err(|e| format!("{}: {e}", weights.display()))?;
+        if let Some(want) = &m.weights_blake3 {
+            let got = blake3::hash(&m.checkpoint).to_hex().to_string();
+            if got != *want {
+                return Err(format!(
+                    "{}: blake3 {got} does not match the record's {want}",
+                    weights.display()
+                ));
+            }
+        }
+        if !m.inputs.is_empty() && m.inputs != *inputs {
+            return Err(format!("{}: trained on other inputs than its cell has now", meta.display()));
+        }
         Ok(Some(m))
     }
-    pub fn write_model(&self, train_id: &str, m: &TrainedModel) -> Result<(), ArchiveError> {
+    /// Writes the model of `train_id` (weights, then its record with their blake3) and
+    /// returns the blake3 of both files by their path in the archive.
+    pub fn write_model(
+        &self,
+        train_id: &str,
+        m: &TrainedModel,
+        inputs: &BTreeMap<String, String>,
+    ) -> Result<BTreeMap<String, String>, ArchiveError> {
         let (weights, meta) = self.model_paths(train_id);
         atomic_write(&weights, &m.checkpoint)?;
-        write_json(&meta, m)
+        let record = TrainedModel {
+            checkpoint: Vec::new(),
+            weights_blake3: Some(blake3::hash(&m.checkpoint).to_hex().to_string()),
+            inputs: inputs.clone(),
+            curve: m.curve.clone(),
+            val_curve: m.val_curve.clone(),
+            train_seconds: m.train_seconds,
+        };
+        write_json(&meta, &record)?;
+        self.model_digests(train_id)
     }
-    /// Whether `id` is finished in this archive and its files match the checksums its
-    /// result lists (what makes it safe to borrow).
-    pub fn finished_intact(&self, id: &str) -> bool {
-        let dir = self.cell(id);
-        let Ok(result) = dir.read_result() else { return false };
-        result.files.iter().all(|(name, hash)| file_hash(&dir.path(name)).is_ok_and(|h| h == *hash))
+    /// The blake3 of the model files of `train_id`, by their path in the archive.
+    pub fn model_digests(&self, train_id: &str) -> Result<BTreeMap<String, String>, ArchiveError> {
+        let (weights, meta) = self.model_paths(train_id);
+        let mut out = BTreeMap::new();
+        for p in [weights, meta] {
+            out.insert(self.relative(&p), file_hash(&p)?);
+        }
+        Ok(out)
+    }
+    /// `path` (under the archive) relative to its root, with `/`.
+    fn relative(&self, path: &Path) -> String {
+        let rel = path.strip_prefix(&self.root).unwrap_or(path);
+        rel.components().map(|c| c.as_os_str().to_string_lossy()).collect::<Vec<_>>().join("/")
+    }
+    /// Checks cell `id` as a finished cell and returns its result with the blake3 of its
+    /// `result.json`: that file parses (and has the blake3 `listed`, the manifest's, when
+    /// given), its metrics are finite, and every file it lists (its folder's and the shared
+    /// model files) is here with the recorded bytes, or was pruned with those bytes
+    /// (`pruned`, the manifest's record) unless `need_files`. `Err` names the first file that
+    /// does not match and why.
+    pub fn check_cell(
+        &self,
+        id: &str,
+        listed: Option<&str>,
+        pruned: &BTreeMap<String, PrunedFile>,
+        need_files: bool,
+    ) -> Result<(CellResult, String), String> {
+        self.check_result_at(&format!("cells/{id}"), listed, pruned, need_files)
+    }
+
+    /// [`Archive::check_cell`] for the result in the folder `rel` (relative to the root):
+    /// `cells/<id>`, or `rebuilt/<id>` for a rebuilt artifact.
+    pub fn check_result_at(
+        &self,
+        rel: &str,
+        listed: Option<&str>,
+        pruned: &BTreeMap<String, PrunedFile>,
+        need_files: bool,
+    ) -> Result<(CellResult, String), String> {
+        let path = self.root.join(rel).join("result.json");
+        let bytes = fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let digest = blake3::hash(&bytes).to_hex().to_string();
+        if let Some(want) = listed
+            && digest != want
+        {
+            return Err(format!("{}: blake3 {digest} does not match the manifest's {want}", path.display()));
+        }
+        let r: CellResult = serde_json::from_slice(&bytes).map_err(|e| format!("{}: {e}", path.display()))?;
+        if let Some(m) = r.non_finite() {
+            return Err(format!("{}: {m}", path.display()));
+        }
+        for (name, want) in &r.files {
+            self.check_file(&format!("{rel}/{name}"), want, pruned, need_files)?;
+        }
+        for (rel, want) in &r.models {
+            self.check_file(rel, want, pruned, need_files)?;
+        }
+        Ok((r, digest))
+    }
+
+    /// One recorded file (`rel`, relative to the root) against the blake3 `want`.
+    fn check_file(
+        &self,
+        rel: &str,
+        want: &str,
+        pruned: &BTreeMap<String, PrunedFile>,
+        need_files: bool,
+    ) -> Result<(), String> {
+        let path = self.root.join(rel);
+        match fs::read(&path) {
+            Ok(bytes) => {
+                let got = blake3::hash(&bytes).to_hex().to_string();
+                if got != want {
+                    return Err(format!(
+                        "{}: blake3 {got} does not match the record's {want}",
+                        path.display()
+                    ));
+                }
+                Ok(())
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => match pruned.get(rel) {
+                Some(p) if p.blake3 != want => Err(format!(
+                    "{}: pruned with blake3 {}, but its cell records {want}",
+                    path.display(),
+                    p.blake3
+                )),
+                Some(_) if need_files => Err(format!("{}: pruned (this is a light archive)", path.display())),
+                Some(_) => Ok(()),
+                None => Err(format!("{}: missing, and not recorded as pruned", path.display())),
+            },
+            Err(e) => Err(format!("{}: {e}", path.display())),
+        }
+    }
+
+    /// The cell ids that have a folder with a `result.json`, in name order.
+    pub fn cell_ids_done(&self) -> Vec<String> {
+        let mut ids: Vec<String> = fs::read_dir(self.root.join("cells"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| !n.starts_with('.') && self.cell(n).is_done())
+            .collect();
+        ids.sort();
+        ids
     }
 
     /// Copies the finished cell `id` of `source` into this archive (hard links where the
@@ -434,25 +831,28 @@ impl Archive {
         self.root.join(format!("{name}.parquet"))
     }
 
-    /// Takes `ARCHIVE/.lock` for this process; a lock left by a process that is gone is
-    /// taken over.
+    /// Takes `ARCHIVE/.lock` for this process. The lock names its holder by host, pid and
+    /// the process's start time ([`process_tag`]), so a lock whose holder is gone, or whose
+    /// pid now belongs to another process, is taken over; a lock held on another host is
+    /// respected (it cannot be checked from here).
     pub fn lock(&self) -> Result<ArchiveLock, ArchiveError> {
         fs::create_dir_all(&self.root).map_err(io(&self.root))?;
         let path = self.root.join(".lock");
         for _ in 0..2 {
             match fs::OpenOptions::new().write(true).create_new(true).open(&path) {
                 Ok(mut f) => {
-                    let _ = writeln!(f, "{}", std::process::id());
+                    let _ = writeln!(f, "{}", process_tag(std::process::id()).unwrap_or_default());
                     return Ok(ArchiveLock(path));
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                    let pid = fs::read_to_string(&path).unwrap_or_default();
-                    let pid = pid.trim();
-                    let alive = !pid.is_empty() && Path::new("/proc").join(pid).exists();
-                    if alive {
+                    let held = fs::read_to_string(&path).unwrap_or_default();
+                    if let Some(holder) = lock_holder_alive(held.trim()) {
                         return Err(ArchiveError::Invalid {
                             path: self.root.clone(),
-                            message: format!("another run (pid {pid}) is writing this archive"),
+                            message: format!(
+                                "another run ({holder}) is writing this archive; if it is not, remove {}",
+                                path.display()
+                            ),
                         });
                     }
                     let _ = fs::remove_file(&path);
@@ -473,16 +873,154 @@ impl Archive {
             });
         }
         let m: Manifest = read_json(&p)?;
-        if m.format != FORMAT {
+        if !READS.contains(&m.format) {
             return Err(ArchiveError::Invalid {
                 path: p,
                 message: format!(
-                    "archive format {} is not this version's {FORMAT}; rerun its spec",
+                    "archive format {} is not one this version reads ({READS:?}); rerun its spec",
                     m.format
                 ),
             });
         }
         Ok(m)
+    }
+
+    /// Whether a run of spec `spec_name` (suite `suite`) may write into this folder: yes when
+    /// it holds no archive or one of the same spec and suite; another spec's or suite's
+    /// archive only with `force`, and then that archive's tables are removed (its cell
+    /// folders stay: cells of other ids are never read).
+    pub fn check_owner(&self, suite: &str, spec_name: &str, force: bool) -> Result<(), ArchiveError> {
+        let theirs = match self.read_manifest() {
+            Ok(m) => Some((m.suite.clone(), m.spec_name.clone(), Some(m))),
+            Err(ArchiveError::NotAnArchive { .. }) => self.cell_ids_done().iter().find_map(|id| {
+                let v: serde_json::Value = read_json(&self.cell(id).path("cell.json")).ok()?;
+                let s = v.get("suite")?.as_str()?.to_string();
+                (s != suite).then(|| (s, "?".to_string(), None))
+            }),
+            Err(e) => return Err(e),
+        };
+        let Some((their_suite, their_spec, manifest)) = theirs else { return Ok(()) };
+        if their_suite == suite && (their_spec == spec_name || their_spec == "?") {
+            return Ok(());
+        }
+        if !force {
+            return Err(ArchiveError::Refused {
+                path: self.root.clone(),
+                message: format!(
+                    "holds the archive of spec {their_spec:?} (suite {their_suite}); a run of {spec_name:?} (suite {suite}) does not write into it without --force (or choose another --out)"
+                ),
+            });
+        }
+        for entry in manifest.iter().flat_map(|m| m.tables.values()) {
+            let p = self.root.join(&entry.file);
+            if p.is_file() {
+                fs::remove_file(&p).map_err(io(&p))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Makes this archive a light archive: removes the heavy files (a data cell's files but
+    /// its `cell.json` and log, a model cell's weights, `models/*.safetensors`, Slurm's logs)
+    /// after recording each (path, size, blake3) in the manifest, with the blake3 of the
+    /// manifest it was. The training checkpoints of unfinished cells go too, unless
+    /// `keep_checkpoints` (so that a light archive can carry a long training to another
+    /// machine). The archive must verify first. The manifest is written before any file
+    /// goes, so a prune killed halfway leaves files that still match their record, and
+    /// pruning again finishes it.
+    pub fn prune(&self, keep_checkpoints: bool) -> Result<Pruned, ArchiveError> {
+        let _lock = self.lock()?;
+        let m = self.open_verified()?;
+        let identity = self.identity()?;
+        let kinds = self.read_table("cells")?;
+        let polars = |source| ArchiveError::Polars { path: self.table_path("cells"), source };
+        let ids = super::report::frame::strs(&kinds, "cell").map_err(polars)?;
+        let kind = super::report::frame::strs(&kinds, "kind").map_err(polars)?;
+        let data: std::collections::BTreeSet<String> = ids
+            .into_iter()
+            .zip(kind)
+            .filter(|(_, k)| k.as_deref() == Some("data"))
+            .filter_map(|(i, _)| i)
+            .collect();
+        let mut heavy: BTreeMap<String, String> = BTreeMap::new();
+        let folders = m
+            .cells
+            .keys()
+            .map(|id| (id, format!("cells/{id}")))
+            .chain(m.rebuilt.keys().map(|id| (id, format!("rebuilt/{id}"))));
+        for (id, rel) in folders {
+            let r: CellResult = read_json(&self.root.join(&rel).join("result.json"))?;
+            for (name, hash) in &r.files {
+                let keep = if data.contains(id) {
+                    name == "cell.json" || name == "log.txt"
+                } else {
+                    !name.ends_with(".safetensors")
+                };
+                if !keep {
+                    heavy.insert(format!("{rel}/{name}"), hash.clone());
+                }
+            }
+            for (rel, hash) in r.models.iter().filter(|(p, _)| p.ends_with(".safetensors")) {
+                heavy.insert(rel.clone(), hash.clone());
+            }
+        }
+        // An unfinished cell's checkpoint is in no result: removed, not recorded (the
+        // cell's next run writes its own).
+        let checkpoints: Vec<PathBuf> = if keep_checkpoints {
+            Vec::new()
+        } else {
+            fs::read_dir(self.root.join("cells"))
+                .into_iter()
+                .flatten()
+                .flatten()
+                .map(|e| e.path().join(TRAIN_CHECKPOINT))
+                .filter(|p| p.is_file())
+                .collect()
+        };
+        for e in fs::read_dir(self.root.join("slurm/logs")).into_iter().flatten().flatten() {
+            if e.path().is_file() {
+                let rel = format!("slurm/logs/{}", e.file_name().to_string_lossy());
+                heavy.insert(rel, file_hash(&e.path())?);
+            }
+        }
+        let mut out = Pruned::default();
+        let mut record = m.pruned.clone();
+        for (rel, hash) in &heavy {
+            let path = self.root.join(rel);
+            if let Ok(meta) = fs::metadata(&path) {
+                record.insert(rel.clone(), PrunedFile { bytes: meta.len(), blake3: hash.clone() });
+                out.files += 1;
+                out.bytes += meta.len();
+            }
+        }
+        let light =
+            Manifest { pruned: record, pruned_from: Some(m.pruned_from.clone().unwrap_or(identity)), ..m };
+        atomic_write(&self.manifest_path(), &light.to_bytes())?;
+        for rel in heavy.keys() {
+            let path = self.root.join(rel);
+            match fs::remove_file(&path) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io(&path)(e)),
+            }
+        }
+        for path in checkpoints {
+            out.files += 1;
+            out.bytes += fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+            fs::remove_file(&path).map_err(io(&path))?;
+        }
+        out.left = dir_bytes(&self.root);
+        Ok(out)
+    }
+
+    /// What names this archive: the blake3 of its manifest, or for a light archive that of
+    /// the manifest it was pruned from (so an archive and its light copy are one archive).
+    pub fn identity(&self) -> Result<String, ArchiveError> {
+        let m = self.read_manifest()?;
+        Ok(match &m.pruned_from {
+            Some(d) => d.clone(),
+            None => file_hash(&self.manifest_path())?,
+        })
     }
 
     pub fn read_table(&self, name: &str) -> Result<DataFrame, ArchiveError> {
@@ -520,16 +1058,30 @@ impl Archive {
         let mut extra: BTreeMap<String, TableBuilder> =
             suite.tables().iter().map(|t| (t.to_string(), TableBuilder::new(spec, Vec::new()))).collect();
         let (mut failed, mut skipped) = (Vec::new(), Vec::new());
+        // A light archive's record of what was pruned stays for the files still absent.
+        let mut pruned = self.read_manifest().map(|m| m.pruned).unwrap_or_default();
+        pruned.retain(|rel, _| !self.root.join(rel).exists());
+        let pruned_now = pruned.clone();
+        let mut digests = BTreeMap::new();
         for cell in &plan.cells {
             let dir = self.cell(&cell.id);
-            let (status, reason, result) = if dir.is_done() {
-                ("ok".to_string(), None, Some(dir.read_result()?))
-            } else {
-                let f = dir
-                    .read_failure()
-                    .unwrap_or(Failure { status: "failed".into(), reason: "not run".into() });
-                if f.status == "skipped" { &mut skipped } else { &mut failed }.push(cell.id.clone());
-                (f.status, Some(f.reason), None)
+            let checked = dir.is_done().then(|| self.check_cell(&cell.id, None, &pruned, false));
+            let (status, reason, result) = match checked {
+                Some(Ok((r, digest))) => {
+                    digests.insert(cell.id.clone(), digest);
+                    ("ok".to_string(), None, Some(r))
+                }
+                Some(Err(why)) => {
+                    failed.push(cell.id.clone());
+                    ("failed".to_string(), Some(format!("its record does not check: {why}")), None)
+                }
+                None => {
+                    let f = dir
+                        .read_failure()
+                        .unwrap_or(Failure { status: "failed".into(), reason: "not run".into() });
+                    if f.status == "skipped" { &mut skipped } else { &mut failed }.push(cell.id.clone());
+                    (f.status, Some(f.reason), None)
+                }
             };
             let r = result.as_ref();
             cells
@@ -624,8 +1176,20 @@ impl Archive {
             failed,
             skipped,
             tables,
+            cells: digests,
+            pruned,
+            pruned_from: None,
+            rebuilt: self
+                .rebuilt_ids()
+                .into_iter()
+                .filter_map(|id| {
+                    let (_, digest) =
+                        self.check_result_at(&format!("rebuilt/{id}"), None, &pruned_now, false).ok()?;
+                    Some((id, digest))
+                })
+                .collect(),
         };
-        write_json(&self.manifest_path(), &manifest)?;
+        atomic_write(&self.manifest_path(), &manifest.to_bytes())?;
         Ok(manifest)
     }
 
@@ -639,7 +1203,9 @@ impl Archive {
         Ok(self.problems(&self.read_manifest()?))
     }
 
-    /// What does not match `m`: its tables, and the files of every finished cell.
+    /// What does not match `m`: its tables, the `result.json` of every finished cell and
+    /// every file that result lists (a light archive's pruned files as recorded), each
+    /// problem naming its file.
     fn problems(&self, m: &Manifest) -> Vec<String> {
         let mut problems = Vec::new();
         for name in COMMON_TABLES {
@@ -647,38 +1213,67 @@ impl Archive {
                 problems.push(format!("{}: missing from the manifest", self.table_path(name).display()));
             }
         }
-        let check = |problems: &mut Vec<String>, path: PathBuf, want: &str| match fs::read(&path) {
-            Err(e) => problems.push(format!("{}: {e}", path.display())),
-            Ok(bytes) => {
-                let h = blake3::hash(&bytes).to_hex().to_string();
-                if h != want {
-                    problems
-                        .push(format!("{}: blake3 {h} does not match the record's {want}", path.display()));
+        for entry in m.tables.values() {
+            if let Err(p) = self.check_file(&entry.file, &entry.blake3, &BTreeMap::new(), true) {
+                problems.push(p);
+            }
+        }
+        if let Some(want) = &m.pruned_from {
+            let got = blake3::hash(&m.unpruned().to_bytes()).to_hex().to_string();
+            if got != *want {
+                problems.push(format!(
+                    "{}: without its pruning record it has blake3 {got}, not the {want} it was pruned from",
+                    self.manifest_path().display()
+                ));
+            }
+        }
+        for (rel, p) in &m.pruned {
+            let path = self.root.join(rel);
+            if let Ok(bytes) = fs::read(&path) {
+                let got = blake3::hash(&bytes).to_hex().to_string();
+                if got != p.blake3 {
+                    problems.push(format!(
+                        "{}: put back with blake3 {got}; it was pruned with {}",
+                        path.display(),
+                        p.blake3
+                    ));
                 }
             }
-        };
-        for entry in m.tables.values() {
-            check(&mut problems, self.root.join(&entry.file), &entry.blake3);
         }
+        if m.format >= 3 {
+            for (id, digest) in &m.cells {
+                if let Err(p) = self.check_cell(id, Some(digest), &m.pruned, false) {
+                    problems.push(p);
+                }
+            }
+            for (id, digest) in &m.rebuilt {
+                if let Err(p) = self.check_result_at(&format!("rebuilt/{id}"), Some(digest), &m.pruned, false)
+                {
+                    problems.push(p);
+                }
+            }
+            return problems;
+        }
+        // Format 2: the finished cells are the plan's less the failed and skipped.
         for c in m.plan.get("cells").and_then(|c| c.as_array()).into_iter().flatten() {
             let id = c.get("id").and_then(|v| v.as_str()).unwrap_or_default();
             if m.failed.iter().chain(&m.skipped).any(|f| f == id) {
                 continue;
             }
-            let dir = self.cell(id);
-            match dir.read_result() {
-                Err(_) => problems.push(format!(
-                    "{}: listed as finished but missing or unreadable",
-                    dir.result_path().display()
-                )),
-                Ok(r) => {
-                    for (name, want) in &r.files {
-                        check(&mut problems, dir.path(name), want);
-                    }
-                }
+            if let Err(p) = self.check_cell(id, None, &m.pruned, false) {
+                problems.push(p);
             }
         }
         problems
+    }
+
+    /// An archive without a manifest (a run interrupted, or still running, before it wrote
+    /// one): the finished cells found in `cells/` and what does not match their records.
+    pub fn verify_cells(&self) -> (usize, Vec<String>) {
+        let ids = self.cell_ids_done();
+        let problems =
+            ids.iter().filter_map(|id| self.check_cell(id, None, &BTreeMap::new(), false).err()).collect();
+        (ids.len(), problems)
     }
 
     /// The manifest, after checking that every table and cell file matches it: what
@@ -698,6 +1293,68 @@ impl Archive {
         }
         Ok(m)
     }
+}
+
+/// `host pid start`: this host's name, `pid` and the process's start time (clock ticks
+/// since boot, `/proc/<pid>/stat`'s field 22), which together name one process even after
+/// its pid is reused. `None` when the process is not running here.
+pub fn process_tag(pid: u32) -> Option<String> {
+    Some(format!("{} {pid} {}", super::provenance::hostname(), process_start(pid)?))
+}
+
+/// The start time of process `pid` while it runs (a zombie, killed and not yet reaped, does
+/// not run).
+fn process_start(pid: u32) -> Option<u64> {
+    let stat = fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) is in parentheses and may hold spaces: count after it.
+    let rest: Vec<&str> = stat[stat.rfind(')')? + 1..].split_whitespace().collect();
+    if matches!(rest.first(), Some(&("Z" | "X" | "x"))) {
+        return None;
+    }
+    rest.get(19)?.parse().ok()
+}
+
+/// Whether the lock text `held` names a process that still holds it: described, or `None`
+/// when it is stale. Locks of earlier versions held a bare pid: held when that pid runs a
+/// flowdistill.
+fn lock_holder_alive(held: &str) -> Option<String> {
+    let parts: Vec<&str> = held.split_whitespace().collect();
+    match parts.as_slice() {
+        [host, pid, start] => {
+            if *host != super::provenance::hostname() {
+                return Some(format!("pid {pid} on host {host}"));
+            }
+            let pid: u32 = pid.parse().ok()?;
+            (process_start(pid)?.to_string() == *start).then(|| format!("pid {pid}"))
+        }
+        [pid] => {
+            let pid: u32 = pid.parse().ok()?;
+            let cmd = fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+            String::from_utf8_lossy(&cmd).contains("flowdistill").then(|| format!("pid {pid}"))
+        }
+        _ => None,
+    }
+}
+
+/// What [`Archive::prune`] removed, and the bytes left.
+#[derive(Debug, Clone, Default)]
+pub struct Pruned {
+    pub files: usize,
+    pub bytes: u64,
+    pub left: u64,
+}
+
+/// The bytes of every file under `dir`.
+pub fn dir_bytes(dir: &Path) -> u64 {
+    fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| {
+            let p = e.path();
+            if p.is_dir() { dir_bytes(&p) } else { e.metadata().map(|m| m.len()).unwrap_or(0) }
+        })
+        .sum()
 }
 
 /// Removes the lock when dropped.

@@ -178,6 +178,17 @@ fn paired(ea: &BTreeMap<EpisodeKey, bool>, eb: &BTreeMap<EpisodeKey, bool>) -> V
 pub fn compare(a: &Archive, b: &Archive) -> Result<Comparison, ArchiveError> {
     let ma = a.open_verified()?;
     let mb = b.open_verified()?;
+    if ma.suite != mb.suite {
+        return Err(ArchiveError::Refused {
+            path: b.root.clone(),
+            message: format!(
+                "an archive of the {} suite; {} is of the {} suite, and archives of different suites have nothing to pair",
+                mb.suite,
+                a.root.display(),
+                ma.suite
+            ),
+        });
+    }
     let (ea, eb) = (episodes(a, &ma)?, episodes(b, &mb)?);
     let success = match (&ea, &eb) {
         (Some(x), Some(y)) => paired(x, y),

@@ -6,7 +6,7 @@
 //! (recorded with its reason in its folder and in `cells.parquet`), the cells that depend on
 //! it, at any depth, are skipped with the reason, and every other cell goes on.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::IsTerminal;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
@@ -18,7 +18,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::archive::{Archive, ArchiveError};
 use super::plan::{Cell, Plan};
 use super::spec::Spec;
-use super::suite::{CellContext, CellError, Registry, Resolved, Suite};
+use super::suite::{CellContext, CellError, Registry, Resolved, Suite, TrainCheckpoints};
 use crate::learn::Compute;
 
 /// How to run a plan.
@@ -81,6 +81,9 @@ pub struct RunSummary {
     pub failed: Vec<(String, String, String)>,
     /// Cells not run because a dependency failed: `(cell label, cell id, reason)`.
     pub skipped: Vec<(String, String, String)>,
+    /// Finished cells of a light archive whose artifacts were computed again:
+    /// `(cell label, cell id, rebuilt identical | rebuilt different ...)`.
+    pub rebuilt: Vec<(String, String, String)>,
     pub seconds: f64,
 }
 
@@ -294,6 +297,10 @@ pub enum Outcome {
     Ran,
     /// Evaluated with weights an earlier cell had trained.
     Reused,
+    /// Finished before one of its dependencies ran again, which gave what it had consumed.
+    Cached,
+    /// A finished cell's pruned artifacts computed again: how they compare with the record.
+    Rebuilt(String),
     Failed(String),
     /// Not run: a dependency is not finished.
     Skipped(String),
@@ -301,25 +308,145 @@ pub enum Outcome {
 }
 
 /// Copies into `archive` every cell of `plan` that is not finished there but is finished,
-/// with intact checksums, in one of `sources`. Returns the count per source.
+/// with every file matching its record (and its record the source's manifest, where that
+/// lists it), in one of `sources`; a light archive's cell is copied with its files as they
+/// are (its pruned ones stay pruned). Returns the count per source.
 pub fn import_finished(
     archive: &Archive,
     plan: &Plan,
     sources: &[PathBuf],
 ) -> Result<BTreeMap<String, usize>, ArchiveError> {
-    let sources: Vec<Archive> = sources.iter().map(Archive::new).collect();
+    let sources: Vec<(Archive, Option<super::archive::Manifest>)> = sources
+        .iter()
+        .map(|p| {
+            let a = Archive::new(p);
+            let m = a.read_manifest().ok();
+            (a, m)
+        })
+        .collect();
     let mut imported: BTreeMap<String, usize> = BTreeMap::new();
+    let none = BTreeMap::new();
     for cell in &plan.cells {
         if archive.cell(&cell.id).is_done() {
             continue;
         }
-        if let Some(src) = sources.iter().find(|a| a.cell(&cell.id).is_done() && a.finished_intact(&cell.id))
-        {
+        let intact = |(a, m): &&(Archive, Option<super::archive::Manifest>)| {
+            let listed = m.as_ref().and_then(|m| m.cells.get(&cell.id)).map(String::as_str);
+            let pruned = m.as_ref().map_or(&none, |m| &m.pruned);
+            // Pruned files cannot be copied: only cells whose files are all there.
+            a.cell(&cell.id).is_done() && a.check_cell(&cell.id, listed, pruned, true).is_ok()
+        };
+        if let Some((src, _)) = sources.iter().find(intact) {
             archive.import_cell(src, &cell.id, &cell.train_id)?;
             *imported.entry(src.root.display().to_string()).or_default() += 1;
         }
     }
     Ok(imported)
+}
+
+/// The finished cells of `plan` in `archive`, each checked before anything is built on it.
+#[derive(Debug, Default)]
+pub struct Checked {
+    /// Cells finished, with the digests a dependent may have consumed of them: their
+    /// [`CellResult::artifact_digest`](super::archive::CellResult::artifact_digest), and their
+    /// rebuilt artifacts' where a light archive rebuilt them.
+    pub finished: BTreeMap<String, Vec<String>>,
+    /// Cells whose own record checks but one of whose dependencies is to be run again: they
+    /// are finished once it has, if it then gives what they consumed.
+    pub pending: BTreeSet<String>,
+    /// Cells whose record did not check, with the reason: their `result.json` was removed,
+    /// and they run again.
+    pub rejected: Vec<(String, String)>,
+}
+
+/// Checks every cell of `plan` that has a `result.json` in `archive` (in plan order, so a
+/// dependency is judged before its dependents): its record against the manifest's digest of
+/// it, its files against its record, its metrics finite, and what it consumed against what
+/// its dependencies hold now. A cell that fails loses its `result.json` (so it runs again,
+/// and nothing waits on it as finished); one whose dependency failed waits for that to run
+/// ([`Checked::pending`]).
+pub fn check_finished(archive: &Archive, plan: &Plan) -> Result<Checked, ArchiveError> {
+    let manifest = archive.read_manifest().ok();
+    let none = BTreeMap::new();
+    let pruned = manifest.as_ref().map_or(&none, |m| &m.pruned);
+    let mut out = Checked::default();
+    for cell in &plan.cells {
+        let dir = archive.cell(&cell.id);
+        if !dir.is_done() {
+            continue;
+        }
+        let listed = manifest.as_ref().and_then(|m| m.cells.get(&cell.id)).map(String::as_str);
+        let why = match archive.check_cell(&cell.id, listed, pruned, false) {
+            Err(why) => why,
+            Ok((r, _)) => match stale_input(cell, &r.inputs, &out.finished) {
+                None if cell.dependencies.iter().all(|d| out.finished.contains_key(&d.id)) => {
+                    let mut digests = vec![r.artifact_digest()];
+                    if let Some(rebuilt) = archive.read_rebuilt(&cell.id, pruned, false) {
+                        digests.push(archive.rebuilt_digest(&r, &rebuilt));
+                    }
+                    out.finished.insert(cell.id.clone(), digests);
+                    continue;
+                }
+                None => {
+                    out.pending.insert(cell.id.clone());
+                    continue;
+                }
+                Some(why) => why,
+            },
+        };
+        let path = dir.result_path();
+        std::fs::remove_file(&path).map_err(|source| ArchiveError::Io { path: path.clone(), source })?;
+        out.rejected.push((cell.id.clone(), why));
+    }
+    Ok(out)
+}
+
+/// The first dependency of `cell` that is finished (`finished`: id -> the digests it may
+/// have been consumed at) with other files than the cell consumed (`inputs`), described.
+fn stale_input(
+    cell: &Cell,
+    inputs: &BTreeMap<String, String>,
+    finished: &BTreeMap<String, Vec<String>>,
+) -> Option<String> {
+    cell.dependencies.iter().find_map(|d| {
+        let (had, now) = (inputs.get(&d.id)?, finished.get(&d.id)?);
+        (!now.contains(had)).then(|| {
+            format!("it was computed from dependency {} as it was before; that has other files now", d.id)
+        })
+    })
+}
+
+/// The finished cells of `plan` whose artifacts must be computed again before `to_run` can
+/// run: a dependency of a cell that runs (or is rebuilt) whose files a light archive pruned
+/// and that has no rebuilt copy yet. Cheap (the manifest's record of pruned files, no
+/// checksums): what `plan` shows as `rebuild`.
+pub fn rebuilds(archive: &Archive, plan: &Plan, to_run: &BTreeSet<String>) -> BTreeSet<String> {
+    let Ok(m) = archive.read_manifest() else { return BTreeSet::new() };
+    if m.pruned.is_empty() {
+        return BTreeSet::new();
+    }
+    let lacks = |id: &str| {
+        let Ok(r) = archive.cell(id).read_result() else { return false };
+        let cell_files = r.files.keys().map(|n| format!("cells/{id}/{n}"));
+        let weights = r.models.keys().filter(|p| p.ends_with(".safetensors")).cloned();
+        let pruned =
+            cell_files.chain(weights).any(|p| m.pruned.contains_key(&p) && !archive.root.join(&p).exists());
+        pruned && archive.read_rebuilt(id, &m.pruned, true).is_none()
+    };
+    let mut need = BTreeSet::new();
+    // Dependents come after their dependencies: from the back, each cell that will run
+    // adds the dependencies it lacks before they are reached.
+    for cell in plan.cells.iter().rev() {
+        if !(to_run.contains(&cell.id) || need.contains(&cell.id)) {
+            continue;
+        }
+        for d in &cell.dependencies {
+            if !to_run.contains(&d.id) && !need.contains(&d.id) && lacks(&d.id) {
+                need.insert(d.id.clone());
+            }
+        }
+    }
+    need
 }
 
 /// Runs the one cell `cell` of `plan` into `archive` (the Slurm worker's path: its
@@ -333,7 +460,8 @@ pub fn run_single(
     compute: &Compute,
 ) -> Outcome {
     let suite = registry.get(plan.suite).expect("a plan's suite is registered");
-    let outcome = run_one(archive, plan, suite, cell, compute);
+    let pruned = archive.read_manifest().map(|m| m.pruned).unwrap_or_default();
+    let outcome = run_one(archive, plan, suite, cell, compute, &pruned);
     let status = match &outcome {
         Outcome::Failed(r) => Some(("failed", r)),
         Outcome::Skipped(r) => Some(("skipped", r)),
@@ -345,6 +473,40 @@ pub fn run_single(
         return Outcome::Disk(e);
     }
     outcome
+}
+
+/// What [`prepare`] found.
+pub struct Prepared {
+    /// Cells finished and checked, with the digests they may have been consumed at.
+    pub finished: BTreeMap<String, Vec<String>>,
+    pub imported: usize,
+}
+
+/// Before a run (under the archive's lock): checks the finished cells ([`check_finished`],
+/// saying which were rejected and why), copies finished cells of `sources` that are not
+/// here, checks again, and writes the tables and manifest of what is finished, so that an
+/// archive interrupted from here on is still an archive (`status`, `verify`, `report`).
+pub fn prepare(
+    archive: &Archive,
+    spec: &Spec,
+    plan: &Plan,
+    suite: &dyn Suite,
+    sources: &[PathBuf],
+) -> Result<Prepared, ArchiveError> {
+    let first = check_finished(archive, plan)?;
+    // Finished cells of other archives with the same id (same inputs, same code version):
+    // copied in whole, after their checksums are checked, instead of being run again.
+    let imported = import_finished(archive, plan, sources)?;
+    for (src, n) in &imported {
+        eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
+    }
+    let checked = check_finished(archive, plan)?;
+    for (id, why) in first.rejected.iter().chain(&checked.rejected) {
+        let what = plan.cell(id).map(describe).unwrap_or_default();
+        eprintln!("not finished: {what} [{id}]: {why}; it runs again");
+    }
+    archive.write_tables(spec, plan, suite)?;
+    Ok(Prepared { finished: checked.finished, imported: imported.values().sum() })
 }
 
 /// Runs every unfinished cell of `plan` into `opts.out`, level by level of the DAG, at most
@@ -361,17 +523,18 @@ pub fn run(
     let started = Instant::now();
     let archive = Archive::new(&opts.out);
     let _lock = archive.lock()?;
-    // Finished cells of other archives with the same id (same inputs, same code version):
-    // copied in whole, after their checksums are checked, instead of being run again.
-    let imported = import_finished(&archive, plan, &opts.reuse)?;
-    for (src, n) in &imported {
-        eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
-    }
-    let todo: Vec<&Cell> = plan.cells.iter().filter(|c| !archive.cell(&c.id).is_done()).collect();
+    let checked = prepare(&archive, spec, plan, suite, &opts.reuse)?;
+    let to_run: BTreeSet<String> =
+        plan.cells.iter().filter(|c| !checked.finished.contains_key(&c.id)).map(|c| c.id.clone()).collect();
+    // A light archive's finished cells whose pruned artifacts a cell that runs needs.
+    let rebuild = rebuilds(&archive, plan, &to_run);
+    let todo: Vec<&Cell> =
+        plan.cells.iter().filter(|c| to_run.contains(&c.id) || rebuild.contains(&c.id)).collect();
+    let pruned = archive.read_manifest().map(|m| m.pruned).unwrap_or_default();
     let mut summary = RunSummary {
         total: plan.cells.len(),
-        cached: plan.cells.len() - todo.len(),
-        imported: imported.values().sum(),
+        cached: plan.cells.len() - to_run.len(),
+        imported: checked.imported,
         ..Default::default()
     };
     if summary.cached > 0 {
@@ -410,10 +573,19 @@ pub fn run(
                     let mut taken = Taken { queue: &queue, cell: i, stop: true };
                     let cell = todo[i];
                     let t0 = Instant::now();
-                    let outcome = run_one(&archive, plan, suite, cell, &opts.compute);
+                    let outcome = if rebuild.contains(&cell.id) {
+                        run_rebuild(&archive, plan, suite, cell, &opts.compute, &pruned)
+                    } else {
+                        run_one(&archive, plan, suite, cell, &opts.compute, &pruned)
+                    };
                     let label = match &outcome {
+                        Outcome::Rebuilt(how) => {
+                            eprintln!("{how}: {} [{}]", describe(cell), cell.id);
+                            "rebuilt"
+                        }
                         Outcome::Ran => "ok",
                         Outcome::Reused => "reused",
+                        Outcome::Cached => "checked",
                         Outcome::Failed(reason) => {
                             let _ = archive.cell(&cell.id).fail("failed", reason);
                             "FAILED"
@@ -448,6 +620,8 @@ pub fn run(
         match outcomes.lock().expect("lock").remove(&cell.id) {
             Some(Outcome::Ran) => summary.ran += 1,
             Some(Outcome::Reused) => summary.reused += 1,
+            Some(Outcome::Cached) => summary.cached += 1,
+            Some(Outcome::Rebuilt(how)) => summary.rebuilt.push((describe(cell), cell.id.clone(), how)),
             Some(Outcome::Failed(r)) => summary.failed.push((describe(cell), cell.id.clone(), r)),
             Some(Outcome::Skipped(r)) => summary.skipped.push((describe(cell), cell.id.clone(), r)),
             Some(Outcome::Disk(_)) | None => {}
@@ -458,51 +632,275 @@ pub fn run(
     Ok(summary)
 }
 
-/// Runs one cell whose dependencies have all been attempted.
-fn run_one(archive: &Archive, plan: &Plan, suite: &dyn Suite, cell: &Cell, compute: &Compute) -> Outcome {
-    let dir = archive.cell(&cell.id);
-    // Only models have weights to reuse.
-    let reuse = match if cell.is_data() { Ok(None) } else { archive.read_model(&cell.train_id) } {
-        Ok(m) => m,
-        Err(e) => return Outcome::Disk(e),
-    };
+/// The dependencies of `cell`, each checked against its record before anything reads it
+/// (where a light archive pruned its files, its rebuilt copy, checked), and the digest of
+/// what each gives ([`CellResult::inputs`](super::archive::CellResult::inputs)). `Err`: the
+/// outcome of a cell that cannot run.
+fn resolve<'p>(
+    archive: &Archive,
+    plan: &'p Plan,
+    cell: &Cell,
+    pruned: &BTreeMap<String, super::archive::PrunedFile>,
+) -> Result<(Resolved<'p>, BTreeMap<String, String>), Outcome> {
     let mut deps = Resolved { dirs: Vec::new(), cells: Vec::new() };
+    let mut inputs = BTreeMap::new();
     for dep in &cell.dependencies {
         let d = archive.cell(&dep.id);
         let dep_cell = plan.cell(&dep.id).expect("dependencies are in the plan");
         if !d.is_done() {
             let why = d.read_failure().map(|f| f.status).unwrap_or_else(|| "failed".into());
-            return Outcome::Skipped(format!(
+            return Err(Outcome::Skipped(format!(
                 "its dependency {} [{}] {}",
                 dep_cell.job.label(),
                 dep.id,
                 if why == "skipped" { "was skipped" } else { "failed" }
-            ));
+            )));
         }
-        deps.dirs.push(d);
+        let (dir, digest) = match archive.check_cell(&dep.id, None, pruned, true) {
+            Ok((r, _)) => (d, r.artifact_digest()),
+            Err(why) => {
+                let rebuilt = archive.read_rebuilt(&dep.id, pruned, true);
+                let recorded = archive.check_cell(&dep.id, None, pruned, false).ok();
+                match (rebuilt, recorded) {
+                    (Some(rb), Some((rec, _))) => {
+                        (archive.rebuilt(&dep.id), archive.rebuilt_digest(&rec, &rb))
+                    }
+                    _ => {
+                        return Err(Outcome::Failed(format!(
+                            "its dependency {} [{}] cannot be used: {why}",
+                            dep_cell.job.label(),
+                            dep.id
+                        )));
+                    }
+                }
+            }
+        };
+        inputs.insert(dep.id.clone(), digest);
+        deps.dirs.push(dir);
         deps.cells.push(dep_cell);
     }
+    Ok((deps, inputs))
+}
+
+/// Computes again the pruned artifacts of the finished cell `cell` of a light archive, into
+/// `rebuilt/<id>/` (same id, same seeds, its dependencies' files or their rebuilt copies), and
+/// records in that folder's result how each compares with the recorded one. The cell's own
+/// result (its metrics, its tables' rows) is not rewritten: the rebuilt result, with its own
+/// evaluation, is kept beside it.
+fn run_rebuild(
+    archive: &Archive,
+    plan: &Plan,
+    suite: &dyn Suite,
+    cell: &Cell,
+    compute: &Compute,
+    pruned: &BTreeMap<String, super::archive::PrunedFile>,
+) -> Outcome {
+    let recorded = match archive.check_cell(&cell.id, None, pruned, false) {
+        Ok((r, _)) => r,
+        Err(why) => return Outcome::Failed(format!("its record does not check: {why}")),
+    };
+    let (deps, inputs) = match resolve(archive, plan, cell, pruned) {
+        Ok(r) => r,
+        Err(o) => return o,
+    };
+    let dir = archive.rebuilt(&cell.id);
+    if let Err(e) = dir.begin(cell) {
+        return Outcome::Disk(e);
+    }
+    let checkpoints = match train_checkpoints(cell, &dir, &inputs, compute) {
+        Ok(c) => c,
+        Err(e) => return Outcome::Disk(e),
+    };
+    compute.bind_thread();
+    let cx = CellContext { cell, dir: &dir, deps, reuse: None, compute, checkpoints };
+    let out = match isolate(|| suite.run_cell(&cx)) {
+        Ok(out) => out,
+        Err(reason) => return Outcome::Failed(format!("rebuilding it: {reason}")),
+    };
+    if let Some(why) = super::archive::non_finite(&out.metrics) {
+        return Outcome::Failed(format!("rebuilding it: {why}"));
+    }
+    let curve = out.trained.as_ref().map(|m| m.curve.clone()).unwrap_or_default();
+    let (backend, threads) =
+        if cell.is_data() { ("none", None) } else { (compute.name(), Some(compute.threads())) };
+    let rec =
+        super::archive::Recorded { backend: backend.to_string(), threads, inputs, ..Default::default() };
+    let mut result = match dir.finish(&out, curve, rec) {
+        Ok(r) => r,
+        Err(e) => return Outcome::Disk(e),
+    };
+    let machine = |backend: &str, threads: Option<usize>, cpu: Option<&String>| -> BTreeMap<String, String> {
+        [
+            ("backend", backend.to_string()),
+            ("threads", threads.map(|t| t.to_string()).unwrap_or_else(|| "-".into())),
+            ("cpu", cpu.cloned().unwrap_or_else(|| "?".into())),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+    };
+    let recorded_cpu = archive.read_manifest().ok().and_then(|m| m.machine.get("cpu").cloned());
+    let artifacts = recorded
+        .files
+        .iter()
+        .filter(|(n, _)| !matches!(n.as_str(), "log.txt" | "cell.json"))
+        .map(|(n, h)| (n.clone(), (h.clone(), result.files.get(n).cloned().unwrap_or_default())))
+        .collect();
+    let rebuild = super::archive::Rebuild {
+        artifacts,
+        recorded: machine(&recorded.backend, recorded.threads, recorded_cpu.as_ref()),
+        here: machine(backend, threads, super::provenance::machine().get("cpu")),
+    };
+    let how = rebuild.describe();
+    result.rebuild = Some(rebuild);
+    match super::archive::write_json(&dir.result_path(), &result) {
+        Ok(()) => Outcome::Rebuilt(how),
+        Err(e) => Outcome::Disk(e),
+    }
+}
+
+/// The training checkpoints of `cell` (a model's; a data cell's save nothing): every
+/// `checkpoint_every` steps, resuming from the cell's last checkpoint when that was trained
+/// on the same inputs (`tag`); a checkpoint of other inputs, or one that does not check, is
+/// removed with a note on stderr.
+fn train_checkpoints<'a>(
+    cell: &Cell,
+    dir: &'a super::archive::CellDir,
+    inputs: &BTreeMap<String, String>,
+    compute: &Compute,
+) -> Result<TrainCheckpoints<'a>, ArchiveError> {
+    let every = match cell.full_settings.values().get("checkpoint_every") {
+        Some(super::settings::Value::Int(n)) if !cell.is_data() => *n as usize,
+        _ => 0,
+    };
+    let mut tag = blake3::Hasher::new();
+    tag.update(cell.id.as_bytes());
+    for (id, digest) in inputs {
+        tag.update(format!("\n{id}\0{digest}").as_bytes());
+    }
+    let tag = tag.finalize().to_hex().to_string();
+    let machine = super::provenance::machine();
+    let segment = |from_step| super::archive::Segment {
+        from_step,
+        revision: super::provenance::revision(),
+        backend: compute.name().to_string(),
+        threads: compute.threads(),
+        cpu: machine.get("cpu").cloned().unwrap_or_default(),
+    };
+    let (resume, segments) = match dir.read_train_checkpoint() {
+        Ok(Some((h, state))) if h.tag == tag && !cell.is_data() => {
+            eprintln!("{}: resuming its training at step {}", describe(cell), h.step);
+            let mut segments = h.segments;
+            segments.push(segment(h.step));
+            (Some(state), segments)
+        }
+        Ok(None) => (None, vec![segment(0)]),
+        found => {
+            let why = match found {
+                Err(why) => why,
+                _ => "it was trained on other inputs than the cell has now".into(),
+            };
+            eprintln!(
+                "{}: its training checkpoint is not used ({why}); training from the start",
+                describe(cell)
+            );
+            let path = dir.train_checkpoint_path();
+            std::fs::remove_file(&path).map_err(|source| ArchiveError::Io { path, source })?;
+            (None, vec![segment(0)])
+        }
+    };
+    Ok(TrainCheckpoints { every, resume, dir, tag, segments })
+}
+
+/// Runs one cell whose dependencies have all been attempted. Each dependency is checked
+/// against its record before the suite reads it (one that does not match fails this cell,
+/// naming it: never used); what it gives is recorded as this cell's input. `pruned`: the
+/// archive's record of the files a light archive lacks.
+fn run_one(
+    archive: &Archive,
+    plan: &Plan,
+    suite: &dyn Suite,
+    cell: &Cell,
+    compute: &Compute,
+    pruned: &BTreeMap<String, super::archive::PrunedFile>,
+) -> Outcome {
+    let dir = archive.cell(&cell.id);
+    let (deps, inputs) = match resolve(archive, plan, cell, pruned) {
+        Ok(r) => r,
+        Err(o) => return o,
+    };
+    // Finished before a dependency ran again: still finished if it consumed what that gives.
+    if dir.is_done() {
+        match archive.check_cell(&cell.id, None, pruned, false) {
+            Ok((r, _)) if r.inputs.iter().all(|(k, v)| inputs.get(k) == Some(v)) => return Outcome::Cached,
+            _ => {
+                if let Err(source) = std::fs::remove_file(dir.result_path()) {
+                    return Outcome::Disk(ArchiveError::Io { path: dir.result_path(), source });
+                }
+            }
+        }
+    }
+    // Only models have weights to reuse, and only weights that match their record and were
+    // trained on these inputs, keyed by the dependencies' training ids (a cell that differs
+    // only in evaluation has other dependency ids, the same trained inputs).
+    let trained_on: BTreeMap<String, String> = inputs
+        .iter()
+        .map(|(id, digest)| {
+            (plan.cell(id).map_or_else(|| id.clone(), |c| c.train_id.clone()), digest.clone())
+        })
+        .collect();
+    let reuse = if cell.is_data() {
+        None
+    } else {
+        match archive.read_model(&cell.train_id, &trained_on) {
+            Ok(m) => m,
+            Err(why) => {
+                eprintln!("{}: its stored weights are not used ({why}); training again", describe(cell));
+                None
+            }
+        }
+    };
     if let Err(e) = dir.begin(cell) {
         return Outcome::Disk(e);
     }
     let reused = reuse.is_some();
+    let checkpoints = match train_checkpoints(cell, &dir, &inputs, compute) {
+        Ok(c) => c,
+        Err(e) => return Outcome::Disk(e),
+    };
+    let resumed = checkpoints.resume.is_some();
+    let segments = checkpoints.segments.clone();
     compute.bind_thread();
-    let cx = CellContext { cell, dir: &dir, deps, reuse, compute };
+    let cx = CellContext { cell, dir: &dir, deps, reuse, compute, checkpoints };
     let out = match isolate(|| suite.run_cell(&cx)) {
         Ok(out) => out,
         Err(reason) => return Outcome::Failed(reason),
     };
-    let curve = out.trained.as_ref().map(|m| m.curve.clone()).unwrap_or_default();
-    if let Some(m) = &out.trained
-        && !reused
-        && let Err(e) = archive.write_model(&cell.train_id, m)
-    {
-        return Outcome::Disk(e);
+    // A result is finite or its cell failed: nothing writes a metric that cannot be read back.
+    if let Some(why) = super::archive::non_finite(&out.metrics) {
+        return Outcome::Failed(why);
     }
+    let curve = out.trained.as_ref().map(|m| m.curve.clone()).unwrap_or_default();
+    let models = match &out.trained {
+        None => Ok(BTreeMap::new()),
+        Some(_) if reused => archive.model_digests(&cell.train_id),
+        Some(m) => archive.write_model(&cell.train_id, m, &trained_on),
+    };
+    let models = match models {
+        Ok(m) => m,
+        Err(e) => return Outcome::Disk(e),
+    };
     // Data cells run no network: no backend.
     let backend = if cell.is_data() { "none" } else { compute.name() };
     let threads = (!cell.is_data()).then(|| compute.threads());
-    match dir.finish(&out, curve, backend, threads) {
+    let rec = super::archive::Recorded {
+        backend: backend.to_string(),
+        threads,
+        models,
+        inputs,
+        segments: if resumed { segments } else { Vec::new() },
+    };
+    match dir.finish(&out, curve, rec) {
         Ok(_) if reused => Outcome::Reused,
         Ok(_) => Outcome::Ran,
         Err(e) => Outcome::Disk(e),

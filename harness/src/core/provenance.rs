@@ -45,6 +45,11 @@ pub fn versions(suite: &dyn super::suite::Suite) -> BTreeMap<String, String> {
     .collect()
 }
 
+/// This host's name (`/proc/sys/kernel/hostname`), as locks record it.
+pub fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_default()
+}
+
 pub fn machine() -> BTreeMap<String, String> {
     let mut m = BTreeMap::new();
     m.insert("os".into(), std::env::consts::OS.into());

@@ -74,6 +74,9 @@ pub enum Scope {
     /// The data cells (a task's demos). Models see such a setting through their data
     /// dependency's id, not directly.
     Data,
+    /// How a cell is run, not what it computes (how often training saves a checkpoint): in
+    /// no id, so changing it changes no result.
+    Run,
 }
 
 /// One setting.
@@ -137,6 +140,7 @@ pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "target_samples_per_state", kind: POS, scope: Methods(&[Target]), smoke: I(1), default: I(1), doc: "target distillation: expert samples added per training example" },
     SettingDef { name: "ka_weight", kind: Kind::Number { min: 0.0, max: 1e6, min_open: false, max_open: false }, scope: Methods(&[Amalgamation]), smoke: F(10.0), default: F(10.0), doc: "amalgamation: weight of MMD + reconstruction (reference: 10)" },
     SettingDef { name: "ka_hidden", kind: POS, scope: Methods(&[Amalgamation]), smoke: I(32), default: I(32), doc: "amalgamation: width h of the common feature space" },
+    SettingDef { name: "checkpoint_every", kind: NONNEG, scope: Scope::Run, smoke: I(0), default: I(0), doc: "a model saves its whole training state every this many steps (0: never), and a killed cell resumes from the last one; in no id" },
 ];
 
 /// A named set of settings values: a column of the table (`smoke` or `default`) with some
@@ -282,6 +286,7 @@ impl Settings {
     /// The settings the result of a cell read by `reader` depends on: its id's.
     pub fn relevant_to(&self, reader: Reader) -> BTreeMap<&'static str, Value> {
         self.select(|scope| match (reader, scope) {
+            (_, Scope::Run) => false,
             (Reader::Data, Scope::Data) => true,
             (Reader::Data, _) | (Reader::Model(_), Scope::Data) => false,
             (Reader::Model(_), Scope::Shared | Scope::Eval { .. }) => true,
@@ -293,6 +298,7 @@ impl Settings {
     /// (Evaluation-only settings are left out, so their sweeps reuse the weights.)
     pub fn training_of(&self, reader: Reader) -> BTreeMap<&'static str, Value> {
         self.select(|scope| match (reader, scope) {
+            (_, Scope::Run) => false,
             (Reader::Data, Scope::Data) => true,
             (Reader::Data, _) | (Reader::Model(_), Scope::Data) => false,
             (Reader::Model(_), Scope::Shared) => true,

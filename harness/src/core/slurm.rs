@@ -283,7 +283,15 @@ pub fn submit(
     // The submitter holds the archive's lock while it decides and submits; workers do not
     // take it (they lock their own cell).
     let _lock = archive.lock()?;
+    // As a local run does: the finished cells checked (a rejected one runs again), finished
+    // cells of `reuse` copied in, checked again.
+    let first = engine::check_finished(&archive, plan)?;
     let copied: usize = engine::import_finished(&archive, plan, reuse)?.values().sum();
+    let checked = engine::check_finished(&archive, plan)?;
+    for (id, why) in first.rejected.iter().chain(&checked.rejected) {
+        let what = plan.cell(id).map(engine::describe).unwrap_or_default();
+        eprintln!("not finished: {what} [{id}]: {why}; it runs again");
+    }
     let sdir = dir(&archive);
     fs::create_dir_all(sdir.join("logs"))
         .map_err(|source| ArchiveError::Io { path: sdir.clone(), source })?;
@@ -302,7 +310,7 @@ pub fn submit(
     let mut todo: BTreeMap<usize, Vec<String>> = BTreeMap::new();
     let mut summary = Submitted { total: plan.cells.len(), copied, ..Default::default() };
     for c in &plan.cells {
-        if archive.cell(&c.id).is_done() {
+        if checked.finished.contains_key(&c.id) {
             summary.finished += 1;
         } else if queued.contains_key(&c.id) {
             summary.already_queued += 1;
@@ -414,9 +422,7 @@ impl Drop for CellLock {
     }
 }
 
-fn host() -> String {
-    fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_default()
-}
+use super::provenance::hostname as host;
 
 /// Takes the cell's lock; a lock of a process that is gone (on this host), or of a Slurm
 /// task that is no longer running, is taken over.

@@ -12,7 +12,7 @@ use serde::de::{self, Deserializer, MapAccess, Visitor};
 use serde::{Deserialize, Serialize};
 use serde_saphyr::Spanned;
 
-use super::archive::{ArchiveError, CellDir, Columns, Manifest, TrainedModel};
+use super::archive::{ArchiveError, CellDir, CheckpointHeader, Columns, Manifest, Segment, TrainedModel};
 use super::plan::{self, Cell, MethodName, PlanBuilder};
 use super::report::{ReportFile, Summary};
 use super::settings::{PROFILES, Profile, Scalar, SettingDef};
@@ -102,6 +102,44 @@ pub struct CellContext<'a> {
     /// instead of training.
     pub reuse: Option<TrainedModel>,
     pub compute: &'a Compute,
+    /// Training checkpoints of a model cell: save them, and resume from the last one.
+    pub checkpoints: TrainCheckpoints<'a>,
+}
+
+/// A model cell's training checkpoints as the engine hands them to its suite: how often to
+/// save one (`checkpoint_every`; 0 never), the learner's state to continue from (the cell's
+/// last checkpoint, when it was trained on the inputs the cell has now), and
+/// [`TrainCheckpoints::save`], which writes one atomically into the cell's folder.
+pub struct TrainCheckpoints<'a> {
+    pub every: usize,
+    pub resume: Option<Vec<u8>>,
+    pub(crate) dir: &'a CellDir,
+    /// What the state was trained on (the cell and its inputs' digests).
+    pub(crate) tag: String,
+    /// The training's segments so far, this one last.
+    pub(crate) segments: Vec<Segment>,
+}
+
+impl TrainCheckpoints<'_> {
+    /// Writes the learner's `state` after `step` steps as the cell's training checkpoint.
+    pub fn save(&self, step: usize, state: &[u8]) -> Result<(), String> {
+        let header = CheckpointHeader {
+            tag: self.tag.clone(),
+            step,
+            segments: self.segments.clone(),
+            blake3: blake3::hash(state).to_hex().to_string(),
+        };
+        self.dir.put_train_checkpoint(&header, state).map_err(|e| e.to_string())
+    }
+
+    /// Runs `f` with these checkpoints as the training loop takes them (none when the cell
+    /// neither saves nor resumes).
+    pub fn with<R>(&self, f: impl FnOnce(Option<&crate::learn::train::Checkpoints<'_>>) -> R) -> R {
+        let save = |step: usize, state: &[u8]| self.save(step, state);
+        let c =
+            crate::learn::train::Checkpoints { every: self.every, resume: self.resume.clone(), save: &save };
+        f((self.every > 0 || self.resume.is_some()).then_some(&c))
+    }
 }
 
 /// A metric of a cell: `value` measured on `n` samples or episodes.

@@ -15,7 +15,9 @@ use super::lambda::LambdaSchedule;
 use super::loss::{DimWeights, cfm_loss, combined_loss};
 use super::net::VelocityNet;
 use super::sampler::SamplerConfig;
-use super::train::{Batch, Batcher, OptimConfig, TrainError, TrainSet, Trained, train_validated};
+use super::train::{
+    Batch, Batcher, Checkpoints, OptimConfig, TrainError, TrainSet, Trained, train_validated,
+};
 use super::{sample_flow, teacher_velocity};
 
 /// What a model is trained by.
@@ -112,6 +114,8 @@ pub struct Run<'a, N> {
     pub autodiff: &'a Device,
     /// Fixed validation batches: their mean CFM loss is logged with the training loss.
     pub validation: &'a [Batch],
+    /// Training checkpoints to save and resume from (none: the training runs in one go).
+    pub checkpoints: Option<&'a Checkpoints<'a>>,
 }
 
 /// Fixed validation batches: `n` batches of `batch_size` drawn from `data` with `rng`.
@@ -179,6 +183,7 @@ pub fn train_method<N: VelocityNet>(
                 |m: &AmalgamStudent<N>, b: &Batch| amalgam_loss(m, run.teachers, b, *site, w).total(*weight),
                 |s, l| log.push(line(s, l)),
                 |m: &AmalgamStudent<N>| val(&m.net),
+                run.checkpoints,
             )?;
             return Ok(Trained { model: t.model.net, curve: t.curve, val_curve: t.val_curve });
         }
@@ -217,6 +222,7 @@ pub fn train_method<N: VelocityNet>(
         objective,
         |s, l| log.push(line(s, l)),
         val,
+        run.checkpoints,
     )
 }
 

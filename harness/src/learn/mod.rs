@@ -380,6 +380,7 @@ mod backend_tests {
             plain,
             autodiff: &ad,
             validation: &[],
+            checkpoints: None,
         };
         let method = Method::Velocity { lambda: LambdaSchedule::Constant { value: 0.5 } };
         let (mut a, mut b, mut c) = (seeded(7, "init"), seeded(7, "train"), seeded(7, "gen"));

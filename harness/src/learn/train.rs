@@ -5,8 +5,9 @@
 //! knows which method runs.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::optim::{AdamWConfig, GradientsParams};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::optim::{AdamWConfig, GradientsParams, OptimizerRecord};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use rand::Rng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -173,6 +174,23 @@ impl<'a> Batcher<'a> {
         Self { data, order: (0..data.len()).collect(), pos: data.len(), batch_size }
     }
 
+    /// Where the batcher is in its epochs: the current permutation and the next position.
+    fn state(&self) -> (Vec<usize>, usize) {
+        (self.order.clone(), self.pos)
+    }
+    fn restore(&mut self, order: Vec<usize>, pos: usize) -> Result<(), String> {
+        if order.len() != self.order.len() || pos > order.len() {
+            return Err(format!(
+                "the checkpoint's epoch has {} examples, this training set {}",
+                order.len(),
+                self.order.len()
+            ));
+        }
+        self.order = order;
+        self.pos = pos;
+        Ok(())
+    }
+
     pub fn next(&mut self, rng: &mut ChaCha8Rng, device: &Device) -> Batch {
         let (d, o, c, b) = (self.data.d, self.data.o, self.data.c, self.batch_size);
         let mut idx = Vec::with_capacity(b);
@@ -233,6 +251,81 @@ pub enum TrainError {
     NotFinite { step: usize, loss: f64 },
     #[error("loss {loss:.3e} at step {step} exceeds the divergence threshold {threshold:.1e}")]
     Diverged { step: usize, loss: f64, threshold: f64 },
+    /// A training checkpoint could not be written, or the one to resume from not read.
+    #[error("training checkpoint: {0}")]
+    Checkpoint(String),
+}
+
+/// Training checkpoints: every `every` steps (0: never) the loop hands `save` the whole state
+/// of the training (weights, EMA weights, AdamW's moments, the step, the batch stream's RNG
+/// and epoch position, the loss curves so far), and it continues from `resume`, a state an
+/// earlier `save` of the same training gave, so that a training killed after a checkpoint
+/// and resumed ends with the bits an uninterrupted one gives (same backend and threads).
+/// The caller decides where the bytes go: the loop never touches the disk.
+pub struct Checkpoints<'a> {
+    pub every: usize,
+    pub resume: Option<Vec<u8>>,
+    /// Takes `(steps done, state)`.
+    pub save: &'a dyn Fn(usize, &[u8]) -> Result<(), String>,
+}
+
+/// The magic bytes of a training state (the learner's part of a checkpoint).
+const STATE_MAGIC: &[u8; 8] = b"FDSTATE1";
+
+/// A training state's header; the model, EMA and optimiser records follow it.
+#[derive(Serialize, Deserialize)]
+struct StateHeader {
+    step: usize,
+    rng_seed: Vec<u8>,
+    rng_stream: u64,
+    /// `ChaCha8Rng::get_word_pos` (a u128), in decimal.
+    rng_word_pos: String,
+    order: Vec<usize>,
+    pos: usize,
+    curve: Vec<(usize, f64)>,
+    val_curve: Vec<(usize, f64)>,
+    /// Byte lengths of the model's, the EMA's (0 without EMA) and the optimiser's records.
+    parts: [usize; 3],
+}
+
+fn encode_state(header: &StateHeader, parts: [&[u8]; 3]) -> Vec<u8> {
+    let json = serde_json::to_vec(header).expect("state headers serialise");
+    let mut out = Vec::with_capacity(16 + json.len() + parts.iter().map(|p| p.len()).sum::<usize>());
+    out.extend_from_slice(STATE_MAGIC);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    for p in parts {
+        out.extend_from_slice(p);
+    }
+    out
+}
+
+fn decode_state(bytes: &[u8]) -> Result<(StateHeader, [Vec<u8>; 3]), String> {
+    if bytes.len() < 16 || &bytes[..8] != STATE_MAGIC {
+        return Err("not a training state".into());
+    }
+    let n = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
+    let json = bytes.get(16..16usize.saturating_add(n)).ok_or("truncated header")?;
+    let h: StateHeader = serde_json::from_slice(json).map_err(|e| e.to_string())?;
+    let mut at = 16 + n;
+    let mut parts: [Vec<u8>; 3] = Default::default();
+    for (i, len) in h.parts.iter().enumerate() {
+        parts[i] = bytes.get(at..at.saturating_add(*len)).ok_or("truncated state")?.to_vec();
+        at += len;
+    }
+    if at != bytes.len() {
+        return Err("trailing bytes after the state".into());
+    }
+    Ok((h, parts))
+}
+
+fn record_bytes<M: Module + Clone>(m: &M) -> Result<Vec<u8>, String> {
+    Ok(m.clone().into_record().into_bytes().map_err(|e| format!("{e:?}"))?.to_vec())
+}
+
+fn load_module<M: Module>(m: M, bytes: Vec<u8>) -> Result<M, String> {
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes)).map_err(|e| format!("{e:?}"))?;
+    m.try_load_record(record).map_err(|e| format!("{e:?}"))
 }
 
 /// What training returns: the model to evaluate (the EMA weights when EMA is on), the
@@ -264,13 +357,15 @@ where
     M: Module + Clone,
     L: FnMut(&M, &Batch) -> Tensor<1>,
 {
-    train_validated(model, cfg, data, rng, plain, log_every, loss, on_log, |_: &M| None)
+    train_validated(model, cfg, data, rng, plain, log_every, loss, on_log, |_: &M| None, None)
 }
 
 /// [`train`], and at every logged step `validate` is given the model as it would be
 /// evaluated then (the EMA weights when EMA is on, on the plain device); what it returns
-/// goes into the validation curve.
-#[allow(clippy::too_many_arguments)] // as `train`, and the validation
+/// goes into the validation curve. With `checkpoints`, the state is saved every so many
+/// steps and training continues from the one it names ([`Checkpoints`]); `on_log` is then
+/// first called for the steps logged before it.
+#[allow(clippy::too_many_arguments)] // as `train`, and the validation and checkpoints
 pub fn train_validated<M, L, V>(
     model: M,
     cfg: &OptimConfig,
@@ -281,6 +376,7 @@ pub fn train_validated<M, L, V>(
     mut loss: L,
     mut on_log: impl FnMut(usize, f64),
     mut validate: V,
+    checkpoints: Option<&Checkpoints<'_>>,
 ) -> Result<Trained<M>, TrainError>
 where
     M: Module + Clone,
@@ -298,7 +394,36 @@ where
     let mut model = model;
     let mut ema = (cfg.ema_decay > 0.0).then(|| model.valid());
     let mut curve = Vec::new();
-    for step in 0..cfg.steps {
+    let mut start = 0;
+    let ck = |e: String| TrainError::Checkpoint(e);
+    if let Some(state) = checkpoints.and_then(|c| c.resume.as_deref()) {
+        let (h, [m, e, o]) = decode_state(state).map_err(ck)?;
+        if h.step > cfg.steps {
+            return Err(ck(format!("its step {} is past this training's {}", h.step, cfg.steps)));
+        }
+        model = load_module(model, m).map_err(ck)?;
+        ema = match ema {
+            Some(x) => Some(load_module(x, e).map_err(ck)?),
+            None => None,
+        };
+        let record =
+            OptimizerRecord::from_bytes(Bytes::from_bytes_vec(o)).map_err(|e| ck(format!("{e:?}")))?;
+        optim = optim.load_record(record);
+        let seed: [u8; 32] =
+            h.rng_seed.as_slice().try_into().map_err(|_| ck("an RNG seed of 32 bytes".into()))?;
+        let word_pos: u128 = h.rng_word_pos.parse().map_err(|_| ck("an RNG position".into()))?;
+        *rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(seed);
+        rng.set_stream(h.rng_stream);
+        rng.set_word_pos(word_pos);
+        batcher.restore(h.order, h.pos).map_err(ck)?;
+        for &(s, v) in &h.curve {
+            on_log(s, v);
+        }
+        curve = h.curve;
+        val_curve = h.val_curve;
+        start = h.step;
+    }
+    for step in start..cfg.steps {
         let batch = batcher.next(rng, plain);
         let l = loss(&model, &batch);
         let want_value = step % log_every == 0 || step + 1 == cfg.steps || step % 25 == 0;
@@ -329,6 +454,31 @@ where
             if let Some(v) = validate(&current) {
                 val_curve.push((step, v));
             }
+        }
+        if let Some(c) = checkpoints
+            && c.every > 0
+            && (step + 1) % c.every == 0
+            && step + 1 < cfg.steps
+        {
+            let (order, pos) = batcher.state();
+            let (m, o) = (record_bytes(&model).map_err(ck)?, optim.to_record().into_bytes());
+            let o = o.map_err(|e| ck(format!("{e:?}")))?.to_vec();
+            let e = match &ema {
+                Some(x) => record_bytes(x).map_err(ck)?,
+                None => Vec::new(),
+            };
+            let header = StateHeader {
+                step: step + 1,
+                rng_seed: rng.get_seed().to_vec(),
+                rng_stream: rng.get_stream(),
+                rng_word_pos: rng.get_word_pos().to_string(),
+                order,
+                pos,
+                curve: curve.clone(),
+                val_curve: val_curve.clone(),
+                parts: [m.len(), e.len(), o.len()],
+            };
+            (c.save)(step + 1, &encode_state(&header, [&m, &e, &o])).map_err(ck)?;
         }
     }
     let model = match ema {

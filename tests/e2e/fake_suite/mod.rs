@@ -3,7 +3,7 @@
 //! students. Its cells do no learning: a data cell writes a small file, an expert reads its
 //! demos and writes a "checkpoint" naming them, a student reads its experts' checkpoints
 //! and its demos. Each records when it started and ended, so the tests can check the order.
-//! The task `broken` has an expert that fails.
+//! The task `broken` has an expert that fails, and `nan` one whose metric is not a number.
 
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -25,7 +25,7 @@ pub fn registry() -> Registry {
     harness::suites::registry().with(&FAKE)
 }
 
-const TASKS: [&str; 3] = ["alpha", "beta", "broken"];
+const TASKS: [&str; 4] = ["alpha", "beta", "broken", "nan"];
 
 const SETTINGS: &[SettingDef] = &[
     SettingDef {
@@ -106,12 +106,16 @@ impl Suite for Fake {
                 if task == "broken" {
                     return Err(CellError::Other("this expert always fails".into()));
                 }
+                if task == "nan" {
+                    out.metrics.push(metric("quality", f64::NAN));
+                }
                 let checkpoint = format!("expert of {task} on {} demo bytes", demos.len()).into_bytes();
                 out.trained = Some(TrainedModel {
                     checkpoint,
                     curve: vec![(0, 1.0)],
                     val_curve: Vec::new(),
                     train_seconds: 0.0,
+                    ..Default::default()
                 });
             }
             _ => {
@@ -131,6 +135,7 @@ impl Suite for Fake {
                     curve: vec![(0, 1.0)],
                     val_curve: Vec::new(),
                     train_seconds: 0.0,
+                    ..Default::default()
                 });
             }
         }

@@ -290,10 +290,72 @@ fn csv(s: &Summary) -> String {
     out
 }
 
+/// The file of a report folder that names the archive it came from.
+pub const SOURCE_FILE: &str = "archive.json";
+
+/// `archive.json` of a report: which archive it is of. An archive and its light copy give
+/// the same one ([`Archive::identity`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Source {
+    /// The spec's name.
+    pub archive: String,
+    pub suite: String,
+    /// [`Archive::identity`]: the blake3 of its manifest (before pruning).
+    pub manifest_blake3: String,
+    /// The revision the archive was computed at.
+    pub revision: String,
+}
+
+/// Whether a report of the archive of spec `spec_name` (suite `suite`) may be written into
+/// `out`: yes when `out` is empty or absent, or holds a report of the same spec and suite;
+/// otherwise only with `force`. What a report of another archive, or a folder of files of
+/// no named archive, would lose is refused up front, before anything runs.
+pub fn check_target(out: &Path, suite: &str, spec_name: &str, force: bool) -> Result<(), ArchiveError> {
+    if force {
+        return Ok(());
+    }
+    let refuse = |what: String| ArchiveError::Refused {
+        path: out.to_path_buf(),
+        message: format!(
+            "{what}; a report of {spec_name:?} is not written over it without --force (or choose another folder: --report DIR, report --out DIR)"
+        ),
+    };
+    let src = out.join(SOURCE_FILE);
+    if src.is_file() {
+        let s: Source = super::archive::read_json(&src)?;
+        if s.suite != suite || s.archive != spec_name {
+            return Err(refuse(format!(
+                "holds the report of another archive ({:?}, suite {})",
+                s.archive, s.suite
+            )));
+        }
+        return Ok(());
+    }
+    let has_files = std::fs::read_dir(out).map(|mut d| d.next().is_some()).unwrap_or(false);
+    if has_files {
+        return Err(refuse("holds files that no archive.json says are a report of this archive".into()));
+    }
+    Ok(())
+}
+
 /// Writes the whole report for `archive` into `out` after verifying it: `metrics.csv`, then
-/// its suite's pieces. Returns the files written.
-pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<PathBuf>, ArchiveError> {
+/// its suite's pieces, then `archive.json` naming the archive ([`Source`]). A folder that
+/// holds another archive's report is refused unless `force` ([`check_target`]). Returns the
+/// files written.
+pub fn write(
+    archive: &Archive,
+    out: &Path,
+    registry: &Registry,
+    force: bool,
+) -> Result<Vec<PathBuf>, ArchiveError> {
     let manifest = archive.open_verified()?;
+    check_target(out, &manifest.suite, &manifest.spec_name, force)?;
+    let source = Source {
+        archive: manifest.spec_name.clone(),
+        suite: manifest.suite.clone(),
+        manifest_blake3: archive.identity()?,
+        revision: manifest.revision.clone(),
+    };
     let suite = registry.get(&manifest.suite).ok_or_else(|| ArchiveError::Invalid {
         path: archive.manifest_path(),
         message: format!(
@@ -328,6 +390,9 @@ pub fn write(archive: &Archive, out: &Path, registry: &Registry) -> Result<Vec<P
         };
         put(&name, &bytes)?;
     }
+    let mut bytes = serde_json::to_vec_pretty(&source).expect("serialises");
+    bytes.push(b'\n');
+    put(SOURCE_FILE, &bytes)?;
     Ok(files)
 }
 

@@ -75,12 +75,14 @@ const PROFILES: &[Profile] = &[
     Profile { name: "paper", smoke: false, doc: "PointFlowMatch's values: 4096 points, 128 px, PointNet 64-128-1024, U-Net [256, 512, 1024], batch 128, lr 3e-5, 5000 warm-up steps, 1500 epochs, 50 Euler steps (a GPU's work)", set: &[
         ("epochs", I(1500)), ("batch_size", I(128)), ("lr", F(3e-5)), ("beta1", F(0.95)), ("warmup_steps", I(5000)),
         ("ema_decay", F(0.9999)), ("ema_power", F(0.75)), ("sample_steps", I(50)),
+        ("checkpoint_every", I(2000)),
     ]},
     Profile { name: "cpu", smoke: false, doc: "sized for a 2-core CPU: 256 points above the table top, 48 px, PointNet 32-64-128, feature 64, U-Net [32, 64, 128], 5000 steps for experts and 2500 for students, batch 32, lr 1e-3, xyz scaled by 4", set: &[
         ("cloud_points", I(256)), ("camera_resolution", I(48)), ("crop_floor", F(0.005)), ("xyz_scale", F(4.0)),
         ("pointnet_width", I(32)), ("pointnet_out", I(128)), ("feature_dim", I(64)), ("unet_width", I(32)), ("time_dim", I(64)),
         ("steps", I(2500)), ("expert_steps", I(5000)), ("batch_size", I(32)), ("lr", F(1e-3)), ("beta1", F(0.95)), ("warmup_steps", I(200)),
         ("ema_decay", F(0.999)), ("ema_power", F(0.75)), ("sample_steps", I(4)), ("ka_hidden", I(64)),
+        ("checkpoint_every", I(500)),
     ]},
     Profile { name: "smoke", smoke: true, doc: "the whole chain in seconds: 5 demos, 512 points from 48 px, a tiny net, 30 steps, 2 episodes", set: &[
         ("steps", I(30)), ("batch_size", I(8)), ("lr", F(1e-3)), ("warmup_steps", I(5)), ("sample_steps", I(2)), ("ka_hidden", I(8)),

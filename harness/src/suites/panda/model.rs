@@ -407,8 +407,13 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
             let checkpoint = checkpoint_bytes(&t.model)?;
             let seconds = started.elapsed().as_secs_f64();
             log.push(format!("trained in {seconds:.1} s"));
-            let trained =
-                TrainedModel { checkpoint, curve: t.curve, val_curve: t.val_curve, train_seconds: seconds };
+            let trained = TrainedModel {
+                checkpoint,
+                curve: t.curve,
+                val_curve: t.val_curve,
+                train_seconds: seconds,
+                ..Default::default()
+            };
             (t.model, trained)
         }
     };
@@ -551,9 +556,14 @@ fn train_model(
         plain,
         autodiff: &ad,
         validation: &validation,
+        checkpoints: None,
     };
     let net = cfg.init(&mut init, &ad);
-    Ok(train_method(&method, net, data, &run, &mut init, &mut train, &mut generate, log)?)
+    let trained = cx.checkpoints.with(|checkpoints| {
+        let run = Run { checkpoints, ..run };
+        train_method(&method, net, data, &run, &mut init, &mut train, &mut generate, log)
+    });
+    Ok(trained?)
 }
 
 /// Rebuilds a net from a checkpoint for these settings (an expert's: no task id).

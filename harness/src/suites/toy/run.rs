@@ -28,7 +28,7 @@ use crate::learn::net::{NetError, ToyMlp, ToyMlpConfig, VelocityNet};
 use crate::learn::sampler::SamplerConfig;
 #[cfg(test)]
 use crate::learn::train::Batch;
-use crate::learn::train::{TrainSet, Trained};
+use crate::learn::train::{Checkpoints, TrainSet, Trained};
 use crate::learn::{Compute, sample_flow};
 
 /// The toy's own tables.
@@ -177,7 +177,8 @@ fn cell_tasks(cell: &Cell) -> Result<Vec<ToyTask>, CellError> {
 /// id), evaluates, and returns its metrics and table rows.
 pub fn run_cell(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let experts = if cx.reuse.is_some() { Vec::new() } else { cx.deps.checkpoints()? };
-    let (result, trained, log) = evaluate_cell(cx.cell, &experts, cx.reuse.as_ref(), cx.compute)?;
+    let (result, trained, log) =
+        cx.checkpoints.with(|ck| evaluate_cell(cx.cell, &experts, cx.reuse.as_ref(), cx.compute, ck))?;
     let n = cx.cell.full_settings.count("n_eval") as u64;
     let metrics = result
         .metrics
@@ -249,12 +250,13 @@ fn tables(r: &ToyResult) -> BTreeMap<String, Columns> {
 /// Trains (or, given the model already trained for its training id, reloads) and evaluates
 /// `cell`; returns its result, its trained model and its log. `experts` holds the
 /// checkpoints of the cell's expert dependencies, in order; they are needed only for
-/// training.
+/// training. Training saves and resumes from `checkpoints` when given.
 pub fn evaluate_cell(
     cell: &Cell,
     experts: &[Vec<u8>],
     trained: Option<&TrainedModel>,
     compute: &Compute,
+    checkpoints: Option<&Checkpoints<'_>>,
 ) -> Result<(ToyResult, TrainedModel, Vec<String>), CellError> {
     let plain = compute.plain();
     let (conditioned, d_cond) = conditioning(cell);
@@ -269,7 +271,7 @@ pub fn evaluate_cell(
         }
         None => {
             let started = Instant::now();
-            let t = train_cell(cell, experts, &mut log, compute)?;
+            let t = train_cell(cell, experts, &mut log, compute, checkpoints)?;
             (t.model, t.curve, started.elapsed().as_secs_f64())
         }
     };
@@ -282,7 +284,7 @@ pub fn evaluate_cell(
         None => checkpoint_bytes(&model)?,
     };
     let result = ToyResult { curve: curve.clone(), eval_seconds, ..result };
-    Ok((result, TrainedModel { checkpoint, curve, val_curve: Vec::new(), train_seconds }, log))
+    Ok((result, TrainedModel { checkpoint, curve, train_seconds, ..Default::default() }, log))
 }
 
 /// Trains `cell`'s method; training notes go to `log`.
@@ -291,6 +293,7 @@ fn train_cell(
     experts: &[Vec<u8>],
     log: &mut Vec<String>,
     compute: &Compute,
+    checkpoints: Option<&Checkpoints<'_>>,
 ) -> Result<Trained<ToyMlp>, CellError> {
     let s = &cell.full_settings;
     let plain = compute.plain();
@@ -337,6 +340,7 @@ fn train_cell(
         plain,
         autodiff: &ad,
         validation: &[],
+        checkpoints,
     };
     let trained = train_method(&method, net, data, &run, &mut init_rng, &mut train_rng, &mut gen_rng, log)?;
     Ok(trained)
@@ -467,7 +471,7 @@ mod tests {
     }
 
     fn run(cell: &Cell, experts: &[Vec<u8>]) -> (ToyResult, TrainedModel, Vec<String>) {
-        evaluate_cell(cell, experts, None, &Compute::default())
+        evaluate_cell(cell, experts, None, &Compute::default(), None)
             .unwrap_or_else(|e| panic!("{}: {e}", cell.job.label()))
     }
 
@@ -598,7 +602,7 @@ mod tests {
         let field = |r: &ToyResult| r.field.iter().map(|f| f.v).collect::<Vec<_>>();
         assert_eq!(field(&a), field(&b));
         // Evaluating the stored model again gives the same result without training.
-        let (c, _, log) = evaluate_cell(cell, &[], Some(&ma), &Compute::default()).unwrap();
+        let (c, _, log) = evaluate_cell(cell, &[], Some(&ma), &Compute::default(), None).unwrap();
         assert_eq!(a.samples, c.samples);
         assert!(log[0].starts_with("weights reused"), "{log:?}");
     }
