@@ -264,9 +264,14 @@ fn demo_files_are_checked_and_a_pruned_archive_reports_what_the_full_one_did() {
     let steps = format!("{demos}/steps.parquet");
     flip_byte(&a.join("cells").join(&steps));
     refused_by_all(&sb, "a", "b", &steps);
-    let err = ok(&sb.run(&["run", "x.yaml", "--out", "a", "--no-report"]));
+    let err = ok(&sb.run(&["run", "x.yaml", "--out", "a", "--no-report", "--no-reuse"]));
     assert!(err.contains(&format!("[{demos}]")) && err.contains("not finished"), "{err}");
     assert!(err.contains("(1 run, 0 evaluated with reused weights"), "only the demos run: {err}");
+    // With the sibling archive to borrow from, the intact copy of those demos is taken
+    // instead (checked against its own archive's records).
+    flip_byte(&a.join("cells").join(&steps));
+    let err = ok(&sb.run(&["run", "x.yaml", "--out", "a", "--no-report"]));
+    assert!(err.contains("1 finished cells copied from b") && err.contains("(0 run,"), "{err}");
     ok(&sb.run(&["verify", "a"]));
     assert_eq!(metric_values(&a), want);
 
@@ -508,13 +513,7 @@ mod fake {
         let a = Archive::new(&out);
         // The demos of alpha replaced, with a record that matches them (as if computed again
         // elsewhere, to other bits), and no manifest to tell.
-        let demos = a
-            .cell_ids_done()
-            .into_iter()
-            .find(|id| a.cell(id).read_result().unwrap().tables.get("fake_demos").is_some_and(|t| {
-                matches!(&t.columns[0].1, harness::core::archive::ColumnData::Str(v) if v[0].as_deref() == Some("alpha"))
-            }))
-            .expect("alpha's demos");
+        let demos = super::cell_of(&out, "demos", Some("alpha"));
         let d = a.cell(&demos);
         std::fs::write(d.path("demos.bin"), b"other demo bytes").unwrap();
         let mut r = d.read_result().unwrap();

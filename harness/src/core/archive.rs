@@ -154,6 +154,39 @@ impl ColumnData {
     }
 }
 
+/// The file of a cell's rows of table `name`.
+pub fn rows_file(name: &str) -> String {
+    format!("rows-{name}.parquet")
+}
+
+/// `cols` as a parquet file.
+fn columns_parquet(cols: &Columns) -> PolarsResult<Vec<u8>> {
+    let mut df = DataFrame::new_infer_height(cols.columns.iter().map(|(n, c)| c.column(n)).collect())?;
+    let mut buf = Cursor::new(Vec::new());
+    ParquetWriter::new(&mut buf).finish(&mut df)?;
+    Ok(buf.into_inner())
+}
+
+/// A parquet file's columns back as [`Columns`], in order and exactly.
+fn frame_columns(df: &DataFrame) -> PolarsResult<Columns> {
+    let mut out = Columns::default();
+    for c in df.columns() {
+        let s = c.as_materialized_series();
+        let data = match s.dtype() {
+            DataType::Float64 => ColumnData::F64(s.f64()?.iter().collect()),
+            DataType::UInt64 => ColumnData::U64(s.u64()?.iter().collect()),
+            DataType::Int64 => ColumnData::I64(s.i64()?.iter().collect()),
+            DataType::Boolean => ColumnData::Bool(s.bool()?.iter().collect()),
+            DataType::String => ColumnData::Str(s.str()?.iter().map(|v| v.map(str::to_string)).collect()),
+            other => {
+                polars_bail!(ComputeError: "column {} has type {other}, not one a cell writes", c.name())
+            }
+        };
+        out.columns.push((c.name().to_string(), data));
+    }
+    Ok(out)
+}
+
 /// Rows of one table from one cell: named columns of equal length.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Columns {
@@ -305,15 +338,12 @@ fn flex() -> String {
 
 impl CellResult {
     /// The digest of what the cell gives its dependents: the names and blake3s of its files
-    /// and of the shared weights it lists, less its resolved cell and what holds timings (its
-    /// log, the models' records), so that a cell computed again to the same bits gives the
-    /// same digest.
+    /// and of the shared weights it lists, less its resolved cell, its table rows and what
+    /// holds timings (its log, the models' records), so that a cell computed again to the
+    /// same bits gives the same digest.
     pub fn artifact_digest(&self) -> String {
         let mut h = blake3::Hasher::new();
-        // `cell.json` is a function of the id but for the settings of no id
-        // (`checkpoint_every`): it is what the cell is, not what it gives.
-        for (name, hash) in self.files.iter().filter(|(n, _)| !matches!(n.as_str(), "log.txt" | "cell.json"))
-        {
+        for (name, hash) in self.files.iter().filter(|(n, _)| is_artifact(n)) {
             h.update(format!("cell/{name}\0{hash}\n").as_bytes());
         }
         for (path, hash) in self.models.iter().filter(|(p, _)| !p.ends_with(".json")) {
@@ -326,6 +356,14 @@ impl CellResult {
     pub fn non_finite(&self) -> Option<String> {
         non_finite(&self.metrics)
     }
+}
+
+/// Whether the cell file `name` is an artifact, what a dependent reads: not its
+/// `cell.json` (a function of the id but for the settings of no id, `checkpoint_every`: what
+/// the cell is, not what it gives), its log (timings) or its rows of the tables (its results,
+/// with timings).
+pub fn is_artifact(name: &str) -> bool {
+    !matches!(name, "log.txt" | "cell.json") && !name.starts_with("rows-")
 }
 
 /// The first of `metrics` that is not a finite number, described: a result is finite or its
@@ -457,6 +495,15 @@ impl CellDir {
         let mut log = out.log.join("\n");
         log.push('\n');
         self.put("log.txt", log.as_bytes())?;
+        // The cell's rows of its suite's tables, one parquet file each: JSON would make the
+        // result (what a light archive keeps) ten times larger.
+        for (name, cols) in out.tables.iter().filter(|(_, c)| c.rows() > 0) {
+            let path = self.path(&rows_file(name));
+            self.put(
+                &rows_file(name),
+                &columns_parquet(cols).map_err(|source| ArchiveError::Polars { path, source })?,
+            )?;
+        }
         let mut files = BTreeMap::new();
         for e in fs::read_dir(&self.0).map_err(io(&self.0))?.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
@@ -467,7 +514,7 @@ impl CellDir {
         }
         let result = CellResult {
             metrics: out.metrics.clone(),
-            tables: out.tables.clone(),
+            tables: BTreeMap::new(),
             curve,
             train_seconds: out.train_seconds,
             eval_seconds: out.eval_seconds,
@@ -952,7 +999,7 @@ impl Archive {
             let r: CellResult = read_json(&self.root.join(&rel).join("result.json"))?;
             for (name, hash) in &r.files {
                 let keep = if data.contains(id) {
-                    name == "cell.json" || name == "log.txt"
+                    name == "cell.json" || name == "log.txt" || name.starts_with("rows-")
                 } else {
                     !name.ends_with(".safetensors")
                 };
@@ -1122,7 +1169,7 @@ impl Archive {
                         .with("n", ColumnData::U64(r.metrics.iter().map(|m| Some(m.n)).collect())),
                 )
                 .map_err(|m| self.invalid("metrics", m))?;
-            for (name, cols) in &r.tables {
+            for (name, cols) in &self.cell_tables(&dir, &r)? {
                 let Some(b) = extra.get_mut(name) else {
                     return Err(self.invalid(
                         name,
@@ -1191,6 +1238,23 @@ impl Archive {
         };
         atomic_write(&self.manifest_path(), &manifest.to_bytes())?;
         Ok(manifest)
+    }
+
+    /// A finished cell's rows of its suite's tables: its `rows-<table>.parquet` files (read
+    /// after its record was checked), or the `tables` of a result written before them.
+    fn cell_tables(&self, dir: &CellDir, r: &CellResult) -> Result<BTreeMap<String, Columns>, ArchiveError> {
+        let mut out = r.tables.clone();
+        for name in r.files.keys() {
+            let Some(table) = name.strip_prefix("rows-").and_then(|n| n.strip_suffix(".parquet")) else {
+                continue;
+            };
+            let path = dir.path(name);
+            let f = fs::File::open(&path).map_err(io(&path))?;
+            let polars = |source| ArchiveError::Polars { path: path.clone(), source };
+            let df = ParquetReader::new(f).finish().map_err(polars)?;
+            out.insert(table.to_string(), frame_columns(&df).map_err(polars)?);
+        }
+        Ok(out)
     }
 
     fn invalid(&self, table: &str, message: String) -> ArchiveError {

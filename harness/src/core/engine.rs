@@ -309,13 +309,13 @@ pub enum Outcome {
 
 /// Copies into `archive` every cell of `plan` that is not finished there but is finished,
 /// with every file matching its record (and its record the source's manifest, where that
-/// lists it), in one of `sources`; a light archive's cell is copied with its files as they
-/// are (its pruned ones stay pruned). Returns the count per source.
+/// lists it), in one of `sources`; a cell whose files a light archive pruned is not copied.
+/// Returns the count per source and the ids copied.
 pub fn import_finished(
     archive: &Archive,
     plan: &Plan,
     sources: &[PathBuf],
-) -> Result<BTreeMap<String, usize>, ArchiveError> {
+) -> Result<(BTreeMap<String, usize>, BTreeSet<String>), ArchiveError> {
     let sources: Vec<(Archive, Option<super::archive::Manifest>)> = sources
         .iter()
         .map(|p| {
@@ -325,6 +325,7 @@ pub fn import_finished(
         })
         .collect();
     let mut imported: BTreeMap<String, usize> = BTreeMap::new();
+    let mut ids = BTreeSet::new();
     let none = BTreeMap::new();
     for cell in &plan.cells {
         if archive.cell(&cell.id).is_done() {
@@ -339,9 +340,10 @@ pub fn import_finished(
         if let Some((src, _)) = sources.iter().find(intact) {
             archive.import_cell(src, &cell.id, &cell.train_id)?;
             *imported.entry(src.root.display().to_string()).or_default() += 1;
+            ids.insert(cell.id.clone());
         }
     }
-    Ok(imported)
+    Ok((imported, ids))
 }
 
 /// The finished cells of `plan` in `archive`, each checked before anything is built on it.
@@ -366,6 +368,13 @@ pub struct Checked {
 /// and nothing waits on it as finished); one whose dependency failed waits for that to run
 /// ([`Checked::pending`]).
 pub fn check_finished(archive: &Archive, plan: &Plan) -> Result<Checked, ArchiveError> {
+    check_cells(archive, plan, &BTreeSet::new())
+}
+
+/// [`check_finished`]; the cells of `copied` were copied in from other archives since this
+/// one's manifest was written, so they are checked against their own records (and were
+/// against their source's manifest), not against the digest this manifest has for the cell.
+fn check_cells(archive: &Archive, plan: &Plan, copied: &BTreeSet<String>) -> Result<Checked, ArchiveError> {
     let manifest = archive.read_manifest().ok();
     let none = BTreeMap::new();
     let pruned = manifest.as_ref().map_or(&none, |m| &m.pruned);
@@ -376,6 +385,7 @@ pub fn check_finished(archive: &Archive, plan: &Plan) -> Result<Checked, Archive
             continue;
         }
         let listed = manifest.as_ref().and_then(|m| m.cells.get(&cell.id)).map(String::as_str);
+        let listed = listed.filter(|_| !copied.contains(&cell.id));
         let why = match archive.check_cell(&cell.id, listed, pruned, false) {
             Err(why) => why,
             Ok((r, _)) => match stale_input(cell, &r.inputs, &out.finished) {
@@ -475,17 +485,39 @@ pub fn run_single(
     outcome
 }
 
-/// What [`prepare`] found.
+/// What [`check_and_import`] found.
 pub struct Prepared {
     /// Cells finished and checked, with the digests they may have been consumed at.
     pub finished: BTreeMap<String, Vec<String>>,
     pub imported: usize,
 }
 
-/// Before a run (under the archive's lock): checks the finished cells ([`check_finished`],
-/// saying which were rejected and why), copies finished cells of `sources` that are not
-/// here, checks again, and writes the tables and manifest of what is finished, so that an
-/// archive interrupted from here on is still an archive (`status`, `verify`, `report`).
+/// Checks the finished cells of `plan` ([`check_finished`], saying on stderr which were
+/// rejected and why), copies finished cells of `sources` that are not here, and checks
+/// again: what a run and a Slurm submission start from.
+pub fn check_and_import(
+    archive: &Archive,
+    plan: &Plan,
+    sources: &[PathBuf],
+) -> Result<Prepared, ArchiveError> {
+    let first = check_finished(archive, plan)?;
+    // Finished cells of other archives with the same id (same inputs, same code version):
+    // copied in whole, after their checksums are checked, instead of being run again.
+    let (imported, copied) = import_finished(archive, plan, sources)?;
+    for (src, n) in &imported {
+        eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
+    }
+    let checked = check_cells(archive, plan, &copied)?;
+    for (id, why) in first.rejected.iter().chain(&checked.rejected) {
+        let what = plan.cell(id).map(describe).unwrap_or_default();
+        eprintln!("not finished: {what} [{id}]: {why}; it runs again");
+    }
+    Ok(Prepared { finished: checked.finished, imported: imported.values().sum() })
+}
+
+/// Before a run (under the archive's lock): [`check_and_import`], then the tables and
+/// manifest of what is finished, so that an archive interrupted from here on is still an
+/// archive (`status`, `verify`, `report`).
 pub fn prepare(
     archive: &Archive,
     spec: &Spec,
@@ -493,20 +525,9 @@ pub fn prepare(
     suite: &dyn Suite,
     sources: &[PathBuf],
 ) -> Result<Prepared, ArchiveError> {
-    let first = check_finished(archive, plan)?;
-    // Finished cells of other archives with the same id (same inputs, same code version):
-    // copied in whole, after their checksums are checked, instead of being run again.
-    let imported = import_finished(archive, plan, sources)?;
-    for (src, n) in &imported {
-        eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
-    }
-    let checked = check_finished(archive, plan)?;
-    for (id, why) in first.rejected.iter().chain(&checked.rejected) {
-        let what = plan.cell(id).map(describe).unwrap_or_default();
-        eprintln!("not finished: {what} [{id}]: {why}; it runs again");
-    }
+    let prepared = check_and_import(archive, plan, sources)?;
     archive.write_tables(spec, plan, suite)?;
-    Ok(Prepared { finished: checked.finished, imported: imported.values().sum() })
+    Ok(prepared)
 }
 
 /// Runs every unfinished cell of `plan` into `opts.out`, level by level of the DAG, at most
@@ -743,7 +764,7 @@ fn run_rebuild(
     let artifacts = recorded
         .files
         .iter()
-        .filter(|(n, _)| !matches!(n.as_str(), "log.txt" | "cell.json"))
+        .filter(|(n, _)| super::archive::is_artifact(n))
         .map(|(n, h)| (n.clone(), (h.clone(), result.files.get(n).cloned().unwrap_or_default())))
         .collect();
     let rebuild = super::archive::Rebuild {

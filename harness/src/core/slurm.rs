@@ -285,13 +285,8 @@ pub fn submit(
     let _lock = archive.lock()?;
     // As a local run does: the finished cells checked (a rejected one runs again), finished
     // cells of `reuse` copied in, checked again.
-    let first = engine::check_finished(&archive, plan)?;
-    let copied: usize = engine::import_finished(&archive, plan, reuse)?.values().sum();
-    let checked = engine::check_finished(&archive, plan)?;
-    for (id, why) in first.rejected.iter().chain(&checked.rejected) {
-        let what = plan.cell(id).map(engine::describe).unwrap_or_default();
-        eprintln!("not finished: {what} [{id}]: {why}; it runs again");
-    }
+    let checked = engine::check_and_import(&archive, plan, reuse)?;
+    let copied = checked.imported;
     let sdir = dir(&archive);
     fs::create_dir_all(sdir.join("logs"))
         .map_err(|source| ArchiveError::Io { path: sdir.clone(), source })?;
