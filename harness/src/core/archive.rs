@@ -650,15 +650,7 @@ impl Archive {
     }
     /// The ids that have a rebuilt folder with a result, in name order.
     pub fn rebuilt_ids(&self) -> Vec<String> {
-        let mut ids: Vec<String> = fs::read_dir(self.root.join("rebuilt"))
-            .into_iter()
-            .flatten()
-            .flatten()
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| !n.starts_with('.') && self.rebuilt(n).is_done())
-            .collect();
-        ids.sort();
-        ids
+        self.done_ids("rebuilt")
     }
     /// `models/<train id>.safetensors` and `.json`: trained weights shared by the cells
     /// that differ only in how they are evaluated. The JSON is written last.
@@ -811,12 +803,19 @@ impl Archive {
 
     /// The cell ids that have a folder with a `result.json`, in name order.
     pub fn cell_ids_done(&self) -> Vec<String> {
-        let mut ids: Vec<String> = fs::read_dir(self.root.join("cells"))
+        self.done_ids("cells")
+    }
+
+    /// The names of the folders under `folder` (`cells`, `rebuilt`) that hold a
+    /// `result.json`, in name order.
+    fn done_ids(&self, folder: &str) -> Vec<String> {
+        let dir = self.root.join(folder);
+        let mut ids: Vec<String> = fs::read_dir(&dir)
             .into_iter()
             .flatten()
             .flatten()
             .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| !n.starts_with('.') && self.cell(n).is_done())
+            .filter(|n| !n.starts_with('.') && CellDir(dir.join(n)).is_done())
             .collect();
         ids.sort();
         ids
