@@ -124,7 +124,7 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
     let n = threads();
     let mut g = c.benchmark_group("pfp_train_step");
     g.sample_size(10);
-    let optim = OptimConfig { batch_size: batch, ..s.optim() };
+    let optim = OptimConfig { batch_size: batch, ..s.optim(harness::core::plan::MethodName::Naive) };
     let data = random_set(cfg, 2 * batch);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("a pool");
     for backend in backends() {

@@ -38,7 +38,8 @@ fn training(c: &mut Criterion) {
     let plain = Device::flex();
     let ad = plain.clone().autodiff();
     let data = data();
-    let optim = Settings::profile(Table { learning: true, suite: &[] }, false).optim();
+    let optim = Settings::profile(Table { learning: true, suite: &[] }, false)
+        .optim(harness::core::plan::MethodName::Naive);
     let steps = 50;
     let mut g = c.benchmark_group("toy_train");
     g.throughput(Throughput::Elements(steps as u64));
@@ -126,7 +127,9 @@ fn whole_cell(c: &mut Criterion) {
     let mut g = c.benchmark_group("toy_cell");
     g.sample_size(10);
     g.bench_function("expert_default_profile", |b| {
-        b.iter(|| black_box(harness::suites::toy::run::evaluate_cell(&cell, &[], None, &compute).unwrap()))
+        b.iter(|| {
+            black_box(harness::suites::toy::run::evaluate_cell(&cell, &[], None, &compute, None).unwrap())
+        })
     });
     g.finish();
 }
