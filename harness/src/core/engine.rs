@@ -507,12 +507,16 @@ pub fn check_and_import(
     for (src, n) in &imported {
         eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
     }
-    let checked = check_cells(archive, plan, &copied)?;
-    for (id, why) in first.rejected.iter().chain(&checked.rejected) {
+    // With nothing copied the first check stands: a cell it rejected is gone already, and
+    // its dependents, after it in plan order, were judged without it.
+    let again = if copied.is_empty() { None } else { Some(check_cells(archive, plan, &copied)?) };
+    let rejected = first.rejected.iter().chain(again.iter().flat_map(|c| &c.rejected));
+    for (id, why) in rejected {
         let what = plan.cell(id).map(describe).unwrap_or_default();
         eprintln!("not finished: {what} [{id}]: {why}; it runs again");
     }
-    Ok(Prepared { finished: checked.finished, imported: imported.values().sum() })
+    let finished = again.map_or(first.finished, |c| c.finished);
+    Ok(Prepared { finished, imported: imported.values().sum() })
 }
 
 /// Before a run (under the archive's lock): [`check_and_import`], then the tables and
@@ -725,27 +729,20 @@ fn run_rebuild(
         Err(o) => return o,
     };
     let dir = archive.rebuilt(&cell.id);
-    if let Err(e) = dir.begin(cell) {
-        return Outcome::Disk(e);
-    }
-    let checkpoints = match train_checkpoints(cell, &dir, &inputs, compute) {
-        Ok(c) => c,
-        Err(e) => return Outcome::Disk(e),
+    let (out, segments) = match execute(suite, cell, &dir, deps, &inputs, None, compute) {
+        Ok(r) => r,
+        Err(Outcome::Failed(why)) => return Outcome::Failed(format!("rebuilding it: {why}")),
+        Err(o) => return o,
     };
-    compute.bind_thread();
-    let cx = CellContext { cell, dir: &dir, deps, reuse: None, compute, checkpoints };
-    let out = match isolate(|| suite.run_cell(&cx)) {
-        Ok(out) => out,
-        Err(reason) => return Outcome::Failed(format!("rebuilding it: {reason}")),
-    };
-    if let Some(why) = super::archive::non_finite(&out.metrics) {
-        return Outcome::Failed(format!("rebuilding it: {why}"));
-    }
     let curve = out.trained.as_ref().map(|m| m.curve.clone()).unwrap_or_default();
-    let (backend, threads) =
-        if cell.is_data() { ("none", None) } else { (compute.name(), Some(compute.threads())) };
-    let rec =
-        super::archive::Recorded { backend: backend.to_string(), threads, inputs, ..Default::default() };
+    let (backend, threads) = backend_of(cell, compute);
+    let rec = super::archive::Recorded {
+        backend: backend.to_string(),
+        threads,
+        inputs,
+        segments,
+        ..Default::default()
+    };
     let mut result = match dir.finish(&out, curve, rec) {
         Ok(r) => r,
         Err(e) => return Outcome::Disk(e),
@@ -778,6 +775,37 @@ fn run_rebuild(
         Ok(()) => Outcome::Rebuilt(how),
         Err(e) => Outcome::Disk(e),
     }
+}
+
+/// Runs `cell`'s suite into `dir` (begun first) with its resolved dependencies, the weights
+/// to reuse and its training checkpoints, isolated: the cell's output, and its training's
+/// segments when it resumed from a checkpoint (else none). `Err`: the cell's outcome (a
+/// failure, a metric that is not finite, or a disk error).
+fn execute(
+    suite: &dyn Suite,
+    cell: &Cell,
+    dir: &super::archive::CellDir,
+    deps: Resolved<'_>,
+    inputs: &BTreeMap<String, String>,
+    reuse: Option<super::archive::TrainedModel>,
+    compute: &Compute,
+) -> Result<(super::suite::CellOutput, Vec<super::archive::Segment>), Outcome> {
+    dir.begin(cell).map_err(Outcome::Disk)?;
+    let checkpoints = train_checkpoints(cell, dir, inputs, compute).map_err(Outcome::Disk)?;
+    let segments = if checkpoints.resume.is_some() { checkpoints.segments.clone() } else { Vec::new() };
+    compute.bind_thread();
+    let cx = CellContext { cell, dir, deps, reuse, compute, checkpoints };
+    let out = isolate(|| suite.run_cell(&cx)).map_err(Outcome::Failed)?;
+    // A result is finite or its cell failed: nothing writes a metric that cannot be read back.
+    if let Some(why) = super::archive::non_finite(&out.metrics) {
+        return Err(Outcome::Failed(why));
+    }
+    Ok((out, segments))
+}
+
+/// The backend and threads a cell's result records: data cells run no network.
+fn backend_of<'c>(cell: &Cell, compute: &'c Compute) -> (&'c str, Option<usize>) {
+    if cell.is_data() { ("none", None) } else { (compute.name(), Some(compute.threads())) }
 }
 
 /// The training checkpoints of `cell` (a model's; a data cell's save nothing): every
@@ -881,26 +909,11 @@ fn run_one(
             }
         }
     };
-    if let Err(e) = dir.begin(cell) {
-        return Outcome::Disk(e);
-    }
     let reused = reuse.is_some();
-    let checkpoints = match train_checkpoints(cell, &dir, &inputs, compute) {
-        Ok(c) => c,
-        Err(e) => return Outcome::Disk(e),
+    let (out, segments) = match execute(suite, cell, &dir, deps, &inputs, reuse, compute) {
+        Ok(r) => r,
+        Err(o) => return o,
     };
-    let resumed = checkpoints.resume.is_some();
-    let segments = checkpoints.segments.clone();
-    compute.bind_thread();
-    let cx = CellContext { cell, dir: &dir, deps, reuse, compute, checkpoints };
-    let out = match isolate(|| suite.run_cell(&cx)) {
-        Ok(out) => out,
-        Err(reason) => return Outcome::Failed(reason),
-    };
-    // A result is finite or its cell failed: nothing writes a metric that cannot be read back.
-    if let Some(why) = super::archive::non_finite(&out.metrics) {
-        return Outcome::Failed(why);
-    }
     let curve = out.trained.as_ref().map(|m| m.curve.clone()).unwrap_or_default();
     let models = match &out.trained {
         None => Ok(BTreeMap::new()),
@@ -911,16 +924,8 @@ fn run_one(
         Ok(m) => m,
         Err(e) => return Outcome::Disk(e),
     };
-    // Data cells run no network: no backend.
-    let backend = if cell.is_data() { "none" } else { compute.name() };
-    let threads = (!cell.is_data()).then(|| compute.threads());
-    let rec = super::archive::Recorded {
-        backend: backend.to_string(),
-        threads,
-        models,
-        inputs,
-        segments: if resumed { segments } else { Vec::new() },
-    };
+    let (backend, threads) = backend_of(cell, compute);
+    let rec = super::archive::Recorded { backend: backend.to_string(), threads, models, inputs, segments };
     match dir.finish(&out, curve, rec) {
         Ok(_) if reused => Outcome::Reused,
         Ok(_) => Outcome::Ran,
