@@ -226,15 +226,16 @@ def make_step(s, batch, threads):
     return step, params
 
 
-def torch_step(s, batch, threads):
-    """Median seconds of 10 steps after 2 warm-ups, and the parameter count."""
+def torch_step(s, batch, threads, steps=10, warmup=2):
+    """Median seconds of `steps` steps after `warmup` untimed ones, and the parameter count."""
     step, params = make_step(s, batch, threads)
+    for _ in range(warmup):
+        step()
     times = []
-    for i in range(12):
+    for i in range(steps):
         t0 = time.perf_counter()
         step()
-        if i >= 2:
-            times.append(time.perf_counter() - t0)
+        times.append(time.perf_counter() - t0)
     times.sort()
     return times[len(times) // 2], params
 
@@ -265,11 +266,13 @@ def main():
     ap.add_argument("--check")
     ap.add_argument("--serve", action="store_true")
     ap.add_argument("--settings-json")
-    ap.add_argument("--warmup", type=int, default=0, help="--serve: untimed steps before ready")
+    ap.add_argument("--warmup", type=int, default=None, help="untimed steps first (--serve: before ready; default 0, else 2)")
+    ap.add_argument("--steps", type=int, default=10, help="timed steps (not --serve)")
+    ap.add_argument("--json", action="store_true", help="print one JSON line (not --serve)")
     a = ap.parse_args()
     if a.serve:
-        return serve(json.loads(a.settings_json), a.batch, a.threads, a.warmup)
-    s = settings(a.profile)
+        return serve(json.loads(a.settings_json), a.batch, a.threads, a.warmup or 0)
+    s = json.loads(a.settings_json) if a.settings_json else settings(a.profile)
     if a.check:
         from pathlib import Path
 
@@ -289,7 +292,10 @@ def main():
         print(json.dumps({"missing": r.missing_keys, "unexpected": r.unexpected_keys}, indent=1))
         return
     batch = a.batch or (s["batch_size"] if a.profile == "cpu" else 8)
-    tt, params = torch_step(s, batch, a.threads)
+    tt, params = torch_step(s, batch, a.threads, a.steps, 2 if a.warmup is None else a.warmup)
+    if a.json:
+        print(json.dumps({"torch": torch.__version__, "parameters": params, "batch": batch, "threads": a.threads, "seconds_per_step": tt}))
+        return
     print(f"profile {a.profile}: {params / 1e6:.2f} M parameters, batch {batch}, {a.threads} threads")
     print(f"pytorch {torch.__version__}: {tt:.3f} s per training step")
 

@@ -47,6 +47,31 @@ fn random_set(cfg: &PfpConfig, n: usize) -> TrainSet {
 /// then its 10 samples), for the ratio table.
 static SAMPLES: Mutex<BTreeMap<String, Vec<f64>>> = Mutex::new(BTreeMap::new());
 
+/// Counted floating-point operations of one training step, per size (`2 x` the multiply-adds
+/// of [`PfpConfig::forward_macs`] times 3 for forward and backward, times the batch).
+static FLOPS: Mutex<BTreeMap<String, f64>> = Mutex::new(BTreeMap::new());
+
+/// The machine's fp32 peak over `threads` cores, in GFLOP/s, and how it was derived: the
+/// clock `/proc/cpuinfo` gives (its first `cpu MHz`) times the FLOPs a core can issue per
+/// cycle by its vector extensions (two FMA pipes: 64 with AVX-512F, 32 with AVX2 and FMA,
+/// 8 with SSE only, two 4-wide pipes without FMA). An estimate: the clock boosts or is
+/// throttled, and AMD's Zen 4 runs AVX-512 at 32 per cycle.
+fn fp32_peak(threads: usize) -> Option<(f64, String)> {
+    let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let mhz: f64 = info.lines().find_map(|l| l.strip_prefix("cpu MHz")?.split(':').nth(1)?.trim().parse().ok())?;
+    let flags = info.lines().find_map(|l| l.strip_prefix("flags")).unwrap_or("");
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let (per_cycle, why) = if has("avx512f") {
+        (64.0, "AVX-512F: 2 x 16 lanes x FMA")
+    } else if has("avx2") && has("fma") {
+        (32.0, "AVX2+FMA: 2 x 8 lanes x FMA")
+    } else {
+        (8.0, "SSE: 2 x 4 lanes")
+    };
+    let peak = threads as f64 * mhz / 1000.0 * per_cycle;
+    Some((peak, format!("{threads} cores x {mhz:.0} MHz x {per_cycle} FLOP/cycle ({why})")))
+}
+
 fn record(id: &str, d: Duration, iters: u64) {
     let per = d.as_secs_f64() / iters.max(1) as f64;
     SAMPLES.lock().unwrap().entry(id.to_string()).or_default().push(per);
@@ -125,6 +150,8 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
     let mut g = c.benchmark_group("pfp_train_step");
     g.sample_size(10);
     let optim = OptimConfig { batch_size: batch, ..s.optim(harness::core::plan::MethodName::Naive) };
+    let (encoder, unet) = cfg.forward_macs();
+    FLOPS.lock().unwrap().insert(size.to_string(), 2.0 * 3.0 * batch as f64 * (encoder + unet) as f64);
     let data = random_set(cfg, 2 * batch);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().expect("a pool");
     for backend in backends() {
@@ -194,16 +221,31 @@ fn ratios() {
     }
     let mut sizes: Vec<&str> = samples.keys().filter_map(|k| k.split_once('/').map(|p| p.0)).collect();
     sizes.dedup();
+    let peak = fp32_peak(threads());
     println!("\npfp_train_step, {} threads: median seconds per step, speed relative to PyTorch", threads());
+    match &peak {
+        Some((p, how)) => println!("  fp32 peak {p:.0} GFLOP/s = {how}"),
+        None => println!("  fp32 peak unknown (no /proc/cpuinfo)"),
+    }
+    let flops = FLOPS.lock().unwrap();
     for size in sizes {
         let torch = samples.get(&format!("{size}/pytorch")).map(median);
+        let counted = flops.get(size).copied();
+        if let Some(f) = counted {
+            println!("  {size}: {:.2} GFLOP a step (counted multiply-adds x 2, forward and backward)", f / 1e9);
+        }
         for (k, v) in samples.iter().filter(|(k, _)| k.starts_with(&format!("{size}/"))) {
             let m = median(v);
+            let rate = match (counted, &peak) {
+                (Some(f), Some((p, _))) => format!("  {:6.1} GFLOP/s = {:4.1}% of peak", f / m / 1e9, 100.0 * f / m / 1e9 / p),
+                (Some(f), None) => format!("  {:6.1} GFLOP/s", f / m / 1e9),
+                _ => String::new(),
+            };
             match torch {
                 Some(t) if !k.ends_with("/pytorch") => {
-                    println!("  {k:<36} {m:>9.4} s  {:.2}x PyTorch", t / m)
+                    println!("  {k:<36} {m:>9.4} s  {:.2}x PyTorch{rate}", t / m)
                 }
-                _ => println!("  {k:<36} {m:>9.4} s"),
+                _ => println!("  {k:<36} {m:>9.4} s  {:>13}{rate}", ""),
             }
         }
     }

@@ -7,6 +7,7 @@
 //! `[B, K]`). Experts see the observation only.
 
 pub mod amalgam;
+pub mod fused;
 pub mod lambda;
 pub mod loss;
 pub mod methods;

@@ -23,7 +23,7 @@ use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, ConvTranspose1d};
 use burn::nn::{BatchNorm, BatchNormConfig, GroupNorm, GroupNormConfig, Linear, PaddingConfig1d};
 use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
-use burn::tensor::activation::{mish, relu};
+use super::fused::{batch_norm_rows, group_norm_mish, mish};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -93,6 +93,48 @@ impl PfpConfig {
     /// Width of the flow variable.
     pub fn flow_width(&self) -> usize {
         self.horizon * self.action_dim
+    }
+
+    /// Multiply-adds of one forward pass, counted layer by layer (convolutions, matrix
+    /// products, linear layers; norms, activations and additions, a few per element, are
+    /// left out): `(encoder, per observation row, velocity U-Net, per sample)`. A training
+    /// step of batch `B` costs about `3 B (encoder + unet)` multiply-adds (the backward pass
+    /// twice the forward: the gradients of inputs and of weights).
+    pub fn forward_macs(&self) -> (u64, u64) {
+        let [c1, c2, c3] = self.pointnet.map(|c| c as u64);
+        let [h0, h1] = self.head.map(|c| c as u64);
+        let n = self.points as u64;
+        let encoder = self.obs_steps as u64 * (n * (3 * c1 + c1 * c2 + c2 * c3) + c3 * h0 + h0 * h1);
+        let (k, td) = (self.kernel as u64, self.time_dim as u64);
+        let cond = td + self.encoded_width() as u64 + self.extra_cond as u64;
+        let res = |i: u64, o: u64, l: u64| {
+            (i * o + o * o) * k * l + cond * 2 * o + if i != o { i * o * l } else { 0 }
+        };
+        let mut unet = td * 4 * td * 2;
+        let mut dims = vec![self.action_dim as u64];
+        dims.extend(self.down_dims.iter().map(|&d| d as u64));
+        let stages = dims.len() - 1;
+        let mut l = self.horizon as u64;
+        for (s, w) in dims.windows(2).enumerate() {
+            unet += res(w[0], w[1], l) + res(w[1], w[1], l);
+            if s + 1 < stages {
+                l /= 2;
+                unet += w[1] * w[1] * 3 * l;
+            }
+        }
+        let mid = *dims.last().expect("down dims");
+        unet += 2 * res(mid, mid, l);
+        for (s, w) in dims[1..].windows(2).rev().enumerate() {
+            let (di, dout) = (w[0], w[1]);
+            unet += res(2 * dout, di, l) + res(di, di, l);
+            if s + 1 < stages {
+                unet += l * di * di * 4;
+                l *= 2;
+            }
+        }
+        let start = dims[1];
+        unet += start * start * k * l + start * self.action_dim as u64 * l;
+        (encoder, unet)
     }
 
     /// A net with PyTorch's default initialisation (uniform in `+-1/sqrt(fan_in)` for conv
@@ -217,14 +259,15 @@ impl PointNet {
     /// over the same `M * N` rows: the numbers of PFP's `Conv1d(k = 1)` + `BatchNorm1d` on
     /// `[M, 3, N]`, with a matmul's backward instead of a convolution's (a profile of the
     /// training step put the convolutions' weight gradients and layout copies at a fifth of
-    /// it; README, "Speed"). The parameters stay `Conv1d`'s, so checkpoints keep PFP's names
-    /// and layouts.
+    /// it; README, "Speed"). BatchNorm and its ReLU are one fused op over those rows
+    /// ([`batch_norm_rows`]: no transpose). The parameters stay `Conv1d`'s and `BatchNorm`'s,
+    /// so checkpoints keep PFP's names and layouts.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<2> {
         let [m, n, _] = x.dims();
         let x = x.reshape([m * n, 3]);
-        let x = relu(self.bn1.forward(pointwise(&self.conv1, x)));
-        let x = relu(self.bn2.forward(pointwise(&self.conv2, x)));
-        let x = self.bn3.forward(pointwise(&self.conv3, x));
+        let x = batch_norm_rows(pointwise(&self.conv1, x), &self.bn1, true);
+        let x = batch_norm_rows(pointwise(&self.conv2, x), &self.bn2, true);
+        let x = batch_norm_rows(pointwise(&self.conv3, x), &self.bn3, false);
         let c = x.dims()[1];
         let x: Tensor<2> = x.reshape([m, n, c]).max_dim(1).squeeze_dim(1);
         self.fc2.forward(mish(self.fc1.forward(mish(x))))
@@ -264,7 +307,7 @@ impl ConvBlock {
         }
     }
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        mish(self.block1.forward(self.block0.forward(x)))
+        group_norm_mish(self.block0.forward(x), &self.block1)
     }
 }
 
