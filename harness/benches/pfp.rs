@@ -58,7 +58,8 @@ static FLOPS: Mutex<BTreeMap<String, f64>> = Mutex::new(BTreeMap::new());
 /// throttled, and AMD's Zen 4 runs AVX-512 at 32 per cycle.
 fn fp32_peak(threads: usize) -> Option<(f64, String)> {
     let info = std::fs::read_to_string("/proc/cpuinfo").ok()?;
-    let mhz: f64 = info.lines().find_map(|l| l.strip_prefix("cpu MHz")?.split(':').nth(1)?.trim().parse().ok())?;
+    let mhz: f64 =
+        info.lines().find_map(|l| l.strip_prefix("cpu MHz")?.split(':').nth(1)?.trim().parse().ok())?;
     let flags = info.lines().find_map(|l| l.strip_prefix("flags")).unwrap_or("");
     let has = |f: &str| flags.split_whitespace().any(|x| x == f);
     let (per_cycle, why) = if has("avx512f") {
@@ -232,12 +233,17 @@ fn ratios() {
         let torch = samples.get(&format!("{size}/pytorch")).map(median);
         let counted = flops.get(size).copied();
         if let Some(f) = counted {
-            println!("  {size}: {:.2} GFLOP a step (counted multiply-adds x 2, forward and backward)", f / 1e9);
+            println!(
+                "  {size}: {:.2} GFLOP a step (counted multiply-adds x 2, forward and backward)",
+                f / 1e9
+            );
         }
         for (k, v) in samples.iter().filter(|(k, _)| k.starts_with(&format!("{size}/"))) {
             let m = median(v);
             let rate = match (counted, &peak) {
-                (Some(f), Some((p, _))) => format!("  {:6.1} GFLOP/s = {:4.1}% of peak", f / m / 1e9, 100.0 * f / m / 1e9 / p),
+                (Some(f), Some((p, _))) => {
+                    format!("  {:6.1} GFLOP/s = {:4.1}% of peak", f / m / 1e9, 100.0 * f / m / 1e9 / p)
+                }
                 (Some(f), None) => format!("  {:6.1} GFLOP/s", f / m / 1e9),
                 _ => String::new(),
             };

@@ -34,31 +34,44 @@ use burn::backend::autodiff::{
 };
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Dispatch, backend_extension};
-use burn::nn::{BatchNorm, GroupNorm};
+use burn::nn::conv::Conv1d;
+use burn::nn::{BatchNorm, GroupNorm, PaddingConfig1d};
 use burn::tensor::Tensor;
+
+/// What [`Kernels::batch_norm_rows`] does after normalising.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NormRows {
+    pub epsilon: f64,
+    /// Rows per max-pooled group (0: no pooling).
+    pub pool: usize,
+    pub relu: bool,
+}
 
 /// The kernels each execution backend provides: forward and backward of every fused op on
 /// that backend's primitives. [`FusedOps`] routes to them, through autodiff when training.
 pub trait Kernels: burn::backend::Backend {
     fn mish(x: FloatTensor<Self>) -> FloatTensor<Self>;
     fn mish_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
-    /// `x` `[P, C]`: each channel normalised by its mean and biased variance over the `P`
-    /// rows, then `* gamma + beta`, then ReLU when `relu`.
+    /// `x` `[P, C]`: each channel normalised by `stats` (`[2, C]`: its mean and biased
+    /// variance over the `P` rows, [`Kernels::row_stats`]), then `* gamma + beta`; then,
+    /// when `pool` > 0, the maximum over each group of `pool` consecutive rows
+    /// (`[P / pool, C]`: PointNet's max over a cloud's points); then ReLU when `relu`. The
+    /// gradient treats `stats` as the function of `x` they are.
     fn batch_norm_rows(
         x: FloatTensor<Self>,
+        stats: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
-        epsilon: f64,
-        relu: bool,
+        mode: NormRows,
     ) -> FloatTensor<Self>;
     /// Gradients of [`Kernels::batch_norm_rows`] for `x`, `gamma` and `beta`.
     fn batch_norm_rows_backward(
         x: FloatTensor<Self>,
+        stats: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        epsilon: f64,
-        relu: bool,
+        mode: NormRows,
     ) -> [FloatTensor<Self>; 3];
     /// `x` `[P, C]` -> `[2, C]`: each channel's mean and biased variance over the rows.
     fn row_stats(x: FloatTensor<Self>) -> FloatTensor<Self>;
@@ -80,6 +93,21 @@ pub trait Kernels: burn::backend::Backend {
         groups: usize,
         epsilon: f64,
     ) -> [FloatTensor<Self>; 3];
+    /// `x` `[B, Ci, L]`, `weight` `[Co, Ci, K]`, `bias` `[Co]`: the convolution of stride 1
+    /// with `padding` zeros on each side (`[B, Co, L + 2 padding - K + 1]`).
+    fn conv1d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        padding: usize,
+    ) -> FloatTensor<Self>;
+    /// Gradients of [`Kernels::conv1d`] for `x`, `weight` and `bias`.
+    fn conv1d_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        padding: usize,
+    ) -> [FloatTensor<Self>; 3];
 }
 
 /// The fused ops as burn sees them: routed by the tensors' backend (flex, libtorch, and
@@ -90,9 +118,11 @@ pub trait FusedOps: burn::backend::Backend {
     fn fused_mish(x: FloatTensor<Self>) -> FloatTensor<Self>;
     fn fused_batch_norm_rows(
         x: FloatTensor<Self>,
+        stats: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         epsilon: f64,
+        pool: usize,
         relu: bool,
     ) -> FloatTensor<Self>;
     fn fused_row_stats(x: FloatTensor<Self>) -> FloatTensor<Self>;
@@ -102,6 +132,12 @@ pub trait FusedOps: burn::backend::Backend {
         beta: FloatTensor<Self>,
         groups: usize,
         epsilon: f64,
+    ) -> FloatTensor<Self>;
+    fn fused_conv1d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        padding: usize,
     ) -> FloatTensor<Self>;
 }
 
@@ -114,12 +150,14 @@ macro_rules! direct {
             }
             fn fused_batch_norm_rows(
                 x: FloatTensor<Self>,
+                stats: FloatTensor<Self>,
                 gamma: FloatTensor<Self>,
                 beta: FloatTensor<Self>,
                 epsilon: f64,
+                pool: usize,
                 relu: bool,
             ) -> FloatTensor<Self> {
-                <$b as Kernels>::batch_norm_rows(x, gamma, beta, epsilon, relu)
+                <$b as Kernels>::batch_norm_rows(x, stats, gamma, beta, NormRows { epsilon, pool, relu })
             }
             fn fused_row_stats(x: FloatTensor<Self>) -> FloatTensor<Self> {
                 <$b as Kernels>::row_stats(x)
@@ -132,6 +170,14 @@ macro_rules! direct {
                 epsilon: f64,
             ) -> FloatTensor<Self> {
                 <$b as Kernels>::group_norm_mish(x, gamma, beta, groups, epsilon)
+            }
+            fn fused_conv1d(
+                x: FloatTensor<Self>,
+                weight: FloatTensor<Self>,
+                bias: FloatTensor<Self>,
+                padding: usize,
+            ) -> FloatTensor<Self> {
+                <$b as Kernels>::conv1d(x, weight, bias, padding)
             }
         }
     };
@@ -181,30 +227,35 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
 
     fn fused_batch_norm_rows(
         x: FloatTensor<Self>,
+        stats: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
         epsilon: f64,
+        pool: usize,
         relu: bool,
     ) -> FloatTensor<Self> {
         #[derive(Debug)]
         struct BatchNormRowsBackward;
         impl<B: Kernels> Backward<B, 3> for BatchNormRowsBackward {
-            type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, f64, bool);
+            type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, FloatTensor<B>, NormRows);
             fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
                 let grad = grads.consume::<B>(&ops.node);
-                let (x, gamma, beta, epsilon, relu) = ops.state;
-                let values = B::batch_norm_rows_backward(x, gamma, beta, grad, epsilon, relu);
+                let (x, stats, gamma, beta, mode) = ops.state;
+                let values = B::batch_norm_rows_backward(x, stats, gamma, beta, grad, mode);
                 register3!(B, ops.parents, grads, values);
             }
         }
+        let mode = NormRows { epsilon, pool, relu };
+        // The statistics are no parent: their dependence on `x` is in the backward formula.
+        let stats = stats.into_primitive();
         let nodes = [x.node(), gamma.node(), beta.node()];
         let (x, gamma, beta) = (x.into_primitive(), gamma.into_primitive(), beta.into_primitive());
         match BatchNormRowsBackward.prepare::<C>(nodes).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let out = B::batch_norm_rows(x.clone(), gamma.clone(), beta.clone(), epsilon, relu);
-                prep.finish((x, gamma, beta, epsilon, relu), out)
+                let out = B::batch_norm_rows(x.clone(), stats.clone(), gamma.clone(), beta.clone(), mode);
+                prep.finish((x, stats, gamma, beta, mode), out)
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::batch_norm_rows(x, gamma, beta, epsilon, relu)),
+            OpsKind::UnTracked(prep) => prep.finish(B::batch_norm_rows(x, stats, gamma, beta, mode)),
         }
     }
 
@@ -247,9 +298,35 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
                 let out = B::group_norm_mish(x.clone(), gamma.clone(), beta.clone(), groups, epsilon);
                 prep.finish((x, gamma, beta, groups, epsilon), out)
             }
-            OpsKind::UnTracked(prep) => {
-                prep.finish(B::group_norm_mish(x, gamma, beta, groups, epsilon))
+            OpsKind::UnTracked(prep) => prep.finish(B::group_norm_mish(x, gamma, beta, groups, epsilon)),
+        }
+    }
+
+    fn fused_conv1d(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+        padding: usize,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct Conv1dBackward;
+        impl<B: Kernels> Backward<B, 3> for Conv1dBackward {
+            type State = (FloatTensor<B>, FloatTensor<B>, usize);
+            fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+                let grad = grads.consume::<B>(&ops.node);
+                let (x, weight, padding) = ops.state;
+                let values = <B as Kernels>::conv1d_backward(x, weight, grad, padding);
+                register3!(B, ops.parents, grads, values);
             }
+        }
+        let nodes = [x.node(), weight.node(), bias.node()];
+        let (x, weight, bias) = (x.into_primitive(), weight.into_primitive(), bias.into_primitive());
+        match Conv1dBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let out = <B as Kernels>::conv1d(x.clone(), weight.clone(), bias, padding);
+                prep.finish((x, weight, padding), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(<B as Kernels>::conv1d(x, weight, bias, padding)),
         }
     }
 }
@@ -264,29 +341,44 @@ pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// statistics normalise and the running ones move by `bn.momentum`, as
 /// `BatchNorm::forward`; otherwise the running statistics normalise.
 pub fn batch_norm_rows(x: Tensor<2>, bn: &BatchNorm, relu: bool) -> Tensor<2> {
+    norm_rows(x, bn, 0, relu)
+}
+
+/// [`batch_norm_rows`] without ReLU, then the maximum over each group of `points`
+/// consecutive rows: `[P, C] -> [P / points, C]` (PointNet's last layer and its max-pool,
+/// one op: the normalised activation is never written out).
+pub fn batch_norm_rows_max(x: Tensor<2>, bn: &BatchNorm, points: usize) -> Tensor<2> {
+    norm_rows(x, bn, points, false)
+}
+
+fn norm_rows(x: Tensor<2>, bn: &BatchNorm, pool: usize, relu: bool) -> Tensor<2> {
+    let [p, c] = x.dims();
     if !(x.device().is_autodiff() && bn.training.is_enabled()) {
-        let [c] = bn.gamma.dims();
         let mean = bn.running_mean.value().reshape([1, c]);
         let var = bn.running_var.value().reshape([1, c]);
         let scale = bn.gamma.val().reshape([1, c]) / (var + bn.epsilon).sqrt();
-        let y = (x - mean) * scale + bn.beta.val().reshape([1, c]);
+        let mut y = (x - mean) * scale + bn.beta.val().reshape([1, c]);
+        if pool > 0 {
+            y = y.reshape([p / pool, pool, c]).max_dim(1).reshape([p / pool, c]);
+        }
         return if relu { burn::tensor::activation::relu(y) } else { y };
     }
     let stats: Tensor<2> =
         Tensor::from_dispatch(Dispatch::fused_row_stats(x.clone().detach().into_dispatch())).detach();
-    let c = stats.dims()[1];
     let m = bn.momentum;
     let mean: Tensor<1> = stats.clone().narrow(0, 0, 1).reshape([c]);
-    let var: Tensor<1> = stats.narrow(0, 1, 1).reshape([c]);
+    let var: Tensor<1> = stats.clone().narrow(0, 1, 1).reshape([c]);
     let running_mean = bn.running_mean.value_sync().mul_scalar(1.0 - m).add(mean.mul_scalar(m));
     let running_var = bn.running_var.value_sync().mul_scalar(1.0 - m).add(var.mul_scalar(m));
     bn.running_mean.update(running_mean.detach());
     bn.running_var.update(running_var.detach());
     Tensor::from_dispatch(Dispatch::fused_batch_norm_rows(
         x.into_dispatch(),
+        stats.into_dispatch(),
         bn.gamma.val().into_dispatch(),
         bn.beta.val().into_dispatch(),
         bn.epsilon,
+        pool,
         relu,
     ))
 }
@@ -306,6 +398,28 @@ pub fn group_norm_mish(x: Tensor<3>, gn: &GroupNorm) -> Tensor<3> {
     ))
 }
 
+/// `conv.forward(x)` for `x` `[B, C, L]`: one op (lowered to a matrix product over the whole
+/// batch) for the convolutions PFP's U-Net has, stride 1, no dilation, one group, the same
+/// padding on both sides and a bias; any other through burn's own.
+pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
+    let padding = match conv.padding {
+        PaddingConfig1d::Explicit(a, b) if a == b => Some(a),
+        PaddingConfig1d::Valid => Some(0),
+        _ => None,
+    };
+    match (padding, &conv.bias) {
+        (Some(p), Some(bias)) if conv.stride == 1 && conv.dilation == 1 && conv.groups == 1 => {
+            Tensor::from_dispatch(Dispatch::fused_conv1d(
+                x.into_dispatch(),
+                conv.weight.val().into_dispatch(),
+                bias.val().into_dispatch(),
+                p,
+            ))
+        }
+        _ => conv.forward(x),
+    }
+}
+
 /// Mish and its derivative at `x`, from one exponential: with `e = exp x` and
 /// `n = e (e + 2)`, `tanh(softplus x) = n / (n + 2)`, and its derivative is
 /// `(1 - tanh^2) sigmoid(x)`. Above 20, `tanh(softplus x)` is 1 in f32.
@@ -323,7 +437,7 @@ fn mish_and_grad(x: f32) -> (f32, f32) {
 
 /// The flex kernels: loops over contiguous `f32` buffers.
 pub mod flex_kernels {
-    use super::{Kernels, mish_and_grad};
+    use super::{Kernels, NormRows, mish_and_grad};
     use burn::backend::flex::{Flex, FlexTensor};
     use burn::backend::tensor::FloatTensor;
     use burn::tensor::{DType, Shape, TensorData};
@@ -383,6 +497,37 @@ pub mod flex_kernels {
         (mean, var)
     }
 
+    /// A BatchNorm's per-channel affine from its statistics (`[mean.., var..]`): the output
+    /// `z = x scale + shift` and the normalised input `xhat = x is + k0`.
+    struct Affine {
+        scale: Vec<f32>,
+        shift: Vec<f32>,
+        is: Vec<f32>,
+        k0: Vec<f32>,
+    }
+
+    impl Affine {
+        fn of(stats: &[f32], g: &[f32], b: &[f32], c: usize, epsilon: f64) -> Self {
+            let (mean, var) = stats.split_at(c);
+            let is: Vec<f32> = var.iter().map(|&v| (1.0 / (v as f64 + epsilon).sqrt()) as f32).collect();
+            let k0: Vec<f32> = (0..c).map(|j| -mean[j] * is[j]).collect();
+            let scale: Vec<f32> = (0..c).map(|j| g[j] * is[j]).collect();
+            let shift: Vec<f32> = (0..c).map(|j| b[j] + g[j] * k0[j]).collect();
+            Affine { scale, shift, is, k0 }
+        }
+
+        /// Per channel, the maximum of `z` over the rows of `group` into `out`.
+        fn max_over(&self, group: &[f32], out: &mut [f32]) {
+            out.fill(f32::NEG_INFINITY);
+            for row in group.chunks_exact(out.len()) {
+                for (((o, &x), &s), &t) in out.iter_mut().zip(row).zip(&self.scale).zip(&self.shift) {
+                    let y = x * s + t;
+                    *o = if y > *o { y } else { *o };
+                }
+            }
+        }
+    }
+
     impl Kernels for Flex {
         fn mish(x: FloatTensor<Self>) -> FloatTensor<Self> {
             let shape = x.layout().shape().clone();
@@ -410,21 +555,31 @@ pub mod flex_kernels {
 
         fn batch_norm_rows(
             x: FloatTensor<Self>,
+            stats: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
-            epsilon: f64,
-            relu: bool,
+            mode: NormRows,
         ) -> FloatTensor<Self> {
             let (p, c) = dims2(&x);
-            let (v, g, b) = (values(&x), values(&gamma), values(&beta));
-            let (mean, var) = row_moments(&v, p, c);
-            let scale: Vec<f32> =
-                (0..c).map(|j| (g[j] as f64 / (var[j] + epsilon).sqrt()) as f32).collect();
-            let shift: Vec<f32> = (0..c).map(|j| b[j] - (mean[j] as f32) * scale[j]).collect();
+            let (v, g, b, st) = (values(&x), values(&gamma), values(&beta), values(&stats));
+            let a = Affine::of(&st, &g, &b, c, mode.epsilon);
+            let relu = mode.relu;
+            if mode.pool > 0 {
+                let pool = mode.pool;
+                assert_eq!(p % pool, 0, "{p} rows in groups of {pool}");
+                let mut out = vec![0f32; (p / pool) * c];
+                out.par_chunks_mut(c).zip(v.par_chunks(pool * c)).for_each(|(o, group)| {
+                    a.max_over(group, o);
+                    if relu {
+                        o.iter_mut().for_each(|y| *y = y.max(0.0));
+                    }
+                });
+                return tensor(out, Shape::new([p / pool, c]));
+            }
             let mut out = vec![0f32; v.len()];
             out.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c)).for_each(|(o, i)| {
                 for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
-                    for (((o, &x), &s), &t) in orow.iter_mut().zip(irow).zip(&scale).zip(&shift) {
+                    for (((o, &x), &s), &t) in orow.iter_mut().zip(irow).zip(&a.scale).zip(&a.shift) {
                         let y = x * s + t;
                         *o = if relu && y < 0.0 { 0.0 } else { y };
                     }
@@ -435,20 +590,71 @@ pub mod flex_kernels {
 
         fn batch_norm_rows_backward(
             x: FloatTensor<Self>,
+            stats: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
             grad: FloatTensor<Self>,
-            epsilon: f64,
-            relu: bool,
+            mode: NormRows,
         ) -> [FloatTensor<Self>; 3] {
             let (p, c) = dims2(&x);
-            let (v, g, b, dy) = (values(&x), values(&gamma), values(&beta), values(&grad));
-            let (mean, var) = row_moments(&v, p, c);
-            // Per channel: xhat = x is + k0 and the pre-ReLU output z = x scale + shift.
-            let is: Vec<f32> = var.iter().map(|v| (1.0 / (v + epsilon).sqrt()) as f32).collect();
-            let k0: Vec<f32> = (0..c).map(|j| -(mean[j] as f32) * is[j]).collect();
-            let scale: Vec<f32> = (0..c).map(|j| g[j] * is[j]).collect();
-            let shift: Vec<f32> = (0..c).map(|j| b[j] + g[j] * k0[j]).collect();
+            let (v, g, b, st, dy) =
+                (values(&x), values(&gamma), values(&beta), values(&stats), values(&grad));
+            let a = Affine::of(&st, &g, &b, c, mode.epsilon);
+            let relu = mode.relu;
+            let n = p.max(1) as f64;
+            let to32 = |s: Vec<f64>| s.into_iter().map(|v| v as f32).collect::<Vec<f32>>();
+            let mut dx = vec![0f32; v.len()];
+            if mode.pool > 0 {
+                // The gradient reaches each group's maximum only (the first, on a tie), then
+                // flows back through the normalisation: dense in dx through the statistics.
+                let pool = mode.pool;
+                let picks: Vec<(Vec<usize>, Vec<f32>)> = v
+                    .par_chunks(pool * c)
+                    .zip(dy.par_chunks(c))
+                    .map(|(group, d)| {
+                        let (mut best, mut at) = (vec![f32::NEG_INFINITY; c], vec![0usize; c]);
+                        for (r, row) in group.chunks_exact(c).enumerate() {
+                            for j in 0..c {
+                                let y = row[j] * a.scale[j] + a.shift[j];
+                                if y > best[j] {
+                                    best[j] = y;
+                                    at[j] = r;
+                                }
+                            }
+                        }
+                        let dz = (0..c).map(|j| if !relu || best[j] > 0.0 { d[j] } else { 0.0 }).collect();
+                        (at, dz)
+                    })
+                    .collect();
+                let (mut sdz, mut sdzx) = (vec![0f64; c], vec![0f64; c]);
+                for (m, (at, dz)) in picks.iter().enumerate() {
+                    for j in 0..c {
+                        let xv = v[(m * pool + at[j]) * c + j];
+                        sdz[j] += dz[j] as f64;
+                        sdzx[j] += (dz[j] * (xv * a.is[j] + a.k0[j])) as f64;
+                    }
+                }
+                let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
+                let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
+                dx.par_chunks_mut(pool * c).zip(v.par_chunks(pool * c).zip(&picks)).for_each(
+                    |(o, (i, (at, dz)))| {
+                        for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
+                            for j in 0..c {
+                                let xh = irow[j] * a.is[j] + a.k0[j];
+                                orow[j] = -a.scale[j] * (mdz[j] + xh * mdzx[j]);
+                            }
+                        }
+                        for j in 0..c {
+                            o[at[j] * c + j] += a.scale[j] * dz[j];
+                        }
+                    },
+                );
+                return [
+                    tensor(dx, Shape::new([p, c])),
+                    tensor(to32(sdzx), Shape::new([c])),
+                    tensor(to32(sdz), Shape::new([c])),
+                ];
+            }
             // The gradient through the ReLU (where the output was positive) and xhat, per row;
             // written as selects over whole rows so that the loops vectorise.
             let row = |irow: &[f32], drow: &[f32], dz: &mut [f32], xh: &mut [f32]| {
@@ -457,8 +663,8 @@ pub mod flex_kernels {
                     .zip(xh.iter_mut())
                     .zip(irow)
                     .zip(drow)
-                    .zip(scale.iter().zip(&shift))
-                    .zip(is.iter().zip(&k0))
+                    .zip(a.scale.iter().zip(&a.shift))
+                    .zip(a.is.iter().zip(&a.k0))
                 {
                     let z = x * s + t;
                     *dz = if !relu || z > 0.0 { d } else { 0.0 };
@@ -481,26 +687,28 @@ pub mod flex_kernels {
                     (s1, s2)
                 })
                 .reduce(|| (vec![0f64; c], vec![0f64; c]), add_pair);
-            let n = p.max(1) as f64;
             let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
             let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
-            let mut dx = vec![0f32; v.len()];
             dx.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c).zip(dy.par_chunks(ROWS * c))).for_each(
                 |(o, (i, d))| {
                     let mut xh = vec![0f32; c];
-                    for ((orow, irow), drow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)).zip(d.chunks_exact(c))
+                    for ((orow, irow), drow) in
+                        o.chunks_exact_mut(c).zip(i.chunks_exact(c)).zip(d.chunks_exact(c))
                     {
                         row(irow, drow, orow, &mut xh);
                         for ((((o, &xh), &k), &m1), &m2) in
-                            orow.iter_mut().zip(&xh).zip(&scale).zip(&mdz).zip(&mdzx)
+                            orow.iter_mut().zip(&xh).zip(&a.scale).zip(&mdz).zip(&mdzx)
                         {
                             *o = k * (*o - m1 - xh * m2);
                         }
                     }
                 },
             );
-            let to32 = |s: Vec<f64>| s.into_iter().map(|v| v as f32).collect::<Vec<f32>>();
-            [tensor(dx, Shape::new([p, c])), tensor(to32(sdzx), Shape::new([c])), tensor(to32(sdz), Shape::new([c]))]
+            [
+                tensor(dx, Shape::new([p, c])),
+                tensor(to32(sdzx), Shape::new([c])),
+                tensor(to32(sdz), Shape::new([c])),
+            ]
         }
 
         fn row_stats(x: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -600,6 +808,166 @@ pub mod flex_kernels {
             }
             [tensor(dx, shape), tensor(dgamma, Shape::new([c])), tensor(dbeta, Shape::new([c]))]
         }
+
+        fn conv1d(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            bias: FloatTensor<Self>,
+            padding: usize,
+        ) -> FloatTensor<Self> {
+            let g = ConvGeom::of(&x, &weight, padding);
+            let (v, w, bias) = (values(&x), values(&weight), values(&bias));
+            let col = g.im2col(&v);
+            // Y [Co, B Lo] = W [Co, Ci K] x col [Ci K, B Lo]
+            let mut yt = vec![0f32; g.co * g.n];
+            g.matmul(&mut yt, (g.co, g.n, g.kc), (&w, g.kc as isize, 1), (&col, g.n as isize, 1));
+            let (lo, n) = (g.lo, g.n);
+            let mut out = vec![0f32; g.b * g.co * lo];
+            out.par_chunks_mut(g.co * lo).enumerate().for_each(|(bb, ob)| {
+                for (c, orow) in ob.chunks_exact_mut(lo).enumerate() {
+                    for (o, &y) in orow.iter_mut().zip(&yt[c * n + bb * lo..][..lo]) {
+                        *o = y + bias[c];
+                    }
+                }
+            });
+            tensor(out, Shape::new([g.b, g.co, lo]))
+        }
+
+        fn conv1d_backward(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+            padding: usize,
+        ) -> [FloatTensor<Self>; 3] {
+            let g = ConvGeom::of(&x, &weight, padding);
+            let (v, w, dy) = (values(&x), values(&weight), values(&grad));
+            let (lo, n, kc) = (g.lo, g.n, g.kc);
+            // dY [Co, B Lo] from dy [B, Co, Lo]
+            let mut dyt = vec![0f32; g.co * n];
+            dyt.par_chunks_mut(n).enumerate().for_each(|(c, row)| {
+                for bb in 0..g.b {
+                    row[bb * lo..][..lo].copy_from_slice(&dy[(bb * g.co + c) * lo..][..lo]);
+                }
+            });
+            let db: Vec<f32> =
+                dyt.par_chunks(n).map(|r| r.iter().map(|&v| v as f64).sum::<f64>() as f32).collect();
+            let col = g.im2col(&v);
+            // dW [Co, Ci K] = dY [Co, B Lo] x col^T [B Lo, Ci K]
+            let mut dw = vec![0f32; g.co * kc];
+            g.matmul(&mut dw, (g.co, kc, n), (&dyt, n as isize, 1), (&col, 1, n as isize));
+            // dcol [Ci K, B Lo] = W^T [Ci K, Co] x dY [Co, B Lo]
+            let mut dcol = vec![0f32; kc * n];
+            g.matmul(&mut dcol, (kc, n, g.co), (&w, 1, kc as isize), (&dyt, n as isize, 1));
+            let dx = g.col2im(&dcol);
+            [
+                tensor(dx, Shape::new([g.b, g.ci, g.l])),
+                tensor(dw, Shape::new([g.co, g.ci, g.k])),
+                tensor(db, Shape::new([g.co])),
+            ]
+        }
+    }
+
+    /// The shapes of a stride-1 convolution and its lowering to matrix products: the
+    /// columns `col [Ci K, B Lo]`, `col[(c K + j), b Lo + t] = x[b, c, t + j - padding]`.
+    struct ConvGeom {
+        b: usize,
+        ci: usize,
+        l: usize,
+        co: usize,
+        k: usize,
+        p: usize,
+        lo: usize,
+        n: usize,
+        kc: usize,
+    }
+
+    impl ConvGeom {
+        fn of(x: &FlexTensor, w: &FlexTensor, p: usize) -> Self {
+            let (xs, ws) = (x.layout().shape(), w.layout().shape());
+            assert!(xs.num_dims() == 3 && ws.num_dims() == 3, "conv1d takes [B, Ci, L] and [Co, Ci, K]");
+            let (b, ci, l, co, k) = (xs[0], xs[1], xs[2], ws[0], ws[2]);
+            assert_eq!(ws[1], ci, "conv1d: the weight's input channels");
+            assert!(l + 2 * p >= k, "conv1d: a kernel of {k} over {l} + 2 x {p}");
+            let lo = l + 2 * p - k + 1;
+            ConvGeom { b, ci, l, co, k, p, lo, n: b * lo, kc: ci * k }
+        }
+
+        /// The valid output positions `t` of kernel tap `j`: `0 <= t + j - p < l`.
+        fn taps(&self, j: usize) -> std::ops::Range<usize> {
+            let start = self.p.saturating_sub(j);
+            let end = (self.l + self.p).saturating_sub(j).min(self.lo);
+            start..end.max(start)
+        }
+
+        fn im2col(&self, x: &[f32]) -> Vec<f32> {
+            let mut col = vec![0f32; self.kc * self.n];
+            col.par_chunks_mut(self.n).enumerate().for_each(|(r, row)| {
+                let (c, j) = (r / self.k, r % self.k);
+                let ts = self.taps(j);
+                for bb in 0..self.b {
+                    let src = &x[(bb * self.ci + c) * self.l..][..self.l];
+                    let dst = &mut row[bb * self.lo..][..self.lo];
+                    let s0 = ts.start + j - self.p;
+                    dst[ts.clone()].copy_from_slice(&src[s0..s0 + ts.len()]);
+                }
+            });
+            col
+        }
+
+        fn col2im(&self, dcol: &[f32]) -> Vec<f32> {
+            let mut dx = vec![0f32; self.b * self.ci * self.l];
+            dx.par_chunks_mut(self.l).enumerate().for_each(|(r, row)| {
+                let (bb, c) = (r / self.ci, r % self.ci);
+                for j in 0..self.k {
+                    let ts = self.taps(j);
+                    let s0 = ts.start + j - self.p;
+                    let src = &dcol[(c * self.k + j) * self.n + bb * self.lo..][..self.lo];
+                    for (d, &v) in row[s0..s0 + ts.len()].iter_mut().zip(&src[ts]) {
+                        *d += v;
+                    }
+                }
+            });
+            dx
+        }
+
+        /// `dst [m, n] = lhs [m, k] x rhs [k, n]`, each operand given with its (row, column)
+        /// strides; `dst` row-major.
+        fn matmul(
+            &self,
+            dst: &mut [f32],
+            (m, n, k): (usize, usize, usize),
+            lhs: (&[f32], isize, isize),
+            rhs: (&[f32], isize, isize),
+        ) {
+            assert_eq!(dst.len(), m * n);
+            let parallel =
+                if m * n * k >= 1 << 18 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+            // SAFETY: every index the strides reach lies inside its slice: lhs (m-1) rs + (k-1) cs
+            // and rhs (k-1) rs + (n-1) cs are within the matrices the callers lay out.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    dst.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    lhs.0.as_ptr(),
+                    lhs.2,
+                    lhs.1,
+                    rhs.0.as_ptr(),
+                    rhs.2,
+                    rhs.1,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallel,
+                );
+            }
+        }
     }
 
     fn dims3(shape: &Shape, groups: usize) -> (usize, usize, usize) {
@@ -629,13 +997,24 @@ pub mod flex_kernels {
 #[cfg(feature = "libtorch")]
 #[allow(deprecated)] // burn-tch is deprecated in 0.22; chosen by measurement (ARCHITECTURE.md)
 mod libtorch_kernels {
-    use super::Kernels;
+    use super::{Kernels, NormRows};
     use burn::backend::libtorch::{LibTorch, TchTensor};
     use burn::backend::tensor::FloatTensor;
     use tch::{Kind, Tensor};
 
     fn wrap(t: Tensor) -> TchTensor {
         TchTensor::new(t)
+    }
+
+    /// The maximum over each group of `pool` rows of `y` `[P, C]` and where it was (`pool` 0:
+    /// `y` itself).
+    fn pool_rows(y: Tensor, pool: usize) -> (Tensor, Option<Tensor>) {
+        if pool == 0 {
+            return (y, None);
+        }
+        let c = y.size()[1];
+        let (m, at) = y.reshape([-1, pool as i64, c]).max_dim(1, false);
+        (m, Some(at))
     }
 
     /// `x` normalised per channel of dim 1 by the statistics over `dims`: `(xhat, invstd)`.
@@ -656,39 +1035,56 @@ mod libtorch_kernels {
 
         fn batch_norm_rows(
             x: FloatTensor<Self>,
+            stats: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
-            epsilon: f64,
-            relu: bool,
+            mode: NormRows,
         ) -> FloatTensor<Self> {
+            // libtorch's own kernel, told the batch's statistics as its "running" ones.
+            let (mean, var) = (stats.tensor.get(0), stats.tensor.get(1));
             let (y, _, _) = x.tensor.native_batch_norm(
                 Some(&gamma.tensor),
                 Some(&beta.tensor),
-                None::<&Tensor>,
-                None::<&Tensor>,
-                true,
+                Some(&mean),
+                Some(&var),
+                false,
                 0.0,
-                epsilon,
+                mode.epsilon,
             );
-            wrap(if relu { y.relu() } else { y })
+            let y = pool_rows(y, mode.pool).0;
+            wrap(if mode.relu { y.relu() } else { y })
         }
 
         fn batch_norm_rows_backward(
             x: FloatTensor<Self>,
+            stats: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
             grad: FloatTensor<Self>,
-            epsilon: f64,
-            relu: bool,
+            mode: NormRows,
         ) -> [FloatTensor<Self>; 3] {
-            let p = x.tensor.size()[0] as f64;
-            let (xhat, invstd) = normalised(&x.tensor, &[0], epsilon);
+            let x = &x.tensor;
+            let p = x.size()[0] as f64;
+            let (mean, var) = (stats.tensor.get(0).unsqueeze(0), stats.tensor.get(1).unsqueeze(0));
+            let invstd = (var + mode.epsilon).rsqrt();
+            let xhat = (x - mean) * &invstd;
             let g = gamma.tensor.unsqueeze(0);
-            let dz = if relu {
-                let open = (&xhat * &g + beta.tensor.unsqueeze(0)).gt(0.0);
-                grad.tensor.where_scalarother(&open, 0.0)
-            } else {
-                grad.tensor
+            let z = &xhat * &g + beta.tensor.unsqueeze(0);
+            let (zp, at) = pool_rows(z.shallow_clone(), mode.pool);
+            let mut dy = grad.tensor;
+            if mode.relu {
+                dy = dy.where_scalarother(&zp.gt(0.0), 0.0);
+            }
+            let dz = match at {
+                // The pooled gradient back to each group's maximum.
+                Some(at) => {
+                    let c = x.size()[1];
+                    let pool = mode.pool as i64;
+                    Tensor::zeros([x.size()[0] / pool, pool, c], (x.kind(), x.device()))
+                        .scatter(1, &at.unsqueeze(1), &dy.unsqueeze(1))
+                        .reshape([-1, c])
+                }
+                None => dy,
             };
             let dbeta = dz.sum_dim_intlist(Some([0i64].as_slice()), false, None::<Kind>);
             let dgamma = (&dz * &xhat).sum_dim_intlist(Some([0i64].as_slice()), false, None::<Kind>);
@@ -748,6 +1144,34 @@ mod libtorch_kernels {
             let dx = (invstd * (dxhat - m1 - xg * m2)).reshape([b, c, l]);
             [wrap(dx), wrap(dgamma), wrap(dbeta)]
         }
+
+        fn conv1d(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            bias: FloatTensor<Self>,
+            padding: usize,
+        ) -> FloatTensor<Self> {
+            let p = padding as i64;
+            wrap(x.tensor.conv1d(&weight.tensor, Some(&bias.tensor), [1], [p], [1], 1))
+        }
+
+        fn conv1d_backward(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+            padding: usize,
+        ) -> [FloatTensor<Self>; 3] {
+            let p = padding as i64;
+            let (x, w, dy) = (&x.tensor, &weight.tensor, &grad.tensor);
+            let dx = dy.conv_transpose1d(w, None::<&Tensor>, [1], [p], [0], 1, [1]);
+            // dW[o, i, j] = sum_b,t dy[b, o, t] x[b, i, t + j - p]: a convolution over the batch.
+            let dw = x
+                .transpose(0, 1)
+                .conv1d(&dy.transpose(0, 1), None::<&Tensor>, [1], [p], [1], 1)
+                .transpose(0, 1);
+            let db = dy.sum_dim_intlist(Some([0i64, 2].as_slice()), false, None::<Kind>);
+            [wrap(dx), wrap(dw.contiguous()), wrap(db)]
+        }
     }
 }
 
@@ -792,7 +1216,7 @@ pub(crate) mod tests {
         composed: impl Fn(Tensor<D>, &[Tensor<1>; 2]) -> Tensor<D>,
         tol: f32,
     ) {
-        let w = random(x.dims(), 99, 1.0, device);
+        let w = random(fused(x.clone(), &params).dims(), 99, 1.0, device);
         let run = |f: &dyn Fn(Tensor<D>, &[Tensor<1>; 2]) -> Tensor<D>| {
             let x = x.clone().detach().require_grad();
             let p = params.clone().map(|p| p.detach().require_grad());
@@ -839,14 +1263,46 @@ pub(crate) mod tests {
                 random([p, c], 4, 3.0, &ad).add_scalar(0.7),
                 [ones(c, 5), random([c], 6, 0.5, &ad)],
                 |x, [g, b]| {
-                    let bn = BatchNorm { gamma: burn::module::Param::from_tensor(g.clone()), beta: burn::module::Param::from_tensor(b.clone()), ..bn.clone() };
+                    let bn = BatchNorm {
+                        gamma: burn::module::Param::from_tensor(g.clone()),
+                        beta: burn::module::Param::from_tensor(b.clone()),
+                        ..bn.clone()
+                    };
                     batch_norm_rows(x, &bn, relu)
                 },
                 |x, [g, b]| {
                     let mean = x.clone().mean_dim(0);
                     let var = (x.clone() - mean.clone()).powi_scalar(2).mean_dim(0);
-                    let y = (x - mean) / (var + 1e-5).sqrt() * g.clone().reshape([1, c]) + b.clone().reshape([1, c]);
+                    let y = (x - mean) / (var + 1e-5).sqrt() * g.clone().reshape([1, c])
+                        + b.clone().reshape([1, c]);
                     if relu { activation::relu(y) } else { y }
+                },
+                2e-5,
+            );
+        }
+        {
+            let (m, n, c) = (6, 50, 12);
+            let bn = BatchNormConfig::new(c).init(&ad);
+            agree(
+                "batch_norm_rows_max",
+                &ad,
+                random([m * n, c], 15, 3.0, &ad).add_scalar(-0.4),
+                // Some negative gammas: the maximum of the output is then at the input's minimum.
+                [random([c], 16, 1.5, &ad), random([c], 17, 0.5, &ad)],
+                |x, [g, b]| {
+                    let bn = BatchNorm {
+                        gamma: burn::module::Param::from_tensor(g.clone()),
+                        beta: burn::module::Param::from_tensor(b.clone()),
+                        ..bn.clone()
+                    };
+                    batch_norm_rows_max(x, &bn, n)
+                },
+                |x, [g, b]| {
+                    let mean = x.clone().mean_dim(0);
+                    let var = (x.clone() - mean.clone()).powi_scalar(2).mean_dim(0);
+                    let y = (x - mean) / (var + 1e-5).sqrt() * g.clone().reshape([1, c])
+                        + b.clone().reshape([1, c]);
+                    y.reshape([m, n, c]).max_dim(1).reshape([m, c])
                 },
                 2e-5,
             );
@@ -859,15 +1315,64 @@ pub(crate) mod tests {
             random([3, c, 9], 7, 2.0, &ad).add_scalar(0.3),
             [ones(c, 8), random([c], 9, 0.5, &ad)],
             |x, [g, b]| {
-                let gn = GroupNorm { gamma: Some(burn::module::Param::from_tensor(g.clone())), beta: Some(burn::module::Param::from_tensor(b.clone())), ..gn.clone() };
+                let gn = GroupNorm {
+                    gamma: Some(burn::module::Param::from_tensor(g.clone())),
+                    beta: Some(burn::module::Param::from_tensor(b.clone())),
+                    ..gn.clone()
+                };
                 group_norm_mish(x, &gn)
             },
             |x, [g, b]| {
-                let gn = GroupNorm { gamma: Some(burn::module::Param::from_tensor(g.clone())), beta: Some(burn::module::Param::from_tensor(b.clone())), ..gn.clone() };
+                let gn = GroupNorm {
+                    gamma: Some(burn::module::Param::from_tensor(g.clone())),
+                    beta: Some(burn::module::Param::from_tensor(b.clone())),
+                    ..gn.clone()
+                };
                 activation::mish(gn.forward(x))
             },
             2e-5,
         );
+    }
+
+    /// The fused convolution against burn's, for the U-Net's kernels (5 with padding 2, 1
+    /// with none, and one of 3 with padding 1 over an odd length).
+    pub fn conv1d_matches_burn(device: &Device) {
+        use burn::nn::conv::Conv1dConfig;
+        let ad = device.clone().autodiff();
+        for (ci, co, k, p, l) in [(10, 16, 5, 2, 32), (12, 8, 1, 0, 8), (7, 9, 3, 1, 5)] {
+            let conv = Conv1dConfig::new(ci, co, k).with_padding(PaddingConfig1d::Explicit(p, p)).init(&ad);
+            let w = random([co, ci, k], 11, 0.5, &ad);
+            let b = random([co], 12, 0.5, &ad);
+            let make = |w: Tensor<3>, b: Tensor<1>| Conv1d {
+                weight: burn::module::Param::from_tensor(w),
+                bias: Some(burn::module::Param::from_tensor(b)),
+                ..conv.clone()
+            };
+            let x = random([3, ci, l], 13, 1.0, &ad);
+            let gy = random([3, co, l + 2 * p - k + 1], 14, 1.0, &ad);
+            let run = |fused: bool| {
+                let x = x.clone().detach().require_grad();
+                let (w, b) = (w.clone().detach().require_grad(), b.clone().detach().require_grad());
+                let c = make(w.clone(), b.clone());
+                let y = if fused { conv1d(&c, x.clone()) } else { c.forward(x.clone()) };
+                let grads = (y.clone() * gy.clone()).sum().backward();
+                [
+                    values(y.reshape([-1])),
+                    values(x.grad(&grads).unwrap().reshape([-1])),
+                    values(w.grad(&grads).unwrap().reshape([-1])),
+                    values(b.grad(&grads).unwrap()),
+                ]
+            };
+            let (a, z) = (run(true), run(false));
+            for (name, (u, v)) in ["value", "d x", "d weight", "d bias"].iter().zip(a.into_iter().zip(z)) {
+                close(&format!("conv1d {ci}->{co} k{k} p{p} L{l}: {name}"), u, v, 2e-5);
+            }
+        }
+    }
+
+    #[test]
+    fn fused_conv1d_matches_burn_on_flex() {
+        conv1d_matches_burn(&Device::flex());
     }
 
     #[test]
@@ -881,12 +1386,16 @@ pub(crate) mod tests {
     fn backend_fused_ops_match_composed_libtorch() {
         use crate::learn::{Backend, Compute, cuda_available};
         if !Backend::Libtorch.built() {
-            eprintln!("skipped: this build has no libtorch backend (FLOWDISTILL_BACKEND=libtorch ./flowdistill test backend runs it)");
+            eprintln!(
+                "skipped: this build has no libtorch backend (FLOWDISTILL_BACKEND=libtorch ./flowdistill test backend runs it)"
+            );
             return;
         }
         fused_ops_match_composed(Compute::new(Backend::Libtorch, 1).unwrap().plain());
+        conv1d_matches_burn(Compute::new(Backend::Libtorch, 1).unwrap().plain());
         if cuda_available() {
             fused_ops_match_composed(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
+            conv1d_matches_burn(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
         } else {
             eprintln!("libtorch-cuda: skipped: libtorch finds no CUDA device on this machine");
         }
@@ -912,6 +1421,11 @@ pub(crate) mod tests {
         let plain = Device::flex();
         let (a, b) = (ours.valid(), theirs.valid());
         let x = random([50, c], 9, 2.0, &plain);
-        close("inference", values(batch_norm_rows(x.clone(), &a, true)), values(activation::relu(b.forward(x))), 1e-5);
+        close(
+            "inference",
+            values(batch_norm_rows(x.clone(), &a, true)),
+            values(activation::relu(b.forward(x))),
+            1e-5,
+        );
     }
 }

@@ -19,11 +19,11 @@
 //! user can load them into PFP's `FMPolicy` (`strict=False`: BatchNorm's
 //! `num_batches_tracked` is not written); [`load_checkpoint`] reads them back.
 
+use super::fused::{batch_norm_rows, batch_norm_rows_max, conv1d, group_norm_mish, mish};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, ConvTranspose1d};
 use burn::nn::{BatchNorm, BatchNormConfig, GroupNorm, GroupNormConfig, Linear, PaddingConfig1d};
 use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
-use super::fused::{batch_norm_rows, group_norm_mish, mish};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -267,9 +267,7 @@ impl PointNet {
         let x = x.reshape([m * n, 3]);
         let x = batch_norm_rows(pointwise(&self.conv1, x), &self.bn1, true);
         let x = batch_norm_rows(pointwise(&self.conv2, x), &self.bn2, true);
-        let x = batch_norm_rows(pointwise(&self.conv3, x), &self.bn3, false);
-        let c = x.dims()[1];
-        let x: Tensor<2> = x.reshape([m, n, c]).max_dim(1).squeeze_dim(1);
+        let x = batch_norm_rows_max(pointwise(&self.conv3, x), &self.bn3, n);
         self.fc2.forward(mish(self.fc1.forward(mish(x))))
     }
 }
@@ -307,7 +305,7 @@ impl ConvBlock {
         }
     }
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        group_norm_mish(self.block0.forward(x), &self.block1)
+        group_norm_mish(conv1d(&self.block0, x), &self.block1)
     }
 }
 
@@ -353,7 +351,7 @@ impl ResBlock {
         let bias: Tensor<3> = embed.narrow(1, 1, 1).squeeze_dim(1);
         let out = self.blocks[1].forward(out * scale + bias);
         let res = match &self.residual_conv {
-            Some(c) => c.forward(x),
+            Some(c) => conv1d(c, x),
             None => x,
         };
         out + res
@@ -432,7 +430,7 @@ impl Unet {
         }
         let feats = self.final_block.forward(x);
         let pooled: Tensor<2> = feats.clone().mean_dim(2).squeeze_dim(2);
-        (self.final_out.forward(feats), pooled)
+        (conv1d(&self.final_out, feats), pooled)
     }
 }
 
