@@ -372,3 +372,64 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     assert_eq!(report("a", "success_table.csv"), report("c", "success_table.csv"));
     assert!(sb.run(&["verify", "c"]).status.success());
 }
+
+/// The path a GPU user runs, at test size: `--profile paper` (4096-point clouds from 128 px
+/// cameras, PFP's net of 73.7 M parameters, 50 Euler steps per decision) with its counts cut
+/// down: 2 tasks, 10 demos each, 20 optimiser steps at batch 8 for the two experts and a
+/// velocity student (lambda 0.5), 2 evaluation episodes per task capped at 24 control steps.
+/// On libtorch's CPU when this build has it (`FLOWDISTILL_BACKEND=libtorch`), else flex.
+/// Minutes, so only with `FLOWDISTILL_PAPER_RUN=1` (docs: "Backends and speed").
+#[test]
+fn paper_profile_reduced_run_goes_end_to_end() {
+    if std::env::var_os("FLOWDISTILL_PAPER_RUN").is_none() {
+        eprintln!("skipped: set FLOWDISTILL_PAPER_RUN=1 to run the paper profile's reduced run (minutes)");
+        return;
+    }
+    let backend = if harness::learn::Backend::Libtorch.built() { "libtorch" } else { "flex" };
+    let sb = Sandbox::new();
+    sb.write(
+        "paper.yaml",
+        "name: paper_reduced\nsuite: panda\nprofile: paper\ntask_sets: [[close_door, open_box]]\n\
+         methods: [velocity]\nlambda: [0.5]\nseeds: [0]\nsettings:\n  demos: 10\n  validation_demos: 1\n\
+         \x20 epochs: 0\n  steps: 20\n  batch_size: 8\n  warmup_steps: 5\n  eval_episodes: 2\n  eval_max_steps: 24\n",
+    );
+    let start = std::time::Instant::now();
+    let o = sb.run(&["run", "paper.yaml", "--out", "a", "--backend", backend, "--jobs", "1", "--no-report"]);
+    let secs = start.elapsed().as_secs_f64();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    eprintln!("paper profile, reduced, on {backend}: {secs:.0} s");
+    let cells = std::fs::read_dir(sb.path("a/cells")).unwrap().flatten().collect::<Vec<_>>();
+    assert_eq!(cells.len(), 5, "2 demo cells, 2 experts, 1 student");
+    let mut methods = Vec::new();
+    for c in &cells {
+        let result: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(c.path().join("result.json")).expect("finished")).unwrap();
+        let cell: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(c.path().join("cell.json")).unwrap()).unwrap();
+        let s = &cell["full_settings"];
+        methods.push(cell["method"].as_str().unwrap_or("?").to_string());
+        assert_eq!(
+            (s["cloud_points"].as_i64(), s["camera_resolution"].as_i64()),
+            (Some(4096), Some(128)),
+            "{cell}"
+        );
+        if cell["method"] != "demos" {
+            assert_eq!((s["unet_width"].as_i64(), s["pointnet_out"].as_i64()), (Some(256), Some(1024)));
+            assert_eq!(s["sample_steps"].as_i64(), Some(50), "the paper's 50 Euler steps");
+            assert_eq!(result["backend"], backend);
+            // Per task of the model, its success measured on the 2 episodes.
+            let tasks: std::collections::BTreeSet<&str> = result["metrics"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|m| m["task"].is_string())
+                .inspect(|m| assert_eq!(m["n"], 2, "{m}"))
+                .filter_map(|m| m["task"].as_str())
+                .collect();
+            let want = if cell["method"] == "velocity" { 2 } else { 1 };
+            assert_eq!(tasks.len(), want, "{result}");
+        }
+    }
+    methods.sort();
+    assert_eq!(methods, ["demos", "demos", "expert", "expert", "velocity"]);
+}

@@ -76,23 +76,27 @@ pub trait Kernels: burn::backend::Backend {
     /// `x` `[P, C]` -> `[2, C]`: each channel's mean and biased variance over the rows.
     fn row_stats(x: FloatTensor<Self>) -> FloatTensor<Self>;
     /// `x` `[B, C, L]`: GroupNorm over `groups` groups of channels (per sample), the
-    /// per-channel affine, then Mish.
+    /// per-channel affine, then Mish; then, with `film` (`scale`, `shift`, each `[B, C]`),
+    /// `* scale + shift` per sample and channel (the U-Net's FiLM).
     fn group_norm_mish(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
+        film: Option<[FloatTensor<Self>; 2]>,
         groups: usize,
         epsilon: f64,
     ) -> FloatTensor<Self>;
-    /// Gradients of [`Kernels::group_norm_mish`] for `x`, `gamma` and `beta`.
+    /// Gradients of [`Kernels::group_norm_mish`] for `x`, `gamma`, `beta` and, with `film`,
+    /// its scale and shift.
     fn group_norm_mish_backward(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
+        film: Option<[FloatTensor<Self>; 2]>,
         grad: FloatTensor<Self>,
         groups: usize,
         epsilon: f64,
-    ) -> [FloatTensor<Self>; 3];
+    ) -> Vec<FloatTensor<Self>>;
     /// `x` `[B, Ci, L]`, `weight` `[Co, Ci, K]`, `bias` `[Co]`: the convolution of stride 1
     /// with `padding` zeros on each side (`[B, Co, L + 2 padding - K + 1]`).
     fn conv1d(
@@ -133,6 +137,15 @@ pub trait FusedOps: burn::backend::Backend {
         groups: usize,
         epsilon: f64,
     ) -> FloatTensor<Self>;
+    fn fused_group_norm_mish_film(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        groups: usize,
+        epsilon: f64,
+    ) -> FloatTensor<Self>;
     fn fused_conv1d(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -169,7 +182,18 @@ macro_rules! direct {
                 groups: usize,
                 epsilon: f64,
             ) -> FloatTensor<Self> {
-                <$b as Kernels>::group_norm_mish(x, gamma, beta, groups, epsilon)
+                <$b as Kernels>::group_norm_mish(x, gamma, beta, None, groups, epsilon)
+            }
+            fn fused_group_norm_mish_film(
+                x: FloatTensor<Self>,
+                gamma: FloatTensor<Self>,
+                beta: FloatTensor<Self>,
+                scale: FloatTensor<Self>,
+                shift: FloatTensor<Self>,
+                groups: usize,
+                epsilon: f64,
+            ) -> FloatTensor<Self> {
+                <$b as Kernels>::group_norm_mish(x, gamma, beta, Some([scale, shift]), groups, epsilon)
             }
             fn fused_conv1d(
                 x: FloatTensor<Self>,
@@ -190,9 +214,8 @@ mod libtorch_direct {
     direct!(burn::backend::libtorch::LibTorch);
 }
 
-/// Registers the gradients of a three-input op (`x`, `gamma`, `beta`) for the inputs that
-/// are tracked (autodiff's node type has no public name, so a macro).
-macro_rules! register3 {
+/// Registers an op's gradients (one per parent, in order) for the parents that are tracked (autodiff's node type has no public name, so a macro).
+macro_rules! register_grads {
     ($b:ty, $parents:expr, $grads:expr, $values:expr) => {
         for (parent, value) in $parents.into_iter().zip($values) {
             if let Some(node) = parent {
@@ -242,7 +265,7 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
                 let grad = grads.consume::<B>(&ops.node);
                 let (x, stats, gamma, beta, mode) = ops.state;
                 let values = B::batch_norm_rows_backward(x, stats, gamma, beta, grad, mode);
-                register3!(B, ops.parents, grads, values);
+                register_grads!(B, ops.parents, grads, values);
             }
         }
         let mode = NormRows { epsilon, pool, relu };
@@ -287,18 +310,54 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
             fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
                 let grad = grads.consume::<B>(&ops.node);
                 let (x, gamma, beta, groups, epsilon) = ops.state;
-                let values = B::group_norm_mish_backward(x, gamma, beta, grad, groups, epsilon);
-                register3!(B, ops.parents, grads, values);
+                let values = B::group_norm_mish_backward(x, gamma, beta, None, grad, groups, epsilon);
+                register_grads!(B, ops.parents, grads, values);
             }
         }
         let nodes = [x.node(), gamma.node(), beta.node()];
         let (x, gamma, beta) = (x.into_primitive(), gamma.into_primitive(), beta.into_primitive());
         match GroupNormMishBackward.prepare::<C>(nodes).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let out = B::group_norm_mish(x.clone(), gamma.clone(), beta.clone(), groups, epsilon);
+                let out = B::group_norm_mish(x.clone(), gamma.clone(), beta.clone(), None, groups, epsilon);
                 prep.finish((x, gamma, beta, groups, epsilon), out)
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::group_norm_mish(x, gamma, beta, groups, epsilon)),
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::group_norm_mish(x, gamma, beta, None, groups, epsilon))
+            }
+        }
+    }
+
+    fn fused_group_norm_mish_film(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        groups: usize,
+        epsilon: f64,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct GroupNormMishFilmBackward;
+        impl<B: Kernels> Backward<B, 5> for GroupNormMishFilmBackward {
+            type State = ([FloatTensor<B>; 5], usize, f64);
+            fn backward(self, ops: Ops<Self::State, 5>, grads: &mut Gradients, _: &mut Checkpointer) {
+                let grad = grads.consume::<B>(&ops.node);
+                let ([x, gamma, beta, scale, shift], groups, epsilon) = ops.state;
+                let values =
+                    B::group_norm_mish_backward(x, gamma, beta, Some([scale, shift]), grad, groups, epsilon);
+                register_grads!(B, ops.parents, grads, values);
+            }
+        }
+        let nodes = [x.node(), gamma.node(), beta.node(), scale.node(), shift.node()];
+        let p = [x, gamma, beta, scale, shift].map(|t| t.into_primitive());
+        let run =
+            |[x, g, b, s, t]: [FloatTensor<B>; 5]| B::group_norm_mish(x, g, b, Some([s, t]), groups, epsilon);
+        match GroupNormMishFilmBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let out = run(p.clone());
+                prep.finish((p, groups, epsilon), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(run(p)),
         }
     }
 
@@ -316,7 +375,7 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
                 let grad = grads.consume::<B>(&ops.node);
                 let (x, weight, padding) = ops.state;
                 let values = <B as Kernels>::conv1d_backward(x, weight, grad, padding);
-                register3!(B, ops.parents, grads, values);
+                register_grads!(B, ops.parents, grads, values);
             }
         }
         let nodes = [x.node(), weight.node(), bias.node()];
@@ -393,6 +452,25 @@ pub fn group_norm_mish(x: Tensor<3>, gn: &GroupNorm) -> Tensor<3> {
         x.into_dispatch(),
         gamma.val().into_dispatch(),
         beta.val().into_dispatch(),
+        gn.num_groups,
+        gn.epsilon,
+    ))
+}
+
+/// `mish(gn(x)) * scale + shift` for `x` `[B, C, L]`, `scale` and `shift` `[B, C]` (FiLM per
+/// sample and channel), one op.
+pub fn group_norm_mish_film(x: Tensor<3>, gn: &GroupNorm, scale: Tensor<2>, shift: Tensor<2>) -> Tensor<3> {
+    let (Some(gamma), Some(beta)) = (&gn.gamma, &gn.beta) else {
+        let [b, c] = scale.dims();
+        return burn::tensor::activation::mish(gn.forward(x)) * scale.reshape([b, c, 1])
+            + shift.reshape([b, c, 1]);
+    };
+    Tensor::from_dispatch(Dispatch::fused_group_norm_mish_film(
+        x.into_dispatch(),
+        gamma.val().into_dispatch(),
+        beta.val().into_dispatch(),
+        scale.into_dispatch(),
+        shift.into_dispatch(),
         gn.num_groups,
         gn.epsilon,
     ))
@@ -722,27 +800,30 @@ pub mod flex_kernels {
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
+            film: Option<[FloatTensor<Self>; 2]>,
             groups: usize,
             epsilon: f64,
         ) -> FloatTensor<Self> {
             let shape = x.layout().shape().clone();
-            let (bsz, c, l) = dims3(&shape, groups);
+            let (_, c, l) = dims3(&shape, groups);
             let (v, g, b) = (values(&x), values(&gamma), values(&beta));
+            let film = film.as_ref().map(|[s, t]| (values(s), values(t)));
             let cg = c / groups;
             let span = cg * l;
             let mut out = vec![0f32; v.len()];
             out.par_chunks_mut(span).zip(v.par_chunks(span)).enumerate().for_each(|(k, (o, i))| {
                 let c0 = (k % groups) * cg;
+                let bc0 = (k / groups) * c + c0;
                 let (mean, invstd) = moments(i, epsilon);
                 for (ch, (orow, irow)) in o.chunks_exact_mut(l).zip(i.chunks_exact(l)).enumerate() {
                     let s = g[c0 + ch] * invstd;
                     let t = b[c0 + ch] - mean * s;
+                    let (fs, ft) = film.as_ref().map_or((1.0, 0.0), |(fs, ft)| (fs[bc0 + ch], ft[bc0 + ch]));
                     for (o, &x) in orow.iter_mut().zip(irow) {
-                        *o = mish_and_grad(x * s + t).0;
+                        *o = mish_and_grad(x * s + t).0 * fs + ft;
                     }
                 }
             });
-            debug_assert_eq!(out.len(), bsz * c * l);
             tensor(out, shape)
         }
 
@@ -750,34 +831,42 @@ pub mod flex_kernels {
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
+            film: Option<[FloatTensor<Self>; 2]>,
             grad: FloatTensor<Self>,
             groups: usize,
             epsilon: f64,
-        ) -> [FloatTensor<Self>; 3] {
+        ) -> Vec<FloatTensor<Self>> {
             let shape = x.layout().shape().clone();
-            let (_, c, l) = dims3(&shape, groups);
+            let (bsz, c, l) = dims3(&shape, groups);
             let (v, g, b, dy) = (values(&x), values(&gamma), values(&beta), values(&grad));
+            let fv = film.as_ref().map(|[s, _]| values(s));
             let cg = c / groups;
             let span = cg * l;
             let n = span as f32;
             let mut dx = vec![0f32; v.len()];
-            // Per group: its channels' (d gamma, d beta), summed over the batch afterwards.
-            let partial: Vec<(usize, Vec<f32>, Vec<f32>)> = dx
+            // Per group: its channels' (d gamma, d beta, d scale, d shift); the first two
+            // summed over the batch afterwards.
+            let partial: Vec<(usize, [Vec<f32>; 4])> = dx
                 .par_chunks_mut(span)
                 .zip(v.par_chunks(span).zip(dy.par_chunks(span)))
                 .enumerate()
                 .map(|(k, (o, (i, d)))| {
                     let c0 = (k % groups) * cg;
+                    let bc0 = (k / groups) * c + c0;
                     let (mean, invstd) = moments(i, epsilon);
-                    let (mut dg, mut db) = (vec![0f32; cg], vec![0f32; cg]);
+                    let mut sums = [vec![0f32; cg], vec![0f32; cg], vec![0f32; cg], vec![0f32; cg]];
                     let (mut s1, mut s2) = (0f64, 0f64);
-                    // First pass: dz = dy * mish'(z) kept in `o`; the sums.
+                    // First pass: dz = dy * scale * mish'(z) kept in `o`; the sums.
                     for ch in 0..cg {
                         let (gam, bet) = (g[c0 + ch], b[c0 + ch]);
-                        let (mut a, mut bb) = (0f64, 0f64);
+                        let fs = fv.as_ref().map_or(1.0, |fs| fs[bc0 + ch]);
+                        let (mut a, mut bb, mut ds, mut dt) = (0f64, 0f64, 0f64, 0f64);
                         for t in ch * l..(ch + 1) * l {
                             let xhat = (i[t] - mean) * invstd;
-                            let dz = d[t] * mish_and_grad(xhat * gam + bet).1;
+                            let (m, dm) = mish_and_grad(xhat * gam + bet);
+                            ds += (d[t] * m) as f64;
+                            dt += d[t] as f64;
+                            let dz = d[t] * fs * dm;
                             o[t] = dz;
                             a += (dz * xhat) as f64;
                             bb += dz as f64;
@@ -785,8 +874,10 @@ pub mod flex_kernels {
                             s1 += dxhat as f64;
                             s2 += (dxhat * xhat) as f64;
                         }
-                        dg[ch] = a as f32;
-                        db[ch] = bb as f32;
+                        sums[0][ch] = a as f32;
+                        sums[1][ch] = bb as f32;
+                        sums[2][ch] = ds as f32;
+                        sums[3][ch] = dt as f32;
                     }
                     let (m1, m2) = ((s1 / n as f64) as f32, (s2 / n as f64) as f32);
                     for ch in 0..cg {
@@ -796,17 +887,28 @@ pub mod flex_kernels {
                             o[t] = invstd * (o[t] * gam - m1 - xhat * m2);
                         }
                     }
-                    (c0, dg, db)
+                    (k, sums)
                 })
                 .collect();
             let (mut dgamma, mut dbeta) = (vec![0f32; c], vec![0f32; c]);
-            for (c0, dg, db) in partial {
+            let (mut dscale, mut dshift) = (vec![0f32; bsz * c], vec![0f32; bsz * c]);
+            for (k, [dg, db, ds, dt]) in partial {
+                let c0 = (k % groups) * cg;
+                let bc0 = (k / groups) * c + c0;
                 for ch in 0..cg {
                     dgamma[c0 + ch] += dg[ch];
                     dbeta[c0 + ch] += db[ch];
+                    dscale[bc0 + ch] = ds[ch];
+                    dshift[bc0 + ch] = dt[ch];
                 }
             }
-            [tensor(dx, shape), tensor(dgamma, Shape::new([c])), tensor(dbeta, Shape::new([c]))]
+            let mut out =
+                vec![tensor(dx, shape), tensor(dgamma, Shape::new([c])), tensor(dbeta, Shape::new([c]))];
+            if film.is_some() {
+                out.push(tensor(dscale, Shape::new([bsz, c])));
+                out.push(tensor(dshift, Shape::new([bsz, c])));
+            }
+            out
         }
 
         fn conv1d(
@@ -1101,6 +1203,7 @@ mod libtorch_kernels {
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
+            film: Option<[FloatTensor<Self>; 2]>,
             groups: usize,
             epsilon: f64,
         ) -> FloatTensor<Self> {
@@ -1114,17 +1217,22 @@ mod libtorch_kernels {
                 groups as i64,
                 epsilon,
             );
-            wrap(y.mish())
+            let y = y.mish();
+            wrap(match film {
+                Some([scale, shift]) => y * scale.tensor.unsqueeze(2) + shift.tensor.unsqueeze(2),
+                None => y,
+            })
         }
 
         fn group_norm_mish_backward(
             x: FloatTensor<Self>,
             gamma: FloatTensor<Self>,
             beta: FloatTensor<Self>,
+            film: Option<[FloatTensor<Self>; 2]>,
             grad: FloatTensor<Self>,
             groups: usize,
             epsilon: f64,
-        ) -> [FloatTensor<Self>; 3] {
+        ) -> Vec<FloatTensor<Self>> {
             let s = x.tensor.size();
             let (b, c, l) = (s[0], s[1], s[2]);
             let g = groups as i64;
@@ -1133,7 +1241,17 @@ mod libtorch_kernels {
             let xhat = xhat.reshape([b, c, l]);
             let (gam, bet) = (gamma.tensor.reshape([1, c, 1]), beta.tensor.reshape([1, c, 1]));
             let z = &xhat * &gam + bet;
-            let dz = z.mish_backward(&grad.tensor);
+            let mut extra = Vec::new();
+            let dm = match &film {
+                Some([scale, _]) => {
+                    let last = Some([2i64].as_slice());
+                    extra.push(wrap((&grad.tensor * z.mish()).sum_dim_intlist(last, false, None::<Kind>)));
+                    extra.push(wrap(grad.tensor.sum_dim_intlist(last, false, None::<Kind>)));
+                    &grad.tensor * scale.tensor.unsqueeze(2)
+                }
+                None => grad.tensor.shallow_clone(),
+            };
+            let dz = z.mish_backward(&dm);
             let dims = [0i64, 2];
             let dbeta = dz.sum_dim_intlist(Some(dims.as_slice()), false, None::<Kind>);
             let dgamma = (&dz * &xhat).sum_dim_intlist(Some(dims.as_slice()), false, None::<Kind>);
@@ -1142,7 +1260,9 @@ mod libtorch_kernels {
             let m1 = dxhat.mean_dim(Some([2i64].as_slice()), true, None::<Kind>);
             let m2 = (&dxhat * &xg).mean_dim(Some([2i64].as_slice()), true, None::<Kind>);
             let dx = (invstd * (dxhat - m1 - xg * m2)).reshape([b, c, l]);
-            [wrap(dx), wrap(dgamma), wrap(dbeta)]
+            let mut out = vec![wrap(dx), wrap(dgamma), wrap(dbeta)];
+            out.extend(extra);
+            out
         }
 
         fn conv1d(
@@ -1309,6 +1429,59 @@ pub(crate) mod tests {
         }
         let (groups, c) = (5, 20);
         let gn = GroupNormConfig::new(groups, c).init(&ad);
+        {
+            let (groups, c, b) = (4, 8, 3);
+            let gn = GroupNormConfig::new(groups, c).init(&ad);
+            let (scale, shift) = (random([b, c], 20, 1.0, &ad), random([b, c], 21, 1.0, &ad));
+            let with = |g: &Tensor<1>, bt: &Tensor<1>| GroupNorm {
+                gamma: Some(burn::module::Param::from_tensor(g.clone())),
+                beta: Some(burn::module::Param::from_tensor(bt.clone())),
+                ..gn.clone()
+            };
+            // The FiLM inputs' gradients too: differentiate through them in a second pass.
+            for film_grads in [false, true] {
+                let (s0, t0) = (scale.clone().detach(), shift.clone().detach());
+                let (s0, t0) = if film_grads { (s0.require_grad(), t0.require_grad()) } else { (s0, t0) };
+                let x = random([b, c, 7], 22, 2.0, &ad);
+                let w = random([b, c, 7], 23, 1.0, &ad);
+                let (g, bt) = (ones(c, 24).require_grad(), random([c], 25, 0.5, &ad).require_grad());
+                let xs = [x.clone().require_grad(), x.clone().require_grad()];
+                let y1 = group_norm_mish_film(xs[0].clone(), &with(&g, &bt), s0.clone(), t0.clone());
+                let y2 = activation::mish(with(&g, &bt).forward(xs[1].clone()))
+                    * s0.clone().reshape([b, c, 1])
+                    + t0.clone().reshape([b, c, 1]);
+                close("group_norm_mish_film: value", values(y1.clone()), values(y2.clone()), 2e-5);
+                let g1 = (y1 * w.clone()).sum().backward();
+                let g2 = (y2 * w).sum().backward();
+                close(
+                    "group_norm_mish_film: d x",
+                    values(xs[0].grad(&g1).unwrap()),
+                    values(xs[1].grad(&g2).unwrap()),
+                    2e-5,
+                );
+                if film_grads {
+                    // Both graphs reach s0 and t0: the first backward's gradients, then the second's.
+                    close(
+                        "group_norm_mish_film: d scale",
+                        values(s0.grad(&g1).unwrap()),
+                        values(s0.grad(&g2).unwrap()),
+                        2e-5,
+                    );
+                    close(
+                        "group_norm_mish_film: d shift",
+                        values(t0.grad(&g1).unwrap()),
+                        values(t0.grad(&g2).unwrap()),
+                        2e-5,
+                    );
+                }
+                close(
+                    "group_norm_mish_film: d gamma",
+                    values(g.grad(&g1).unwrap()),
+                    values(g.grad(&g2).unwrap()),
+                    2e-5,
+                );
+            }
+        }
         agree(
             "group_norm_mish",
             &ad,

@@ -19,7 +19,9 @@
 //! user can load them into PFP's `FMPolicy` (`strict=False`: BatchNorm's
 //! `num_batches_tracked` is not written); [`load_checkpoint`] reads them back.
 
-use super::fused::{batch_norm_rows, batch_norm_rows_max, conv1d, group_norm_mish, mish};
+use super::fused::{
+    batch_norm_rows, batch_norm_rows_max, conv1d, group_norm_mish, group_norm_mish_film, mish,
+};
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, ConvTranspose1d};
 use burn::nn::{BatchNorm, BatchNormConfig, GroupNorm, GroupNormConfig, Linear, PaddingConfig1d};
@@ -307,6 +309,10 @@ impl ConvBlock {
     fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         group_norm_mish(conv1d(&self.block0, x), &self.block1)
     }
+    /// [`ConvBlock::forward`], then `* scale + shift` per sample and channel (`[B, C]`).
+    fn forward_film(&self, x: Tensor<3>, scale: Tensor<2>, shift: Tensor<2>) -> Tensor<3> {
+        group_norm_mish_film(conv1d(&self.block0, x), &self.block1, scale, shift)
+    }
 }
 
 /// `ConditionalResidualBlock1D` with `cond_predict_scale`: FiLM scale and bias from the
@@ -342,14 +348,18 @@ impl ResBlock {
         }
     }
 
-    /// `x` `[B, C_in, L]`, `cond` `[B, cond_dim]` (already through nothing: the Mish is here).
-    fn forward(&self, x: Tensor<3>, cond: &Tensor<2>) -> Tensor<3> {
-        let out = self.blocks[0].forward(x.clone());
-        let [b, _] = cond.dims();
-        let embed = self.cond_encoder.forward(mish(cond.clone())).reshape([b, 2, self.out_channels, 1]);
-        let scale: Tensor<3> = embed.clone().narrow(1, 0, 1).squeeze_dim(1);
-        let bias: Tensor<3> = embed.narrow(1, 1, 1).squeeze_dim(1);
-        let out = self.blocks[1].forward(out * scale + bias);
+    /// `x` `[B, C_in, L]`, `cond_mish` the global condition through its Mish `[B, cond_dim]`
+    /// (diffusion_policy's `cond_encoder` is `Mish, Linear` in every block, of the same
+    /// condition: [`Unet::forward`] takes the Mish once). FiLM's scale and bias are applied
+    /// inside the first conv block's fused GroupNorm + Mish.
+    fn forward(&self, x: Tensor<3>, cond_mish: &Tensor<2>) -> Tensor<3> {
+        let [b, _] = cond_mish.dims();
+        let c = self.out_channels;
+        let embed = self.cond_encoder.forward(cond_mish.clone()).reshape([b, 2, c]);
+        let scale: Tensor<2> = embed.clone().narrow(1, 0, 1).reshape([b, c]);
+        let bias: Tensor<2> = embed.narrow(1, 1, 1).reshape([b, c]);
+        let out = self.blocks[0].forward_film(x.clone(), scale, bias);
+        let out = self.blocks[1].forward(out);
         let res = match &self.residual_conv {
             Some(c) => conv1d(c, x),
             None => x,
@@ -402,10 +412,10 @@ impl Unet {
     /// time (`[B, down_dims[0]]`).
     fn forward(&self, x: Tensor<3>, temb: Tensor<2>, cond: Option<Tensor<2>>) -> (Tensor<3>, Tensor<2>) {
         let t = self.time_fc2.forward(mish(self.time_fc1.forward(temb)));
-        let global = match cond {
+        let global = mish(match cond {
             Some(c) => Tensor::cat(vec![t, c], 1),
             None => t,
-        };
+        });
         let mut x = x;
         let mut h = Vec::new();
         for stage in &self.down_modules {

@@ -41,6 +41,9 @@ pub struct EvalConfig {
     pub cloud: CloudConfig,
     /// Keep every decision's observation and the first control action taken on it.
     pub record: bool,
+    /// When > 0, episodes end after at most this many control steps (or the task's own limit
+    /// when that is lower): a cap for test-sized runs. 0: the task's limit.
+    pub max_steps: usize,
 }
 
 impl Default for EvalConfig {
@@ -51,6 +54,7 @@ impl Default for EvalConfig {
             pose_steps: 1,
             cloud: CloudConfig::default(),
             record: false,
+            max_steps: 0,
         }
     }
 }
@@ -112,7 +116,10 @@ pub fn evaluate(
     let cloud = policy.needs_cloud().then_some(&cfg.cloud);
     let (obs_h, act_h, pose_steps) =
         (cfg.obs_horizon.max(1), cfg.action_horizon.max(1), cfg.pose_steps.max(1));
-    let max = task.max_steps();
+    let max = match cfg.max_steps {
+        0 => task.max_steps(),
+        cap => cap.min(task.max_steps()),
+    };
     let mut slots: Vec<Slot> = episodes
         .par_iter()
         .map(|&(index, seed)| {

@@ -65,6 +65,7 @@ const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "student_scale", kind: count(1, 16), scope: STUDENTS, smoke: I(1), default: I(1), doc: "panda: students' U-Net is this many times wider (the paper's larger student at K = 16)" },
     SettingDef { name: "eval_episodes", kind: count(1, 100_000), scope: EVAL, smoke: I(2), default: I(100), doc: "panda: evaluation episodes per model and task (paper: 100)" },
     SettingDef { name: "eval_seed", kind: Kind::Count { min: 0 }, scope: EVAL, smoke: I(0), default: I(0), doc: "panda: evaluation seed stream (episode i is eval_seed(seed, i))" },
+    SettingDef { name: "eval_max_steps", kind: Kind::Count { min: 0 }, scope: EVAL, smoke: I(0), default: I(0), doc: "panda: when > 0, evaluation episodes end after at most this many control steps (a cap for test-sized runs; 0: the task's limit)" },
     SettingDef { name: "action_horizon", kind: count(1, 256), scope: EVAL, smoke: I(1), default: I(1), doc: "panda: poses executed per query (PFP: 1, replanning every pose)" },
 ];
 

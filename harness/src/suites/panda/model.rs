@@ -306,6 +306,7 @@ pub fn eval_config(s: &Settings) -> EvalConfig {
         pose_steps: s.count("stride"),
         cloud: super::cloud_config(s),
         record: false,
+        max_steps: s.count("eval_max_steps"),
     }
 }
 
@@ -761,6 +762,7 @@ mod tests {
             pose_steps: 3,
             cloud: CloudConfig { points: 64, resolution: 24, ..Default::default() },
             record: true,
+            max_steps: 0,
         };
         let eps: Vec<(u64, u64)> = (0..3).map(|i| (i, suite::eval_seed(5, i))).collect();
         let mut p = Learned::new(&net, sampler, Vec::new(), dev.clone(), "t".into());
