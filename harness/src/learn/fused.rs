@@ -26,6 +26,7 @@
 //! statistics by `momentum` (biased variance, as burn's own `BatchNorm` does); otherwise it
 //! uses the running ones.
 
+use burn::backend::Dispatch;
 use burn::backend::autodiff::{
     Autodiff,
     checkpoint::{base::Checkpointer, strategy::CheckpointStrategy},
@@ -33,7 +34,6 @@ use burn::backend::autodiff::{
     ops::{Backward, Ops, OpsKind},
 };
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Dispatch, backend_extension};
 use burn::nn::conv::Conv1d;
 use burn::nn::{BatchNorm, GroupNorm, PaddingConfig1d};
 use burn::tensor::Tensor;
@@ -114,44 +114,54 @@ pub trait Kernels: burn::backend::Backend {
     ) -> [FloatTensor<Self>; 3];
 }
 
-/// The fused ops as burn sees them: routed by the tensors' backend (flex, libtorch, and
-/// autodiff over either).
-#[allow(deprecated)] // the LibTorch selector names burn-tch, deprecated in 0.22
-#[backend_extension(Flex, LibTorch: cfg(feature = "libtorch"), Autodiff)]
-pub trait FusedOps: burn::backend::Backend {
-    fn fused_mish(x: FloatTensor<Self>) -> FloatTensor<Self>;
-    fn fused_batch_norm_rows(
-        x: FloatTensor<Self>,
-        stats: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        beta: FloatTensor<Self>,
-        epsilon: f64,
-        pool: usize,
-        relu: bool,
-    ) -> FloatTensor<Self>;
-    fn fused_row_stats(x: FloatTensor<Self>) -> FloatTensor<Self>;
-    fn fused_group_norm_mish(
-        x: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        beta: FloatTensor<Self>,
-        groups: usize,
-        epsilon: f64,
-    ) -> FloatTensor<Self>;
-    fn fused_group_norm_mish_film(
-        x: FloatTensor<Self>,
-        gamma: FloatTensor<Self>,
-        beta: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
-        groups: usize,
-        epsilon: f64,
-    ) -> FloatTensor<Self>;
-    fn fused_conv1d(
-        x: FloatTensor<Self>,
-        weight: FloatTensor<Self>,
-        bias: FloatTensor<Self>,
-        padding: usize,
-    ) -> FloatTensor<Self>;
+pub use self::extension::FusedOps;
+
+/// The extension in a module of its own: the code `backend_extension` generates names
+/// burn-tch's `LibTorch` (deprecated in 0.22; chosen by measurement, ARCHITECTURE.md), and an
+/// `allow` reaches generated items only through their module.
+#[allow(deprecated)]
+mod extension {
+    use burn::backend::backend_extension;
+    use burn::backend::tensor::FloatTensor;
+
+    /// The fused ops as burn sees them: routed by the tensors' backend (flex, libtorch, and
+    /// autodiff over either).
+    #[backend_extension(Flex, LibTorch: cfg(feature = "libtorch"), Autodiff)]
+    pub trait FusedOps: burn::backend::Backend {
+        fn fused_mish(x: FloatTensor<Self>) -> FloatTensor<Self>;
+        fn fused_batch_norm_rows(
+            x: FloatTensor<Self>,
+            stats: FloatTensor<Self>,
+            gamma: FloatTensor<Self>,
+            beta: FloatTensor<Self>,
+            epsilon: f64,
+            pool: usize,
+            relu: bool,
+        ) -> FloatTensor<Self>;
+        fn fused_row_stats(x: FloatTensor<Self>) -> FloatTensor<Self>;
+        fn fused_group_norm_mish(
+            x: FloatTensor<Self>,
+            gamma: FloatTensor<Self>,
+            beta: FloatTensor<Self>,
+            groups: usize,
+            epsilon: f64,
+        ) -> FloatTensor<Self>;
+        fn fused_group_norm_mish_film(
+            x: FloatTensor<Self>,
+            gamma: FloatTensor<Self>,
+            beta: FloatTensor<Self>,
+            scale: FloatTensor<Self>,
+            shift: FloatTensor<Self>,
+            groups: usize,
+            epsilon: f64,
+        ) -> FloatTensor<Self>;
+        fn fused_conv1d(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            bias: FloatTensor<Self>,
+            padding: usize,
+        ) -> FloatTensor<Self>;
+    }
 }
 
 /// An execution backend's [`FusedOps`]: its [`Kernels`].
