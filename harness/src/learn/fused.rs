@@ -1335,6 +1335,32 @@ pub(crate) mod tests {
         assert!(got.iter().all(|v| v.is_finite()), "{name}: not finite");
     }
 
+    /// `bn` with these parameters (the tensors whose gradients a test reads).
+    fn with_affine(bn: &BatchNorm, g: &Tensor<1>, b: &Tensor<1>) -> BatchNorm {
+        BatchNorm {
+            gamma: burn::module::Param::from_tensor(g.clone()),
+            beta: burn::module::Param::from_tensor(b.clone()),
+            ..bn.clone()
+        }
+    }
+
+    /// `gn` with these parameters.
+    fn gn_with(gn: &GroupNorm, g: &Tensor<1>, b: &Tensor<1>) -> GroupNorm {
+        GroupNorm {
+            gamma: Some(burn::module::Param::from_tensor(g.clone())),
+            beta: Some(burn::module::Param::from_tensor(b.clone())),
+            ..gn.clone()
+        }
+    }
+
+    /// BatchNorm in training over the rows of `[P, C]`, in burn's primitive ops.
+    fn composed_batch_norm(x: Tensor<2>, g: &Tensor<1>, b: &Tensor<1>) -> Tensor<2> {
+        let c = x.dims()[1];
+        let mean = x.clone().mean_dim(0);
+        let var = (x.clone() - mean.clone()).powi_scalar(2).mean_dim(0);
+        (x - mean) / (var + 1e-5).sqrt() * g.clone().reshape([1, c]) + b.clone().reshape([1, c])
+    }
+
     /// Values and gradients (of `sum(f(x) * w)`, for the input and both parameters) of a
     /// fused op against the composed one, on `device` (an autodiff device).
     fn agree<const D: usize>(
@@ -1393,18 +1419,11 @@ pub(crate) mod tests {
                 random([p, c], 4, 3.0, &ad).add_scalar(0.7),
                 [ones(c, 5), random([c], 6, 0.5, &ad)],
                 |x, [g, b]| {
-                    let bn = BatchNorm {
-                        gamma: burn::module::Param::from_tensor(g.clone()),
-                        beta: burn::module::Param::from_tensor(b.clone()),
-                        ..bn.clone()
-                    };
+                    let bn = with_affine(&bn, g, b);
                     batch_norm_rows(x, &bn, relu)
                 },
                 |x, [g, b]| {
-                    let mean = x.clone().mean_dim(0);
-                    let var = (x.clone() - mean.clone()).powi_scalar(2).mean_dim(0);
-                    let y = (x - mean) / (var + 1e-5).sqrt() * g.clone().reshape([1, c])
-                        + b.clone().reshape([1, c]);
+                    let y = composed_batch_norm(x, g, b);
                     if relu { activation::relu(y) } else { y }
                 },
                 2e-5,
@@ -1420,18 +1439,11 @@ pub(crate) mod tests {
                 // Some negative gammas: the maximum of the output is then at the input's minimum.
                 [random([c], 16, 1.5, &ad), random([c], 17, 0.5, &ad)],
                 |x, [g, b]| {
-                    let bn = BatchNorm {
-                        gamma: burn::module::Param::from_tensor(g.clone()),
-                        beta: burn::module::Param::from_tensor(b.clone()),
-                        ..bn.clone()
-                    };
+                    let bn = with_affine(&bn, g, b);
                     batch_norm_rows_max(x, &bn, n)
                 },
                 |x, [g, b]| {
-                    let mean = x.clone().mean_dim(0);
-                    let var = (x.clone() - mean.clone()).powi_scalar(2).mean_dim(0);
-                    let y = (x - mean) / (var + 1e-5).sqrt() * g.clone().reshape([1, c])
-                        + b.clone().reshape([1, c]);
+                    let y = composed_batch_norm(x, g, b);
                     y.reshape([m, n, c]).max_dim(1).reshape([m, c])
                 },
                 2e-5,
@@ -1443,11 +1455,7 @@ pub(crate) mod tests {
             let (groups, c, b) = (4, 8, 3);
             let gn = GroupNormConfig::new(groups, c).init(&ad);
             let (scale, shift) = (random([b, c], 20, 1.0, &ad), random([b, c], 21, 1.0, &ad));
-            let with = |g: &Tensor<1>, bt: &Tensor<1>| GroupNorm {
-                gamma: Some(burn::module::Param::from_tensor(g.clone())),
-                beta: Some(burn::module::Param::from_tensor(bt.clone())),
-                ..gn.clone()
-            };
+            let with = |g: &Tensor<1>, bt: &Tensor<1>| gn_with(&gn, g, bt);
             // The FiLM inputs' gradients too: differentiate through them in a second pass.
             for film_grads in [false, true] {
                 let (s0, t0) = (scale.clone().detach(), shift.clone().detach());
@@ -1498,19 +1506,11 @@ pub(crate) mod tests {
             random([3, c, 9], 7, 2.0, &ad).add_scalar(0.3),
             [ones(c, 8), random([c], 9, 0.5, &ad)],
             |x, [g, b]| {
-                let gn = GroupNorm {
-                    gamma: Some(burn::module::Param::from_tensor(g.clone())),
-                    beta: Some(burn::module::Param::from_tensor(b.clone())),
-                    ..gn.clone()
-                };
+                let gn = gn_with(&gn, g, b);
                 group_norm_mish(x, &gn)
             },
             |x, [g, b]| {
-                let gn = GroupNorm {
-                    gamma: Some(burn::module::Param::from_tensor(g.clone())),
-                    beta: Some(burn::module::Param::from_tensor(b.clone())),
-                    ..gn.clone()
-                };
+                let gn = gn_with(&gn, g, b);
                 activation::mish(gn.forward(x))
             },
             2e-5,
