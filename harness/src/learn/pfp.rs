@@ -626,6 +626,34 @@ pub(crate) mod tests {
         }
     }
 
+    /// The multiply-add count of a small net, layer by layer by hand: PointNet 3-2-3-5 over 4
+    /// points with head 6, 7 (4 (6 + 6 + 15) + 30 + 42 = 180), and a 2-stage U-Net [4, 8]
+    /// over 8 poses of width 2, kernel 3, time embedding 4, condition 4 + 17 = 21: the time
+    /// MLP 128; down 0 at length 8 (res 2->4: 576 + 168 + 64, res 4->4: 768 + 168, the
+    /// stride-2 conv 192); down 1 at 4 (res 4->8: 1152 + 336 + 128, res 8->8: 1536 + 336);
+    /// the middle, two res 8->8 at 4 (3744); up 0 at 4 (res 16->4: 960 + 168 + 256, res
+    /// 4->4: 384 + 168, the transposed conv 256); the final conv block and 1x1 at 8 (384 + 64).
+    #[test]
+    fn forward_macs_count_every_layer() {
+        let cfg = PfpConfig {
+            points: 4,
+            obs_steps: 1,
+            pointnet: [2, 3, 5],
+            head: [6, 7],
+            horizon: 8,
+            action_dim: 2,
+            down_dims: vec![4, 8],
+            kernel: 3,
+            groups: 1,
+            time_dim: 4,
+            ..PfpConfig::paper(4)
+        };
+        assert_eq!(cfg.forward_macs(), (180, 11936));
+        // PFP's own size: the encoder is 2 x 4096 points' PointNet, almost all of it.
+        let (e, _) = PfpConfig::paper(4096).forward_macs();
+        assert_eq!(e, 2 * (4096 * (3 * 64 + 64 * 128 + 128 * 1024) + 1024 * 512 + 512 * 256));
+    }
+
     #[test]
     fn checkpoints_carry_pfp_names_and_load_back() {
         let dev = Device::flex();
