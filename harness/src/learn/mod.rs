@@ -104,11 +104,36 @@ impl Default for Compute {
     }
 }
 
+/// Keeps the memory a training step frees in the process for the next step to reuse.
+///
+/// glibc's `malloc` serves every buffer above its mmap threshold with a fresh `mmap` and
+/// returns it with `munmap` when freed, and gives the kernel back whatever lies free at the top
+/// of its heap above its trim threshold; a training step allocates and frees its activations
+/// and gradients (up to 8 MiB each at the cpu profile) hundreds of times, so each came back as
+/// fresh pages that the kernel faulted in and zeroed (the threads contending for the process's
+/// memory map), about a hundred thousand faults in 40 steps. Raising the mmap threshold to its
+/// largest (32 MiB on 64-bit) and the trim threshold out of reach keeps them in the heap
+/// (measured: docs/decisions/0004-fused-ops.md). Larger buffers (the paper profile's) still go
+/// through `mmap`. Once per process; a no-op off glibc.
+pub fn keep_freed_memory() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        // SAFETY: mallopt only sets allocator parameters; it is called before any worker thread
+        // of this module runs, and glibc serialises it against allocation anyway.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        }
+    });
+}
+
 impl Compute {
     /// The device of `backend`. `threads` is how many threads one cell's network may use:
     /// libtorch's intra-op pool is sized to it (flex runs on the engine's pool already).
     /// Fails with the reason when this binary lacks the backend or CUDA is absent.
     pub fn new(backend: Backend, threads: usize) -> Result<Self, String> {
+        keep_freed_memory();
         if !backend.built() {
             return Err(format!(
                 "this binary was built without the {} backend; run it through ./flowdistill, \
