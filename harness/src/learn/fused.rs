@@ -112,6 +112,21 @@ pub trait Kernels: burn::backend::Backend {
         grad: FloatTensor<Self>,
         padding: usize,
     ) -> [FloatTensor<Self>; 3];
+    /// `x` `[P, Ci]`, `weight` `[Co, Ci]`, `bias` `[Co]`: `x weight^T + bias` (`[P, Co]`), a
+    /// kernel-1 convolution over rows of points (PointNet's shared layers).
+    fn linear_rows(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+    /// Gradients of [`Kernels::linear_rows`]: for `x` only when `need_x` (PointNet's first
+    /// layer takes the clouds, which need none), then for `weight` and `bias`.
+    fn linear_rows_backward(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        need_x: bool,
+    ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
 pub use self::extension::FusedOps;
@@ -160,6 +175,11 @@ mod extension {
             weight: FloatTensor<Self>,
             bias: FloatTensor<Self>,
             padding: usize,
+        ) -> FloatTensor<Self>;
+        fn fused_linear_rows(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            bias: FloatTensor<Self>,
         ) -> FloatTensor<Self>;
     }
 }
@@ -212,6 +232,13 @@ macro_rules! direct {
                 padding: usize,
             ) -> FloatTensor<Self> {
                 <$b as Kernels>::conv1d(x, weight, bias, padding)
+            }
+            fn fused_linear_rows(
+                x: FloatTensor<Self>,
+                weight: FloatTensor<Self>,
+                bias: FloatTensor<Self>,
+            ) -> FloatTensor<Self> {
+                <$b as Kernels>::linear_rows(x, weight, bias)
             }
         }
     };
@@ -398,6 +425,42 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
             OpsKind::UnTracked(prep) => prep.finish(<B as Kernels>::conv1d(x, weight, bias, padding)),
         }
     }
+
+    fn fused_linear_rows(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct LinearRowsBackward;
+        impl<B: Kernels> Backward<B, 3> for LinearRowsBackward {
+            type State = (FloatTensor<B>, FloatTensor<B>);
+            fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+                let grad = grads.consume::<B>(&ops.node);
+                let (x, weight) = ops.state;
+                let [px, pw, pb] = ops.parents;
+                let (dx, dw, db) = <B as Kernels>::linear_rows_backward(x, weight, grad, px.is_some());
+                if let (Some(node), Some(dx)) = (px, dx) {
+                    grads.register::<B>(node.id, dx);
+                }
+                if let Some(node) = pw {
+                    grads.register::<B>(node.id, dw);
+                }
+                if let Some(node) = pb {
+                    grads.register::<B>(node.id, db);
+                }
+            }
+        }
+        let nodes = [x.node(), weight.node(), bias.node()];
+        let (x, weight, bias) = (x.into_primitive(), weight.into_primitive(), bias.into_primitive());
+        match LinearRowsBackward.prepare::<C>(nodes).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let out = <B as Kernels>::linear_rows(x.clone(), weight.clone(), bias);
+                prep.finish((x, weight), out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(<B as Kernels>::linear_rows(x, weight, bias)),
+        }
+    }
 }
 
 /// Mish, `x tanh(softplus(x))`, as one op.
@@ -508,10 +571,28 @@ pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
     }
 }
 
+/// `x` `[P, Ci]` through a kernel-1 `conv` as rows of points: `x W^T + b` (`[P, Co]`), one
+/// op (one matrix product each way, the bias inside; PointNet's shared layers), or burn's
+/// composed ops for a convolution without bias.
+pub fn linear_rows(conv: &Conv1d, x: Tensor<2>) -> Tensor<2> {
+    let w = conv.weight.val();
+    let [o, i, k] = w.dims();
+    assert_eq!(k, 1, "linear_rows takes a kernel-1 convolution");
+    let w = w.reshape([o, i]);
+    match &conv.bias {
+        Some(b) => Tensor::from_dispatch(Dispatch::fused_linear_rows(
+            x.into_dispatch(),
+            w.into_dispatch(),
+            b.val().into_dispatch(),
+        )),
+        None => x.matmul(w.transpose()),
+    }
+}
+
 /// Mish and its derivative at `x`, from one exponential: with `e = exp x` and
 /// `n = e (e + 2)`, `tanh(softplus x) = n / (n + 2)`, and its derivative is
 /// `(1 - tanh^2) sigmoid(x)`. Above 20, `tanh(softplus x)` is 1 in f32.
-#[inline]
+#[inline(always)]
 fn mish_and_grad(x: f32) -> (f32, f32) {
     if x > 20.0 {
         return (x, 1.0);
@@ -524,10 +605,51 @@ fn mish_and_grad(x: f32) -> (f32, f32) {
 }
 
 /// The flex kernels: loops over contiguous `f32` buffers.
+/// Forces the baseline (SSE2) versions of flex's kernels where [`wide!`] made two (tests
+/// compare the two bit for bit).
+pub(crate) static BASELINE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Whether this CPU runs the AVX2 + FMA versions of flex's kernels.
+#[inline]
+pub(crate) fn wide_cpu() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+            && !BASELINE_ONLY.load(std::sync::atomic::Ordering::Relaxed)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// A function compiled twice: for the x86-64 baseline (SSE2, what the binary is built for, so
+/// that it runs on every machine) and with AVX2 and FMA enabled, chosen at run time by the
+/// CPU. The closures in its body (the per-chunk loops rayon runs) inherit the features, so
+/// their loops vectorise 8 lanes wide instead of 4. Rust never contracts `a * b + c` into an
+/// FMA nor reorders a floating-point sum, so both versions compute the same bits
+/// (`wide_kernels_match_baseline_bit_for_bit`).
+macro_rules! wide {
+    ($(#[$meta:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        $(#[$meta])*
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx2,fma")]
+                fn wide($($arg: $ty),*) -> $ret $body
+                if $crate::learn::fused::wide_cpu() {
+                    // SAFETY: the CPU has AVX2 and FMA, checked at run time just above.
+                    return unsafe { wide($($arg),*) };
+                }
+            }
+            fn base($($arg: $ty),*) -> $ret $body
+            base($($arg),*)
+        }
+    };
+}
+
 pub mod flex_kernels {
     use super::{Kernels, NormRows, mish_and_grad};
     use burn::backend::flex::{Flex, FlexTensor};
-    use burn::backend::tensor::FloatTensor;
     use burn::tensor::{DType, Shape, TensorData};
     use rayon::prelude::*;
     use std::borrow::Cow;
@@ -549,25 +671,33 @@ pub mod flex_kernels {
 
     fn dims2(t: &FlexTensor) -> (usize, usize) {
         let s = t.layout().shape();
-        assert_eq!(s.num_dims(), 2, "batch_norm_rows takes [P, C]");
+        assert_eq!(s.num_dims(), 2, "rows ops take [P, C]");
         (s[0], s[1])
     }
 
-    /// Per-channel sums of `x` and `x^2` over the rows, in f64.
-    fn row_sums(x: &[f32], c: usize) -> (Vec<f64>, Vec<f64>) {
+    wide! {
+    /// Per-channel sums of `x` and, when `squares`, of `x^2` over the rows, in f64.
+    fn row_sums(x: &[f32], c: usize, squares: bool) -> (Vec<f64>, Vec<f64>) {
         x.par_chunks(ROWS * c)
             .map(|chunk| {
                 let (mut s1, mut s2) = (vec![0f64; c], vec![0f64; c]);
                 for row in chunk.chunks_exact(c) {
-                    for ((a, b), &v) in s1.iter_mut().zip(s2.iter_mut()).zip(row) {
-                        let v = v as f64;
-                        *a += v;
-                        *b += v * v;
+                    if squares {
+                        for ((a, b), &v) in s1.iter_mut().zip(s2.iter_mut()).zip(row) {
+                            let v = v as f64;
+                            *a += v;
+                            *b += v * v;
+                        }
+                    } else {
+                        for (a, &v) in s1.iter_mut().zip(row) {
+                            *a += v as f64;
+                        }
                     }
                 }
                 (s1, s2)
             })
             .reduce(|| (vec![0f64; c], vec![0f64; c]), add_pair)
+    }
     }
 
     fn add_pair(mut a: (Vec<f64>, Vec<f64>), b: (Vec<f64>, Vec<f64>)) -> (Vec<f64>, Vec<f64>) {
@@ -578,7 +708,7 @@ pub mod flex_kernels {
 
     /// Means and biased variances per channel.
     fn row_moments(x: &[f32], p: usize, c: usize) -> (Vec<f64>, Vec<f64>) {
-        let (s1, s2) = row_sums(x, c);
+        let (s1, s2) = row_sums(x, c, true);
         let n = p.max(1) as f64;
         let mean: Vec<f64> = s1.iter().map(|s| s / n).collect();
         let var = s2.iter().zip(&mean).map(|(s, m)| (s / n - m * m).max(0.0)).collect();
@@ -605,6 +735,7 @@ pub mod flex_kernels {
         }
 
         /// Per channel, the maximum of `z` over the rows of `group` into `out`.
+        #[inline(always)]
         fn max_over(&self, group: &[f32], out: &mut [f32]) {
             out.fill(f32::NEG_INFINITY);
             for row in group.chunks_exact(out.len()) {
@@ -617,365 +748,424 @@ pub mod flex_kernels {
     }
 
     impl Kernels for Flex {
-        fn mish(x: FloatTensor<Self>) -> FloatTensor<Self> {
-            let shape = x.layout().shape().clone();
-            let v = values(&x);
-            let mut out = vec![0f32; v.len()];
-            out.par_chunks_mut(1 << 14)
-                .zip(v.par_chunks(1 << 14))
-                .for_each(|(o, i)| o.iter_mut().zip(i).for_each(|(o, &x)| *o = mish_and_grad(x).0));
-            tensor(out, shape)
-        }
-
-        fn mish_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-            let shape = x.layout().shape().clone();
-            let (v, g) = (values(&x), values(&grad));
-            let mut out = vec![0f32; v.len()];
-            out.par_chunks_mut(1 << 14).zip(v.par_chunks(1 << 14).zip(g.par_chunks(1 << 14))).for_each(
-                |(o, (i, g))| {
-                    for ((o, &x), &g) in o.iter_mut().zip(i).zip(g) {
-                        *o = g * mish_and_grad(x).1;
-                    }
-                },
-            );
-            tensor(out, shape)
-        }
-
-        fn batch_norm_rows(
-            x: FloatTensor<Self>,
-            stats: FloatTensor<Self>,
-            gamma: FloatTensor<Self>,
-            beta: FloatTensor<Self>,
-            mode: NormRows,
-        ) -> FloatTensor<Self> {
-            let (p, c) = dims2(&x);
-            let (v, g, b, st) = (values(&x), values(&gamma), values(&beta), values(&stats));
-            let a = Affine::of(&st, &g, &b, c, mode.epsilon);
-            let relu = mode.relu;
-            if mode.pool > 0 {
-                let pool = mode.pool;
-                assert_eq!(p % pool, 0, "{p} rows in groups of {pool}");
-                let mut out = vec![0f32; (p / pool) * c];
-                out.par_chunks_mut(c).zip(v.par_chunks(pool * c)).for_each(|(o, group)| {
-                    a.max_over(group, o);
-                    if relu {
-                        o.iter_mut().for_each(|y| *y = y.max(0.0));
-                    }
-                });
-                return tensor(out, Shape::new([p / pool, c]));
+        wide! {
+            fn mish(x: FlexTensor) -> FlexTensor {
+                let shape = x.layout().shape().clone();
+                let v = values(&x);
+                let mut out = vec![0f32; v.len()];
+                out.par_chunks_mut(1 << 14)
+                    .zip(v.par_chunks(1 << 14))
+                    .for_each(|(o, i)| o.iter_mut().zip(i).for_each(|(o, &x)| *o = mish_and_grad(x).0));
+                tensor(out, shape)
             }
-            let mut out = vec![0f32; v.len()];
-            out.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c)).for_each(|(o, i)| {
-                for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
-                    for (((o, &x), &s), &t) in orow.iter_mut().zip(irow).zip(&a.scale).zip(&a.shift) {
-                        let y = x * s + t;
-                        *o = if relu && y < 0.0 { 0.0 } else { y };
-                    }
-                }
-            });
-            tensor(out, Shape::new([p, c]))
         }
 
-        fn batch_norm_rows_backward(
-            x: FloatTensor<Self>,
-            stats: FloatTensor<Self>,
-            gamma: FloatTensor<Self>,
-            beta: FloatTensor<Self>,
-            grad: FloatTensor<Self>,
-            mode: NormRows,
-        ) -> [FloatTensor<Self>; 3] {
-            let (p, c) = dims2(&x);
-            let (v, g, b, st, dy) =
-                (values(&x), values(&gamma), values(&beta), values(&stats), values(&grad));
-            let a = Affine::of(&st, &g, &b, c, mode.epsilon);
-            let relu = mode.relu;
-            let n = p.max(1) as f64;
-            let to32 = |s: Vec<f64>| s.into_iter().map(|v| v as f32).collect::<Vec<f32>>();
-            let mut dx = vec![0f32; v.len()];
-            if mode.pool > 0 {
-                // The gradient reaches each group's maximum only (the first, on a tie), then
-                // flows back through the normalisation: dense in dx through the statistics.
-                let pool = mode.pool;
-                let picks: Vec<(Vec<usize>, Vec<f32>)> = v
-                    .par_chunks(pool * c)
-                    .zip(dy.par_chunks(c))
-                    .map(|(group, d)| {
-                        let (mut best, mut at) = (vec![f32::NEG_INFINITY; c], vec![0usize; c]);
-                        for (r, row) in group.chunks_exact(c).enumerate() {
-                            for j in 0..c {
-                                let y = row[j] * a.scale[j] + a.shift[j];
-                                if y > best[j] {
-                                    best[j] = y;
-                                    at[j] = r;
-                                }
-                            }
-                        }
-                        let dz = (0..c).map(|j| if !relu || best[j] > 0.0 { d[j] } else { 0.0 }).collect();
-                        (at, dz)
-                    })
-                    .collect();
-                let (mut sdz, mut sdzx) = (vec![0f64; c], vec![0f64; c]);
-                for (m, (at, dz)) in picks.iter().enumerate() {
-                    for j in 0..c {
-                        let xv = v[(m * pool + at[j]) * c + j];
-                        sdz[j] += dz[j] as f64;
-                        sdzx[j] += (dz[j] * (xv * a.is[j] + a.k0[j])) as f64;
-                    }
-                }
-                let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
-                let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
-                dx.par_chunks_mut(pool * c).zip(v.par_chunks(pool * c).zip(&picks)).for_each(
-                    |(o, (i, (at, dz)))| {
-                        for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
-                            for j in 0..c {
-                                let xh = irow[j] * a.is[j] + a.k0[j];
-                                orow[j] = -a.scale[j] * (mdz[j] + xh * mdzx[j]);
-                            }
-                        }
-                        for j in 0..c {
-                            o[at[j] * c + j] += a.scale[j] * dz[j];
+        wide! {
+            fn mish_backward(x: FlexTensor, grad: FlexTensor) -> FlexTensor {
+                let shape = x.layout().shape().clone();
+                let (v, g) = (values(&x), values(&grad));
+                let mut out = vec![0f32; v.len()];
+                out.par_chunks_mut(1 << 14).zip(v.par_chunks(1 << 14).zip(g.par_chunks(1 << 14))).for_each(
+                    |(o, (i, g))| {
+                        for ((o, &x), &g) in o.iter_mut().zip(i).zip(g) {
+                            *o = g * mish_and_grad(x).1;
                         }
                     },
                 );
-                return [
+                tensor(out, shape)
+            }
+        }
+
+        wide! {
+            fn batch_norm_rows(
+                x: FlexTensor,
+                stats: FlexTensor,
+                gamma: FlexTensor,
+                beta: FlexTensor,
+                mode: NormRows,
+            ) -> FlexTensor {
+                let (p, c) = dims2(&x);
+                let (v, g, b, st) = (values(&x), values(&gamma), values(&beta), values(&stats));
+                let a = Affine::of(&st, &g, &b, c, mode.epsilon);
+                let relu = mode.relu;
+                if mode.pool > 0 {
+                    let pool = mode.pool;
+                    assert_eq!(p % pool, 0, "{p} rows in groups of {pool}");
+                    let mut out = vec![0f32; (p / pool) * c];
+                    out.par_chunks_mut(c).zip(v.par_chunks(pool * c)).for_each(|(o, group)| {
+                        a.max_over(group, o);
+                        if relu {
+                            o.iter_mut().for_each(|y| *y = y.max(0.0));
+                        }
+                    });
+                    return tensor(out, Shape::new([p / pool, c]));
+                }
+                let mut out = vec![0f32; v.len()];
+                out.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c)).for_each(|(o, i)| {
+                    for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
+                        for (((o, &x), &s), &t) in orow.iter_mut().zip(irow).zip(&a.scale).zip(&a.shift) {
+                            let y = x * s + t;
+                            *o = if relu && y < 0.0 { 0.0 } else { y };
+                        }
+                    }
+                });
+                tensor(out, Shape::new([p, c]))
+            }
+        }
+
+        wide! {
+            fn batch_norm_rows_backward(
+                x: FlexTensor,
+                stats: FlexTensor,
+                gamma: FlexTensor,
+                beta: FlexTensor,
+                grad: FlexTensor,
+                mode: NormRows,
+            ) -> [FlexTensor; 3] {
+                let (p, c) = dims2(&x);
+                let (v, g, b, st, dy) =
+                    (values(&x), values(&gamma), values(&beta), values(&stats), values(&grad));
+                let a = Affine::of(&st, &g, &b, c, mode.epsilon);
+                let relu = mode.relu;
+                let n = p.max(1) as f64;
+                let to32 = |s: Vec<f64>| s.into_iter().map(|v| v as f32).collect::<Vec<f32>>();
+                let mut dx = vec![0f32; v.len()];
+                if mode.pool > 0 {
+                    // The gradient reaches each group's maximum only (the first, on a tie), then
+                    // flows back through the normalisation: dense in dx through the statistics.
+                    let pool = mode.pool;
+                    let picks: Vec<(Vec<usize>, Vec<f32>)> = v
+                        .par_chunks(pool * c)
+                        .zip(dy.par_chunks(c))
+                        .map(|(group, d)| {
+                            let (mut best, mut at) = (vec![f32::NEG_INFINITY; c], vec![0usize; c]);
+                            for (r, row) in group.chunks_exact(c).enumerate() {
+                                for j in 0..c {
+                                    let y = row[j] * a.scale[j] + a.shift[j];
+                                    if y > best[j] {
+                                        best[j] = y;
+                                        at[j] = r;
+                                    }
+                                }
+                            }
+                            let dz = (0..c).map(|j| if !relu || best[j] > 0.0 { d[j] } else { 0.0 }).collect();
+                            (at, dz)
+                        })
+                        .collect();
+                    let (mut sdz, mut sdzx) = (vec![0f64; c], vec![0f64; c]);
+                    for (m, (at, dz)) in picks.iter().enumerate() {
+                        for j in 0..c {
+                            let xv = v[(m * pool + at[j]) * c + j];
+                            sdz[j] += dz[j] as f64;
+                            sdzx[j] += (dz[j] * (xv * a.is[j] + a.k0[j])) as f64;
+                        }
+                    }
+                    let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
+                    let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
+                    dx.par_chunks_mut(pool * c).zip(v.par_chunks(pool * c).zip(&picks)).for_each(
+                        |(o, (i, (at, dz)))| {
+                            for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
+                                for j in 0..c {
+                                    let xh = irow[j] * a.is[j] + a.k0[j];
+                                    orow[j] = -a.scale[j] * (mdz[j] + xh * mdzx[j]);
+                                }
+                            }
+                            for j in 0..c {
+                                o[at[j] * c + j] += a.scale[j] * dz[j];
+                            }
+                        },
+                    );
+                    return [
+                        tensor(dx, Shape::new([p, c])),
+                        tensor(to32(sdzx), Shape::new([c])),
+                        tensor(to32(sdz), Shape::new([c])),
+                    ];
+                }
+                // The gradient through the ReLU (where the output was positive) and xhat, per row;
+                // written as selects over whole rows so that the loops vectorise.
+                let row = |irow: &[f32], drow: &[f32], dz: &mut [f32], xh: &mut [f32]| {
+                    for (((((dz, xh), &x), &d), (&s, &t)), (&i, &k)) in dz
+                        .iter_mut()
+                        .zip(xh.iter_mut())
+                        .zip(irow)
+                        .zip(drow)
+                        .zip(a.scale.iter().zip(&a.shift))
+                        .zip(a.is.iter().zip(&a.k0))
+                    {
+                        let z = x * s + t;
+                        *dz = if !relu || z > 0.0 { d } else { 0.0 };
+                        *xh = x * i + k;
+                    }
+                };
+                let (sdz, sdzx) = v
+                    .par_chunks(ROWS * c)
+                    .zip(dy.par_chunks(ROWS * c))
+                    .map(|(i, d)| {
+                        let (mut s1, mut s2) = (vec![0f64; c], vec![0f64; c]);
+                        let (mut dz, mut xh) = (vec![0f32; c], vec![0f32; c]);
+                        for (irow, drow) in i.chunks_exact(c).zip(d.chunks_exact(c)) {
+                            row(irow, drow, &mut dz, &mut xh);
+                            for (((a, b), &dz), &xh) in s1.iter_mut().zip(s2.iter_mut()).zip(&dz).zip(&xh) {
+                                *a += dz as f64;
+                                *b += (dz * xh) as f64;
+                            }
+                        }
+                        (s1, s2)
+                    })
+                    .reduce(|| (vec![0f64; c], vec![0f64; c]), add_pair);
+                let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
+                let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
+                dx.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c).zip(dy.par_chunks(ROWS * c))).for_each(
+                    |(o, (i, d))| {
+                        let mut xh = vec![0f32; c];
+                        for ((orow, irow), drow) in
+                            o.chunks_exact_mut(c).zip(i.chunks_exact(c)).zip(d.chunks_exact(c))
+                        {
+                            row(irow, drow, orow, &mut xh);
+                            for ((((o, &xh), &k), &m1), &m2) in
+                                orow.iter_mut().zip(&xh).zip(&a.scale).zip(&mdz).zip(&mdzx)
+                            {
+                                *o = k * (*o - m1 - xh * m2);
+                            }
+                        }
+                    },
+                );
+                [
                     tensor(dx, Shape::new([p, c])),
                     tensor(to32(sdzx), Shape::new([c])),
                     tensor(to32(sdz), Shape::new([c])),
-                ];
+                ]
             }
-            // The gradient through the ReLU (where the output was positive) and xhat, per row;
-            // written as selects over whole rows so that the loops vectorise.
-            let row = |irow: &[f32], drow: &[f32], dz: &mut [f32], xh: &mut [f32]| {
-                for (((((dz, xh), &x), &d), (&s, &t)), (&i, &k)) in dz
-                    .iter_mut()
-                    .zip(xh.iter_mut())
-                    .zip(irow)
-                    .zip(drow)
-                    .zip(a.scale.iter().zip(&a.shift))
-                    .zip(a.is.iter().zip(&a.k0))
-                {
-                    let z = x * s + t;
-                    *dz = if !relu || z > 0.0 { d } else { 0.0 };
-                    *xh = x * i + k;
-                }
-            };
-            let (sdz, sdzx) = v
-                .par_chunks(ROWS * c)
-                .zip(dy.par_chunks(ROWS * c))
-                .map(|(i, d)| {
-                    let (mut s1, mut s2) = (vec![0f64; c], vec![0f64; c]);
-                    let (mut dz, mut xh) = (vec![0f32; c], vec![0f32; c]);
-                    for (irow, drow) in i.chunks_exact(c).zip(d.chunks_exact(c)) {
-                        row(irow, drow, &mut dz, &mut xh);
-                        for (((a, b), &dz), &xh) in s1.iter_mut().zip(s2.iter_mut()).zip(&dz).zip(&xh) {
-                            *a += dz as f64;
-                            *b += (dz * xh) as f64;
-                        }
-                    }
-                    (s1, s2)
-                })
-                .reduce(|| (vec![0f64; c], vec![0f64; c]), add_pair);
-            let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
-            let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
-            dx.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c).zip(dy.par_chunks(ROWS * c))).for_each(
-                |(o, (i, d))| {
-                    let mut xh = vec![0f32; c];
-                    for ((orow, irow), drow) in
-                        o.chunks_exact_mut(c).zip(i.chunks_exact(c)).zip(d.chunks_exact(c))
-                    {
-                        row(irow, drow, orow, &mut xh);
-                        for ((((o, &xh), &k), &m1), &m2) in
-                            orow.iter_mut().zip(&xh).zip(&a.scale).zip(&mdz).zip(&mdzx)
-                        {
-                            *o = k * (*o - m1 - xh * m2);
-                        }
-                    }
-                },
-            );
-            [
-                tensor(dx, Shape::new([p, c])),
-                tensor(to32(sdzx), Shape::new([c])),
-                tensor(to32(sdz), Shape::new([c])),
-            ]
         }
 
-        fn row_stats(x: FloatTensor<Self>) -> FloatTensor<Self> {
-            let (p, c) = dims2(&x);
-            let (mean, var) = row_moments(&values(&x), p, c);
-            let out: Vec<f32> = mean.iter().chain(&var).map(|&v| v as f32).collect();
-            tensor(out, Shape::new([2, c]))
+        wide! {
+            fn row_stats(x: FlexTensor) -> FlexTensor {
+                let (p, c) = dims2(&x);
+                let (mean, var) = row_moments(&values(&x), p, c);
+                let out: Vec<f32> = mean.iter().chain(&var).map(|&v| v as f32).collect();
+                tensor(out, Shape::new([2, c]))
+            }
         }
 
-        fn group_norm_mish(
-            x: FloatTensor<Self>,
-            gamma: FloatTensor<Self>,
-            beta: FloatTensor<Self>,
-            film: Option<[FloatTensor<Self>; 2]>,
-            groups: usize,
-            epsilon: f64,
-        ) -> FloatTensor<Self> {
-            let shape = x.layout().shape().clone();
-            let (_, c, l) = dims3(&shape, groups);
-            let (v, g, b) = (values(&x), values(&gamma), values(&beta));
-            let film = film.as_ref().map(|[s, t]| (values(s), values(t)));
-            let cg = c / groups;
-            let span = cg * l;
-            let mut out = vec![0f32; v.len()];
-            out.par_chunks_mut(span).zip(v.par_chunks(span)).enumerate().for_each(|(k, (o, i))| {
-                let c0 = (k % groups) * cg;
-                let bc0 = (k / groups) * c + c0;
-                let (mean, invstd) = moments(i, epsilon);
-                for (ch, (orow, irow)) in o.chunks_exact_mut(l).zip(i.chunks_exact(l)).enumerate() {
-                    let s = g[c0 + ch] * invstd;
-                    let t = b[c0 + ch] - mean * s;
-                    let (fs, ft) = film.as_ref().map_or((1.0, 0.0), |(fs, ft)| (fs[bc0 + ch], ft[bc0 + ch]));
-                    for (o, &x) in orow.iter_mut().zip(irow) {
-                        *o = mish_and_grad(x * s + t).0 * fs + ft;
-                    }
-                }
-            });
-            tensor(out, shape)
-        }
-
-        fn group_norm_mish_backward(
-            x: FloatTensor<Self>,
-            gamma: FloatTensor<Self>,
-            beta: FloatTensor<Self>,
-            film: Option<[FloatTensor<Self>; 2]>,
-            grad: FloatTensor<Self>,
-            groups: usize,
-            epsilon: f64,
-        ) -> Vec<FloatTensor<Self>> {
-            let shape = x.layout().shape().clone();
-            let (bsz, c, l) = dims3(&shape, groups);
-            let (v, g, b, dy) = (values(&x), values(&gamma), values(&beta), values(&grad));
-            let fv = film.as_ref().map(|[s, _]| values(s));
-            let cg = c / groups;
-            let span = cg * l;
-            let n = span as f32;
-            let mut dx = vec![0f32; v.len()];
-            // Per group: its channels' (d gamma, d beta, d scale, d shift); the first two
-            // summed over the batch afterwards.
-            let partial: Vec<(usize, [Vec<f32>; 4])> = dx
-                .par_chunks_mut(span)
-                .zip(v.par_chunks(span).zip(dy.par_chunks(span)))
-                .enumerate()
-                .map(|(k, (o, (i, d)))| {
+        wide! {
+            fn group_norm_mish(
+                x: FlexTensor,
+                gamma: FlexTensor,
+                beta: FlexTensor,
+                film: Option<[FlexTensor; 2]>,
+                groups: usize,
+                epsilon: f64,
+            ) -> FlexTensor {
+                let shape = x.layout().shape().clone();
+                let (_, c, l) = dims3(&shape, groups);
+                let (v, g, b) = (values(&x), values(&gamma), values(&beta));
+                let film = film.as_ref().map(|[s, t]| (values(s), values(t)));
+                let cg = c / groups;
+                let span = cg * l;
+                let mut out = vec![0f32; v.len()];
+                out.par_chunks_mut(span).zip(v.par_chunks(span)).enumerate().for_each(|(k, (o, i))| {
                     let c0 = (k % groups) * cg;
                     let bc0 = (k / groups) * c + c0;
                     let (mean, invstd) = moments(i, epsilon);
-                    let mut sums = [vec![0f32; cg], vec![0f32; cg], vec![0f32; cg], vec![0f32; cg]];
-                    let (mut s1, mut s2) = (0f64, 0f64);
-                    // First pass: dz = dy * scale * mish'(z) kept in `o`; the sums.
-                    for ch in 0..cg {
-                        let (gam, bet) = (g[c0 + ch], b[c0 + ch]);
-                        let fs = fv.as_ref().map_or(1.0, |fs| fs[bc0 + ch]);
-                        let (mut a, mut bb, mut ds, mut dt) = (0f64, 0f64, 0f64, 0f64);
-                        for t in ch * l..(ch + 1) * l {
-                            let xhat = (i[t] - mean) * invstd;
-                            let (m, dm) = mish_and_grad(xhat * gam + bet);
-                            ds += (d[t] * m) as f64;
-                            dt += d[t] as f64;
-                            let dz = d[t] * fs * dm;
-                            o[t] = dz;
-                            a += (dz * xhat) as f64;
-                            bb += dz as f64;
-                            let dxhat = dz * gam;
-                            s1 += dxhat as f64;
-                            s2 += (dxhat * xhat) as f64;
-                        }
-                        sums[0][ch] = a as f32;
-                        sums[1][ch] = bb as f32;
-                        sums[2][ch] = ds as f32;
-                        sums[3][ch] = dt as f32;
-                    }
-                    let (m1, m2) = ((s1 / n as f64) as f32, (s2 / n as f64) as f32);
-                    for ch in 0..cg {
-                        let gam = g[c0 + ch];
-                        for t in ch * l..(ch + 1) * l {
-                            let xhat = (i[t] - mean) * invstd;
-                            o[t] = invstd * (o[t] * gam - m1 - xhat * m2);
+                    for (ch, (orow, irow)) in o.chunks_exact_mut(l).zip(i.chunks_exact(l)).enumerate() {
+                        let s = g[c0 + ch] * invstd;
+                        let t = b[c0 + ch] - mean * s;
+                        let (fs, ft) = film.as_ref().map_or((1.0, 0.0), |(fs, ft)| (fs[bc0 + ch], ft[bc0 + ch]));
+                        for (o, &x) in orow.iter_mut().zip(irow) {
+                            *o = mish_and_grad(x * s + t).0 * fs + ft;
                         }
                     }
-                    (k, sums)
-                })
-                .collect();
-            let (mut dgamma, mut dbeta) = (vec![0f32; c], vec![0f32; c]);
-            let (mut dscale, mut dshift) = (vec![0f32; bsz * c], vec![0f32; bsz * c]);
-            for (k, [dg, db, ds, dt]) in partial {
-                let c0 = (k % groups) * cg;
-                let bc0 = (k / groups) * c + c0;
-                for ch in 0..cg {
-                    dgamma[c0 + ch] += dg[ch];
-                    dbeta[c0 + ch] += db[ch];
-                    dscale[bc0 + ch] = ds[ch];
-                    dshift[bc0 + ch] = dt[ch];
-                }
+                });
+                tensor(out, shape)
             }
-            let mut out =
-                vec![tensor(dx, shape), tensor(dgamma, Shape::new([c])), tensor(dbeta, Shape::new([c]))];
-            if film.is_some() {
-                out.push(tensor(dscale, Shape::new([bsz, c])));
-                out.push(tensor(dshift, Shape::new([bsz, c])));
-            }
-            out
         }
 
-        fn conv1d(
-            x: FloatTensor<Self>,
-            weight: FloatTensor<Self>,
-            bias: FloatTensor<Self>,
-            padding: usize,
-        ) -> FloatTensor<Self> {
-            let g = ConvGeom::of(&x, &weight, padding);
-            let (v, w, bias) = (values(&x), values(&weight), values(&bias));
-            let col = g.im2col(&v);
-            // Y [Co, B Lo] = W [Co, Ci K] x col [Ci K, B Lo]
-            let mut yt = vec![0f32; g.co * g.n];
-            g.matmul(&mut yt, (g.co, g.n, g.kc), (&w, g.kc as isize, 1), (&col, g.n as isize, 1));
-            let (lo, n) = (g.lo, g.n);
-            let mut out = vec![0f32; g.b * g.co * lo];
-            out.par_chunks_mut(g.co * lo).enumerate().for_each(|(bb, ob)| {
-                for (c, orow) in ob.chunks_exact_mut(lo).enumerate() {
-                    for (o, &y) in orow.iter_mut().zip(&yt[c * n + bb * lo..][..lo]) {
-                        *o = y + bias[c];
+        wide! {
+            fn group_norm_mish_backward(
+                x: FlexTensor,
+                gamma: FlexTensor,
+                beta: FlexTensor,
+                film: Option<[FlexTensor; 2]>,
+                grad: FlexTensor,
+                groups: usize,
+                epsilon: f64,
+            ) -> Vec<FlexTensor> {
+                let shape = x.layout().shape().clone();
+                let (bsz, c, l) = dims3(&shape, groups);
+                let (v, g, b, dy) = (values(&x), values(&gamma), values(&beta), values(&grad));
+                let fv = film.as_ref().map(|[s, _]| values(s));
+                let cg = c / groups;
+                let span = cg * l;
+                let n = span as f32;
+                let mut dx = vec![0f32; v.len()];
+                // Per group: its channels' (d gamma, d beta, d scale, d shift); the first two
+                // summed over the batch afterwards.
+                let partial: Vec<(usize, [Vec<f32>; 4])> = dx
+                    .par_chunks_mut(span)
+                    .zip(v.par_chunks(span).zip(dy.par_chunks(span)))
+                    .enumerate()
+                    .map(|(k, (o, (i, d)))| {
+                        let c0 = (k % groups) * cg;
+                        let bc0 = (k / groups) * c + c0;
+                        let (mean, invstd) = moments(i, epsilon);
+                        let mut sums = [vec![0f32; cg], vec![0f32; cg], vec![0f32; cg], vec![0f32; cg]];
+                        let (mut s1, mut s2) = (0f64, 0f64);
+                        // First pass: dz = dy * scale * mish'(z) kept in `o`; the sums.
+                        for ch in 0..cg {
+                            let (gam, bet) = (g[c0 + ch], b[c0 + ch]);
+                            let fs = fv.as_ref().map_or(1.0, |fs| fs[bc0 + ch]);
+                            let (mut a, mut bb, mut ds, mut dt) = (0f64, 0f64, 0f64, 0f64);
+                            for t in ch * l..(ch + 1) * l {
+                                let xhat = (i[t] - mean) * invstd;
+                                let (m, dm) = mish_and_grad(xhat * gam + bet);
+                                ds += (d[t] * m) as f64;
+                                dt += d[t] as f64;
+                                let dz = d[t] * fs * dm;
+                                o[t] = dz;
+                                a += (dz * xhat) as f64;
+                                bb += dz as f64;
+                                let dxhat = dz * gam;
+                                s1 += dxhat as f64;
+                                s2 += (dxhat * xhat) as f64;
+                            }
+                            sums[0][ch] = a as f32;
+                            sums[1][ch] = bb as f32;
+                            sums[2][ch] = ds as f32;
+                            sums[3][ch] = dt as f32;
+                        }
+                        let (m1, m2) = ((s1 / n as f64) as f32, (s2 / n as f64) as f32);
+                        for ch in 0..cg {
+                            let gam = g[c0 + ch];
+                            for t in ch * l..(ch + 1) * l {
+                                let xhat = (i[t] - mean) * invstd;
+                                o[t] = invstd * (o[t] * gam - m1 - xhat * m2);
+                            }
+                        }
+                        (k, sums)
+                    })
+                    .collect();
+                let (mut dgamma, mut dbeta) = (vec![0f32; c], vec![0f32; c]);
+                let (mut dscale, mut dshift) = (vec![0f32; bsz * c], vec![0f32; bsz * c]);
+                for (k, [dg, db, ds, dt]) in partial {
+                    let c0 = (k % groups) * cg;
+                    let bc0 = (k / groups) * c + c0;
+                    for ch in 0..cg {
+                        dgamma[c0 + ch] += dg[ch];
+                        dbeta[c0 + ch] += db[ch];
+                        dscale[bc0 + ch] = ds[ch];
+                        dshift[bc0 + ch] = dt[ch];
                     }
                 }
-            });
-            tensor(out, Shape::new([g.b, g.co, lo]))
+                let mut out =
+                    vec![tensor(dx, shape), tensor(dgamma, Shape::new([c])), tensor(dbeta, Shape::new([c]))];
+                if film.is_some() {
+                    out.push(tensor(dscale, Shape::new([bsz, c])));
+                    out.push(tensor(dshift, Shape::new([bsz, c])));
+                }
+                out
+            }
         }
 
-        fn conv1d_backward(
-            x: FloatTensor<Self>,
-            weight: FloatTensor<Self>,
-            grad: FloatTensor<Self>,
-            padding: usize,
-        ) -> [FloatTensor<Self>; 3] {
-            let g = ConvGeom::of(&x, &weight, padding);
-            let (v, w, dy) = (values(&x), values(&weight), values(&grad));
-            let (lo, n, kc) = (g.lo, g.n, g.kc);
-            // dY [Co, B Lo] from dy [B, Co, Lo]
-            let mut dyt = vec![0f32; g.co * n];
-            dyt.par_chunks_mut(n).enumerate().for_each(|(c, row)| {
-                for bb in 0..g.b {
-                    row[bb * lo..][..lo].copy_from_slice(&dy[(bb * g.co + c) * lo..][..lo]);
-                }
-            });
-            let db: Vec<f32> =
-                dyt.par_chunks(n).map(|r| r.iter().map(|&v| v as f64).sum::<f64>() as f32).collect();
-            let col = g.im2col(&v);
-            // dW [Co, Ci K] = dY [Co, B Lo] x col^T [B Lo, Ci K]
-            let mut dw = vec![0f32; g.co * kc];
-            g.matmul(&mut dw, (g.co, kc, n), (&dyt, n as isize, 1), (&col, 1, n as isize));
-            // dcol [Ci K, B Lo] = W^T [Ci K, Co] x dY [Co, B Lo]
-            let mut dcol = vec![0f32; kc * n];
-            g.matmul(&mut dcol, (kc, n, g.co), (&w, 1, kc as isize), (&dyt, n as isize, 1));
-            let dx = g.col2im(&dcol);
-            [
-                tensor(dx, Shape::new([g.b, g.ci, g.l])),
-                tensor(dw, Shape::new([g.co, g.ci, g.k])),
-                tensor(db, Shape::new([g.co])),
-            ]
+        wide! {
+            fn conv1d(
+                x: FlexTensor,
+                weight: FlexTensor,
+                bias: FlexTensor,
+                padding: usize,
+            ) -> FlexTensor {
+                let g = ConvGeom::of(&x, &weight, padding);
+                let (v, w, bias) = (values(&x), values(&weight), values(&bias));
+                let col = im2col(&g, &v);
+                // Y [Co, B Lo] = W [Co, Ci K] x col [Ci K, B Lo]
+                let mut yt = vec![0f32; g.co * g.n];
+                matmul(&mut yt, (g.co, g.n, g.kc), (&w, g.kc as isize, 1), (&col, g.n as isize, 1), false);
+                let (lo, n) = (g.lo, g.n);
+                let mut out = vec![0f32; g.b * g.co * lo];
+                out.par_chunks_mut(g.co * lo).enumerate().for_each(|(bb, ob)| {
+                    for (c, orow) in ob.chunks_exact_mut(lo).enumerate() {
+                        for (o, &y) in orow.iter_mut().zip(&yt[c * n + bb * lo..][..lo]) {
+                            *o = y + bias[c];
+                        }
+                    }
+                });
+                tensor(out, Shape::new([g.b, g.co, lo]))
+            }
+        }
+
+        wide! {
+            fn linear_rows(
+                x: FlexTensor,
+                weight: FlexTensor,
+                bias: FlexTensor,
+            ) -> FlexTensor {
+                let ((p, ci), (co, wi)) = (dims2(&x), dims2(&weight));
+                assert_eq!(wi, ci, "linear_rows: the weight's input width");
+                let (v, w, b) = (values(&x), values(&weight), values(&bias));
+                // Y [P, Co] = bias + X [P, Ci] x W^T [Ci, Co]
+                let mut out = vec![0f32; p * co];
+                out.par_chunks_mut(ROWS * co)
+                    .for_each(|o| o.chunks_exact_mut(co).for_each(|r| r.copy_from_slice(&b)));
+                matmul(&mut out, (p, co, ci), (&v, ci as isize, 1), (&w, 1, ci as isize), true);
+                tensor(out, Shape::new([p, co]))
+            }
+        }
+
+        wide! {
+            fn linear_rows_backward(
+                x: FlexTensor,
+                weight: FlexTensor,
+                grad: FlexTensor,
+                need_x: bool,
+            ) -> (Option<FlexTensor>, FlexTensor, FlexTensor) {
+                let ((p, ci), (co, _)) = (dims2(&x), dims2(&weight));
+                let (v, w, dy) = (values(&x), values(&weight), values(&grad));
+                // dW [Co, Ci] = dY^T [Co, P] x X [P, Ci]
+                let mut dw = vec![0f32; co * ci];
+                matmul(&mut dw, (co, ci, p), (&dy, 1, co as isize), (&v, ci as isize, 1), false);
+                let db: Vec<f32> = row_sums(&dy, co, false).0.into_iter().map(|s| s as f32).collect();
+                let dx = need_x.then(|| {
+                    // dX [P, Ci] = dY [P, Co] x W [Co, Ci]
+                    let mut dx = vec![0f32; p * ci];
+                    matmul(&mut dx, (p, ci, co), (&dy, co as isize, 1), (&w, ci as isize, 1), false);
+                    tensor(dx, Shape::new([p, ci]))
+                });
+                (dx, tensor(dw, Shape::new([co, ci])), tensor(db, Shape::new([co])))
+            }
+        }
+
+        wide! {
+            fn conv1d_backward(
+                x: FlexTensor,
+                weight: FlexTensor,
+                grad: FlexTensor,
+                padding: usize,
+            ) -> [FlexTensor; 3] {
+                let g = ConvGeom::of(&x, &weight, padding);
+                let (v, w, dy) = (values(&x), values(&weight), values(&grad));
+                let (lo, n, kc) = (g.lo, g.n, g.kc);
+                // dY [Co, B Lo] from dy [B, Co, Lo]
+                let mut dyt = vec![0f32; g.co * n];
+                dyt.par_chunks_mut(n).enumerate().for_each(|(c, row)| {
+                    for bb in 0..g.b {
+                        row[bb * lo..][..lo].copy_from_slice(&dy[(bb * g.co + c) * lo..][..lo]);
+                    }
+                });
+                let db: Vec<f32> =
+                    dyt.par_chunks(n).map(|r| r.iter().map(|&v| v as f64).sum::<f64>() as f32).collect();
+                let col = im2col(&g, &v);
+                // dW [Co, Ci K] = dY [Co, B Lo] x col^T [B Lo, Ci K]
+                let mut dw = vec![0f32; g.co * kc];
+                matmul(&mut dw, (g.co, kc, n), (&dyt, n as isize, 1), (&col, 1, n as isize), false);
+                // dcol [Ci K, B Lo] = W^T [Ci K, Co] x dY [Co, B Lo]
+                let mut dcol = vec![0f32; kc * n];
+                matmul(&mut dcol, (kc, n, g.co), (&w, 1, kc as isize), (&dyt, n as isize, 1), false);
+                let dx = col2im(&g, &dcol);
+                [
+                    tensor(dx, Shape::new([g.b, g.ci, g.l])),
+                    tensor(dw, Shape::new([g.co, g.ci, g.k])),
+                    tensor(db, Shape::new([g.co])),
+                ]
+            }
         }
     }
 
@@ -1010,75 +1200,79 @@ pub mod flex_kernels {
             let end = (self.l + self.p).saturating_sub(j).min(self.lo);
             start..end.max(start)
         }
+    }
 
-        fn im2col(&self, x: &[f32]) -> Vec<f32> {
-            let mut col = vec![0f32; self.kc * self.n];
-            col.par_chunks_mut(self.n).enumerate().for_each(|(r, row)| {
-                let (c, j) = (r / self.k, r % self.k);
-                let ts = self.taps(j);
-                for bb in 0..self.b {
-                    let src = &x[(bb * self.ci + c) * self.l..][..self.l];
-                    let dst = &mut row[bb * self.lo..][..self.lo];
-                    let s0 = ts.start + j - self.p;
-                    dst[ts.clone()].copy_from_slice(&src[s0..s0 + ts.len()]);
-                }
-            });
-            col
-        }
-
-        fn col2im(&self, dcol: &[f32]) -> Vec<f32> {
-            let mut dx = vec![0f32; self.b * self.ci * self.l];
-            dx.par_chunks_mut(self.l).enumerate().for_each(|(r, row)| {
-                let (bb, c) = (r / self.ci, r % self.ci);
-                for j in 0..self.k {
-                    let ts = self.taps(j);
-                    let s0 = ts.start + j - self.p;
-                    let src = &dcol[(c * self.k + j) * self.n + bb * self.lo..][..self.lo];
-                    for (d, &v) in row[s0..s0 + ts.len()].iter_mut().zip(&src[ts]) {
-                        *d += v;
-                    }
-                }
-            });
-            dx
-        }
-
-        /// `dst [m, n] = lhs [m, k] x rhs [k, n]`, each operand given with its (row, column)
-        /// strides; `dst` row-major.
-        fn matmul(
-            &self,
-            dst: &mut [f32],
-            (m, n, k): (usize, usize, usize),
-            lhs: (&[f32], isize, isize),
-            rhs: (&[f32], isize, isize),
-        ) {
-            assert_eq!(dst.len(), m * n);
-            let parallel =
-                if m * n * k >= 1 << 18 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
-            // SAFETY: every index the strides reach lies inside its slice: lhs (m-1) rs + (k-1) cs
-            // and rhs (k-1) rs + (n-1) cs are within the matrices the callers lay out.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    n,
-                    k,
-                    dst.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    lhs.0.as_ptr(),
-                    lhs.2,
-                    lhs.1,
-                    rhs.0.as_ptr(),
-                    rhs.2,
-                    rhs.1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallel,
-                );
+    wide! {
+    fn im2col(g: &ConvGeom, x: &[f32]) -> Vec<f32> {
+        let mut col = vec![0f32; g.kc * g.n];
+        col.par_chunks_mut(g.n).enumerate().for_each(|(r, row)| {
+            let (c, j) = (r / g.k, r % g.k);
+            let ts = g.taps(j);
+            for bb in 0..g.b {
+                let src = &x[(bb * g.ci + c) * g.l..][..g.l];
+                let dst = &mut row[bb * g.lo..][..g.lo];
+                let s0 = ts.start + j - g.p;
+                dst[ts.clone()].copy_from_slice(&src[s0..s0 + ts.len()]);
             }
+        });
+        col
+    }
+    }
+
+    wide! {
+    fn col2im(g: &ConvGeom, dcol: &[f32]) -> Vec<f32> {
+        let mut dx = vec![0f32; g.b * g.ci * g.l];
+        dx.par_chunks_mut(g.l).enumerate().for_each(|(r, row)| {
+            let (bb, c) = (r / g.ci, r % g.ci);
+            for j in 0..g.k {
+                let ts = g.taps(j);
+                let s0 = ts.start + j - g.p;
+                let src = &dcol[(c * g.k + j) * g.n + bb * g.lo..][..g.lo];
+                for (d, &v) in row[s0..s0 + ts.len()].iter_mut().zip(&src[ts]) {
+                    *d += v;
+                }
+            }
+        });
+        dx
+    }
+    }
+
+    /// `dst [m, n] = lhs [m, k] x rhs [k, n]` (`+=` when `accumulate`), each operand given with
+    /// its (row, column) strides; `dst` row-major.
+    fn matmul(
+        dst: &mut [f32],
+        (m, n, k): (usize, usize, usize),
+        lhs: (&[f32], isize, isize),
+        rhs: (&[f32], isize, isize),
+        accumulate: bool,
+    ) {
+        assert_eq!(dst.len(), m * n);
+        let parallel =
+            if m * n * k >= 1 << 18 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+        // SAFETY: every index the strides reach lies inside its slice: lhs (m-1) rs + (k-1) cs
+        // and rhs (k-1) rs + (n-1) cs are within the matrices the callers lay out.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                accumulate,
+                lhs.0.as_ptr(),
+                lhs.2,
+                lhs.1,
+                rhs.0.as_ptr(),
+                rhs.2,
+                rhs.1,
+                if accumulate { 1.0 } else { 0.0 },
+                1.0,
+                false,
+                false,
+                false,
+                parallel,
+            );
         }
     }
 
@@ -1090,6 +1284,7 @@ pub mod flex_kernels {
     }
 
     /// Mean and `1 / sqrt(var + eps)` of a slice (biased variance, f64 sums).
+    #[inline(always)]
     fn moments(x: &[f32], epsilon: f64) -> (f32, f32) {
         let (mut s1, mut s2) = (0f64, 0f64);
         for &v in x {
@@ -1301,6 +1496,26 @@ mod libtorch_kernels {
                 .transpose(0, 1);
             let db = dy.sum_dim_intlist(Some([0i64, 2].as_slice()), false, None::<Kind>);
             [wrap(dx), wrap(dw.contiguous()), wrap(db)]
+        }
+
+        fn linear_rows(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            bias: FloatTensor<Self>,
+        ) -> FloatTensor<Self> {
+            wrap(x.tensor.linear(&weight.tensor, Some(&bias.tensor)))
+        }
+
+        fn linear_rows_backward(
+            x: FloatTensor<Self>,
+            weight: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+            need_x: bool,
+        ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>) {
+            let dy = &grad.tensor;
+            let dw = dy.transpose(0, 1).mm(&x.tensor);
+            let db = dy.sum_dim_intlist(Some([0i64].as_slice()), false, None::<Kind>);
+            (need_x.then(|| wrap(dy.mm(&weight.tensor))), wrap(dw), wrap(db))
         }
     }
 }
@@ -1553,6 +1768,56 @@ pub(crate) mod tests {
         }
     }
 
+    /// The fused kernel-1 convolution over rows against burn's matmul and bias, values and
+    /// gradients; with the input untracked (PointNet's first layer), the parameters' gradients
+    /// alone.
+    pub fn linear_rows_matches_burn(device: &Device) {
+        use burn::nn::conv::Conv1dConfig;
+        let ad = device.clone().autodiff();
+        for (p, ci, co) in [(700, 3, 16), (1030, 24, 40)] {
+            let conv = Conv1dConfig::new(ci, co, 1).init(&ad);
+            let w = random([co, ci, 1], 21, 0.5, &ad);
+            let b = random([co], 22, 0.5, &ad);
+            let x = random([p, ci], 23, 2.0, &ad).add_scalar(0.3);
+            let gy = random([p, co], 24, 1.0, &ad);
+            for track_x in [true, false] {
+                let run = |fused: bool| {
+                    let x = if track_x { x.clone().detach().require_grad() } else { x.clone().detach() };
+                    let (w, b) = (w.clone().detach().require_grad(), b.clone().detach().require_grad());
+                    let c = Conv1d {
+                        weight: burn::module::Param::from_tensor(w.clone()),
+                        bias: Some(burn::module::Param::from_tensor(b.clone())),
+                        ..conv.clone()
+                    };
+                    let y = if fused {
+                        linear_rows(&c, x.clone())
+                    } else {
+                        x.clone().matmul(w.clone().reshape([co, ci]).transpose()) + b.clone().reshape([1, co])
+                    };
+                    let grads = (y.clone() * gy.clone()).sum().backward();
+                    assert_eq!(x.grad(&grads).is_some(), track_x, "linear_rows: d x only when x is tracked");
+                    let mut out = vec![
+                        values(y.reshape([-1])),
+                        values(w.grad(&grads).unwrap().reshape([-1])),
+                        values(b.grad(&grads).unwrap()),
+                    ];
+                    out.extend(x.grad(&grads).map(|g| values(g.reshape([-1]))));
+                    out
+                };
+                let (a, z) = (run(true), run(false));
+                for (name, (u, v)) in ["value", "d weight", "d bias", "d x"].iter().zip(a.into_iter().zip(z))
+                {
+                    close(&format!("linear_rows {p}x{ci}->{co} (x tracked {track_x}): {name}"), u, v, 2e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn fused_linear_rows_matches_burn_on_flex() {
+        linear_rows_matches_burn(&Device::flex());
+    }
+
     #[test]
     fn fused_conv1d_matches_burn_on_flex() {
         conv1d_matches_burn(&Device::flex());
@@ -1576,9 +1841,11 @@ pub(crate) mod tests {
         }
         fused_ops_match_composed(Compute::new(Backend::Libtorch, 1).unwrap().plain());
         conv1d_matches_burn(Compute::new(Backend::Libtorch, 1).unwrap().plain());
+        linear_rows_matches_burn(Compute::new(Backend::Libtorch, 1).unwrap().plain());
         if cuda_available() {
             fused_ops_match_composed(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
             conv1d_matches_burn(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
+            linear_rows_matches_burn(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
         } else {
             eprintln!("libtorch-cuda: skipped: libtorch finds no CUDA device on this machine");
         }

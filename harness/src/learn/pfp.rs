@@ -20,7 +20,7 @@
 //! `num_batches_tracked` is not written); [`load_checkpoint`] reads them back.
 
 use super::fused::{
-    batch_norm_rows, batch_norm_rows_max, conv1d, group_norm_mish, group_norm_mish_film, mish,
+    batch_norm_rows, batch_norm_rows_max, conv1d, group_norm_mish, group_norm_mish_film, linear_rows, mish,
 };
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, ConvTranspose1d};
@@ -267,21 +267,10 @@ impl PointNet {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<2> {
         let [m, n, _] = x.dims();
         let x = x.reshape([m * n, 3]);
-        let x = batch_norm_rows(pointwise(&self.conv1, x), &self.bn1, true);
-        let x = batch_norm_rows(pointwise(&self.conv2, x), &self.bn2, true);
-        let x = batch_norm_rows_max(pointwise(&self.conv3, x), &self.bn3, n);
+        let x = batch_norm_rows(linear_rows(&self.conv1, x), &self.bn1, true);
+        let x = batch_norm_rows(linear_rows(&self.conv2, x), &self.bn2, true);
+        let x = batch_norm_rows_max(linear_rows(&self.conv3, x), &self.bn3, n);
         self.fc2.forward(mish(self.fc1.forward(mish(x))))
-    }
-}
-
-/// A kernel-1 `Conv1d` applied to rows of points: `[P, c_in] -> [P, c_out]`.
-fn pointwise(conv: &Conv1d, x: Tensor<2>) -> Tensor<2> {
-    let w = conv.weight.val();
-    let [o, i, _] = w.dims();
-    let y = x.matmul(w.reshape([o, i]).transpose());
-    match &conv.bias {
-        Some(b) => y + b.val().reshape([1, o]),
-        None => y,
     }
 }
 
@@ -624,6 +613,50 @@ pub(crate) mod tests {
         for (x, y) in first.iter().zip(&a[..320]) {
             assert!((x - y).abs() < 1e-5, "{x} vs {y}");
         }
+    }
+
+    /// flex's kernels compiled for AVX2 + FMA compute the bits their baseline (SSE2) versions
+    /// do: a training forward and backward of a small net (every fused op, PointNet's rows
+    /// at more than one parallel chunk), its outputs and every parameter's gradient, both ways.
+    #[test]
+    fn wide_kernels_match_baseline_bit_for_bit() {
+        use crate::learn::fused::BASELINE_ONLY;
+        use burn::module::{ModuleVisitor, Param};
+        use std::sync::atomic::Ordering;
+        struct Grads<'a>(&'a burn::tensor::Gradients, Vec<f32>);
+        impl ModuleVisitor for Grads<'_> {
+            fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+                if let Some(g) = p.val().grad(self.0) {
+                    self.1.extend(g.into_data().try_to_vec::<f32>().unwrap());
+                }
+            }
+        }
+        let dev = Device::flex().autodiff();
+        let cfg = PfpConfig { points: 300, ..tiny() };
+        let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(5), &dev);
+        let run = |baseline: bool| {
+            BASELINE_ONLY.store(baseline, Ordering::Relaxed);
+            let obs = rows(6, cfg.obs_width(), 6, &dev);
+            let z = rows(6, cfg.flow_width(), 7, &dev);
+            let t = rows(6, 1, 8, &dev).abs();
+            let cond = net.encode(Some(obs)).unwrap();
+            let (v, h) = net.velocity_features(z, t, Some(cond));
+            let grads = (v.clone().powi_scalar(2).sum() + h.clone().sum()).backward();
+            let mut g = Grads(&grads, Vec::new());
+            net.visit(&mut g);
+            (values(v), values(h), g.1)
+        };
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            assert!(crate::learn::fused::wide_cpu(), "this CPU runs the AVX2 kernels");
+        }
+        let (wide, base) = (run(false), run(true));
+        BASELINE_ONLY.store(false, Ordering::Relaxed);
+        assert!(!wide.2.is_empty(), "no gradients");
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&wide.0), bits(&base.0), "velocity");
+        assert_eq!(bits(&wide.1), bits(&base.1), "features");
+        assert_eq!(bits(&wide.2), bits(&base.2), "parameter gradients");
     }
 
     /// The multiply-add count of a small net, layer by layer by hand: PointNet 3-2-3-5 over 4
