@@ -653,6 +653,7 @@ pub mod flex_kernels {
     use burn::tensor::{DType, Shape, TensorData};
     use rayon::prelude::*;
     use std::borrow::Cow;
+    use std::mem::MaybeUninit;
 
     /// Rows per parallel chunk of a `[P, C]` pass.
     const ROWS: usize = 512;
@@ -663,6 +664,18 @@ pub mod flex_kernels {
             Some(s) if s.len() == t.layout().num_elements() => Cow::Borrowed(s),
             _ => Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec()),
         }
+    }
+
+    /// A buffer of `n` floats that `fill` initialises, every one, without zeroing it first
+    /// (over the heap memory a step reuses, zeroing is a pass of its own: 6% of the cpu
+    /// profile's step, `perf`).
+    fn filled(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+        let mut v = Vec::with_capacity(n);
+        fill(&mut v.spare_capacity_mut()[..n]);
+        // SAFETY: `fill` wrote all `n` elements: each caller's loops cover its output whole
+        // (and the tests compare every element of every output).
+        unsafe { v.set_len(n) };
+        v
     }
 
     fn tensor(v: Vec<f32>, shape: Shape) -> FlexTensor {
@@ -752,10 +765,13 @@ pub mod flex_kernels {
             fn mish(x: FlexTensor) -> FlexTensor {
                 let shape = x.layout().shape().clone();
                 let v = values(&x);
-                let mut out = vec![0f32; v.len()];
-                out.par_chunks_mut(1 << 14)
-                    .zip(v.par_chunks(1 << 14))
-                    .for_each(|(o, i)| o.iter_mut().zip(i).for_each(|(o, &x)| *o = mish_and_grad(x).0));
+                let out = filled(v.len(), |out| {
+                    out.par_chunks_mut(1 << 14).zip(v.par_chunks(1 << 14)).for_each(|(o, i)| {
+                        o.iter_mut().zip(i).for_each(|(o, &x)| {
+                            o.write(mish_and_grad(x).0);
+                        })
+                    })
+                });
                 tensor(out, shape)
             }
         }
@@ -764,14 +780,15 @@ pub mod flex_kernels {
             fn mish_backward(x: FlexTensor, grad: FlexTensor) -> FlexTensor {
                 let shape = x.layout().shape().clone();
                 let (v, g) = (values(&x), values(&grad));
-                let mut out = vec![0f32; v.len()];
-                out.par_chunks_mut(1 << 14).zip(v.par_chunks(1 << 14).zip(g.par_chunks(1 << 14))).for_each(
-                    |(o, (i, g))| {
-                        for ((o, &x), &g) in o.iter_mut().zip(i).zip(g) {
-                            *o = g * mish_and_grad(x).1;
-                        }
-                    },
-                );
+                let out = filled(v.len(), |out| {
+                    out.par_chunks_mut(1 << 14).zip(v.par_chunks(1 << 14).zip(g.par_chunks(1 << 14))).for_each(
+                        |(o, (i, g))| {
+                            for ((o, &x), &g) in o.iter_mut().zip(i).zip(g) {
+                                o.write(g * mish_and_grad(x).1);
+                            }
+                        },
+                    )
+                });
                 tensor(out, shape)
             }
         }
@@ -800,14 +817,15 @@ pub mod flex_kernels {
                     });
                     return tensor(out, Shape::new([p / pool, c]));
                 }
-                let mut out = vec![0f32; v.len()];
-                out.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c)).for_each(|(o, i)| {
-                    for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
-                        for (((o, &x), &s), &t) in orow.iter_mut().zip(irow).zip(&a.scale).zip(&a.shift) {
-                            let y = x * s + t;
-                            *o = if relu && y < 0.0 { 0.0 } else { y };
+                let out = filled(v.len(), |out| {
+                    out.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c)).for_each(|(o, i)| {
+                        for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
+                            for (((o, &x), &s), &t) in orow.iter_mut().zip(irow).zip(&a.scale).zip(&a.shift) {
+                                let y = x * s + t;
+                                o.write(if relu && y < 0.0 { 0.0 } else { y });
+                            }
                         }
-                    }
+                    })
                 });
                 tensor(out, Shape::new([p, c]))
             }
@@ -829,7 +847,6 @@ pub mod flex_kernels {
                 let relu = mode.relu;
                 let n = p.max(1) as f64;
                 let to32 = |s: Vec<f64>| s.into_iter().map(|v| v as f32).collect::<Vec<f32>>();
-                let mut dx = vec![0f32; v.len()];
                 if mode.pool > 0 {
                     // The gradient reaches each group's maximum only (the first, on a tie), then
                     // flows back through the normalisation: dense in dx through the statistics.
@@ -862,19 +879,19 @@ pub mod flex_kernels {
                     }
                     let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
                     let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
-                    dx.par_chunks_mut(pool * c).zip(v.par_chunks(pool * c).zip(&picks)).for_each(
-                        |(o, (i, (at, dz)))| {
-                            for (orow, irow) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)) {
-                                for j in 0..c {
-                                    let xh = irow[j] * a.is[j] + a.k0[j];
-                                    orow[j] = -a.scale[j] * (mdz[j] + xh * mdzx[j]);
+                    let dx = filled(v.len(), |dx| {
+                        dx.par_chunks_mut(pool * c).zip(v.par_chunks(pool * c).zip(&picks)).for_each(
+                            |(o, (i, (at, dz)))| {
+                                for (r, (orow, irow)) in o.chunks_exact_mut(c).zip(i.chunks_exact(c)).enumerate() {
+                                    for j in 0..c {
+                                        let xh = irow[j] * a.is[j] + a.k0[j];
+                                        let d = -a.scale[j] * (mdz[j] + xh * mdzx[j]);
+                                        orow[j].write(if r == at[j] { d + a.scale[j] * dz[j] } else { d });
+                                    }
                                 }
-                            }
-                            for j in 0..c {
-                                o[at[j] * c + j] += a.scale[j] * dz[j];
-                            }
-                        },
-                    );
+                            },
+                        )
+                    });
                     return [
                         tensor(dx, Shape::new([p, c])),
                         tensor(to32(sdzx), Shape::new([c])),
@@ -915,21 +932,23 @@ pub mod flex_kernels {
                     .reduce(|| (vec![0f64; c], vec![0f64; c]), add_pair);
                 let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
                 let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
-                dx.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c).zip(dy.par_chunks(ROWS * c))).for_each(
-                    |(o, (i, d))| {
-                        let mut xh = vec![0f32; c];
-                        for ((orow, irow), drow) in
-                            o.chunks_exact_mut(c).zip(i.chunks_exact(c)).zip(d.chunks_exact(c))
-                        {
-                            row(irow, drow, orow, &mut xh);
-                            for ((((o, &xh), &k), &m1), &m2) in
-                                orow.iter_mut().zip(&xh).zip(&a.scale).zip(&mdz).zip(&mdzx)
+                let dx = filled(v.len(), |dx| {
+                    dx.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c).zip(dy.par_chunks(ROWS * c))).for_each(
+                        |(o, (i, d))| {
+                            let (mut dz, mut xh) = (vec![0f32; c], vec![0f32; c]);
+                            for ((orow, irow), drow) in
+                                o.chunks_exact_mut(c).zip(i.chunks_exact(c)).zip(d.chunks_exact(c))
                             {
-                                *o = k * (*o - m1 - xh * m2);
+                                row(irow, drow, &mut dz, &mut xh);
+                                for (((((o, &dz), &xh), &k), &m1), &m2) in
+                                    orow.iter_mut().zip(&dz).zip(&xh).zip(&a.scale).zip(&mdz).zip(&mdzx)
+                                {
+                                    o.write(k * (dz - m1 - xh * m2));
+                                }
                             }
-                        }
-                    },
-                );
+                        },
+                    )
+                });
                 [
                     tensor(dx, Shape::new([p, c])),
                     tensor(to32(sdzx), Shape::new([c])),
@@ -962,19 +981,21 @@ pub mod flex_kernels {
                 let film = film.as_ref().map(|[s, t]| (values(s), values(t)));
                 let cg = c / groups;
                 let span = cg * l;
-                let mut out = vec![0f32; v.len()];
-                out.par_chunks_mut(span).zip(v.par_chunks(span)).enumerate().for_each(|(k, (o, i))| {
-                    let c0 = (k % groups) * cg;
-                    let bc0 = (k / groups) * c + c0;
-                    let (mean, invstd) = moments(i, epsilon);
-                    for (ch, (orow, irow)) in o.chunks_exact_mut(l).zip(i.chunks_exact(l)).enumerate() {
-                        let s = g[c0 + ch] * invstd;
-                        let t = b[c0 + ch] - mean * s;
-                        let (fs, ft) = film.as_ref().map_or((1.0, 0.0), |(fs, ft)| (fs[bc0 + ch], ft[bc0 + ch]));
-                        for (o, &x) in orow.iter_mut().zip(irow) {
-                            *o = mish_and_grad(x * s + t).0 * fs + ft;
+                let out = filled(v.len(), |out| {
+                    out.par_chunks_mut(span).zip(v.par_chunks(span)).enumerate().for_each(|(k, (o, i))| {
+                        let c0 = (k % groups) * cg;
+                        let bc0 = (k / groups) * c + c0;
+                        let (mean, invstd) = moments(i, epsilon);
+                        for (ch, (orow, irow)) in o.chunks_exact_mut(l).zip(i.chunks_exact(l)).enumerate() {
+                            let s = g[c0 + ch] * invstd;
+                            let t = b[c0 + ch] - mean * s;
+                            let (fs, ft) =
+                                film.as_ref().map_or((1.0, 0.0), |(fs, ft)| (fs[bc0 + ch], ft[bc0 + ch]));
+                            for (o, &x) in orow.iter_mut().zip(irow) {
+                                o.write(mish_and_grad(x * s + t).0 * fs + ft);
+                            }
                         }
-                    }
+                    })
                 });
                 tensor(out, shape)
             }
@@ -1077,16 +1098,16 @@ pub mod flex_kernels {
                 let (v, w, bias) = (values(&x), values(&weight), values(&bias));
                 let col = im2col(&g, &v);
                 // Y [Co, B Lo] = W [Co, Ci K] x col [Ci K, B Lo]
-                let mut yt = vec![0f32; g.co * g.n];
-                matmul(&mut yt, (g.co, g.n, g.kc), (&w, g.kc as isize, 1), (&col, g.n as isize, 1), false);
+                let yt = matmul_new((g.co, g.n, g.kc), (&w, g.kc as isize, 1), (&col, g.n as isize, 1));
                 let (lo, n) = (g.lo, g.n);
-                let mut out = vec![0f32; g.b * g.co * lo];
-                out.par_chunks_mut(g.co * lo).enumerate().for_each(|(bb, ob)| {
-                    for (c, orow) in ob.chunks_exact_mut(lo).enumerate() {
-                        for (o, &y) in orow.iter_mut().zip(&yt[c * n + bb * lo..][..lo]) {
-                            *o = y + bias[c];
+                let out = filled(g.b * g.co * lo, |out| {
+                    out.par_chunks_mut(g.co * lo).enumerate().for_each(|(bb, ob)| {
+                        for (c, orow) in ob.chunks_exact_mut(lo).enumerate() {
+                            for (o, &y) in orow.iter_mut().zip(&yt[c * n + bb * lo..][..lo]) {
+                                o.write(y + bias[c]);
+                            }
                         }
-                    }
+                    })
                 });
                 tensor(out, Shape::new([g.b, g.co, lo]))
             }
@@ -1102,9 +1123,15 @@ pub mod flex_kernels {
                 assert_eq!(wi, ci, "linear_rows: the weight's input width");
                 let (v, w, b) = (values(&x), values(&weight), values(&bias));
                 // Y [P, Co] = bias + X [P, Ci] x W^T [Ci, Co]
-                let mut out = vec![0f32; p * co];
-                out.par_chunks_mut(ROWS * co)
-                    .for_each(|o| o.chunks_exact_mut(co).for_each(|r| r.copy_from_slice(&b)));
+                let mut out = filled(p * co, |out| {
+                    out.par_chunks_mut(ROWS * co).for_each(|o| {
+                        o.chunks_exact_mut(co).for_each(|r| {
+                            r.iter_mut().zip(b.iter()).for_each(|(d, &b)| {
+                                d.write(b);
+                            })
+                        })
+                    })
+                });
                 matmul(&mut out, (p, co, ci), (&v, ci as isize, 1), (&w, 1, ci as isize), true);
                 tensor(out, Shape::new([p, co]))
             }
@@ -1120,13 +1147,11 @@ pub mod flex_kernels {
                 let ((p, ci), (co, _)) = (dims2(&x), dims2(&weight));
                 let (v, w, dy) = (values(&x), values(&weight), values(&grad));
                 // dW [Co, Ci] = dY^T [Co, P] x X [P, Ci]
-                let mut dw = vec![0f32; co * ci];
-                matmul(&mut dw, (co, ci, p), (&dy, 1, co as isize), (&v, ci as isize, 1), false);
+                let dw = matmul_new((co, ci, p), (&dy, 1, co as isize), (&v, ci as isize, 1));
                 let db: Vec<f32> = row_sums(&dy, co, false).0.into_iter().map(|s| s as f32).collect();
                 let dx = need_x.then(|| {
                     // dX [P, Ci] = dY [P, Co] x W [Co, Ci]
-                    let mut dx = vec![0f32; p * ci];
-                    matmul(&mut dx, (p, ci, co), (&dy, co as isize, 1), (&w, ci as isize, 1), false);
+                    let dx = matmul_new((p, ci, co), (&dy, co as isize, 1), (&w, ci as isize, 1));
                     tensor(dx, Shape::new([p, ci]))
                 });
                 (dx, tensor(dw, Shape::new([co, ci])), tensor(db, Shape::new([co])))
@@ -1144,21 +1169,22 @@ pub mod flex_kernels {
                 let (v, w, dy) = (values(&x), values(&weight), values(&grad));
                 let (lo, n, kc) = (g.lo, g.n, g.kc);
                 // dY [Co, B Lo] from dy [B, Co, Lo]
-                let mut dyt = vec![0f32; g.co * n];
-                dyt.par_chunks_mut(n).enumerate().for_each(|(c, row)| {
-                    for bb in 0..g.b {
-                        row[bb * lo..][..lo].copy_from_slice(&dy[(bb * g.co + c) * lo..][..lo]);
-                    }
+                let dyt = filled(g.co * n, |dyt| {
+                    dyt.par_chunks_mut(n).enumerate().for_each(|(c, row)| {
+                        for bb in 0..g.b {
+                            for (d, &s) in row[bb * lo..][..lo].iter_mut().zip(&dy[(bb * g.co + c) * lo..][..lo]) {
+                                d.write(s);
+                            }
+                        }
+                    })
                 });
                 let db: Vec<f32> =
                     dyt.par_chunks(n).map(|r| r.iter().map(|&v| v as f64).sum::<f64>() as f32).collect();
                 let col = im2col(&g, &v);
                 // dW [Co, Ci K] = dY [Co, B Lo] x col^T [B Lo, Ci K]
-                let mut dw = vec![0f32; g.co * kc];
-                matmul(&mut dw, (g.co, kc, n), (&dyt, n as isize, 1), (&col, 1, n as isize), false);
+                let dw = matmul_new((g.co, kc, n), (&dyt, n as isize, 1), (&col, 1, n as isize));
                 // dcol [Ci K, B Lo] = W^T [Ci K, Co] x dY [Co, B Lo]
-                let mut dcol = vec![0f32; kc * n];
-                matmul(&mut dcol, (kc, n, g.co), (&w, 1, kc as isize), (&dyt, n as isize, 1), false);
+                let dcol = matmul_new((kc, n, g.co), (&w, 1, kc as isize), (&dyt, n as isize, 1));
                 let dx = col2im(&g, &dcol);
                 [
                     tensor(dx, Shape::new([g.b, g.ci, g.l])),
@@ -1204,18 +1230,27 @@ pub mod flex_kernels {
 
     wide! {
     fn im2col(g: &ConvGeom, x: &[f32]) -> Vec<f32> {
-        let mut col = vec![0f32; g.kc * g.n];
-        col.par_chunks_mut(g.n).enumerate().for_each(|(r, row)| {
-            let (c, j) = (r / g.k, r % g.k);
-            let ts = g.taps(j);
-            for bb in 0..g.b {
-                let src = &x[(bb * g.ci + c) * g.l..][..g.l];
-                let dst = &mut row[bb * g.lo..][..g.lo];
-                let s0 = ts.start + j - g.p;
-                dst[ts.clone()].copy_from_slice(&src[s0..s0 + ts.len()]);
-            }
-        });
-        col
+        filled(g.kc * g.n, |col| {
+            col.par_chunks_mut(g.n).enumerate().for_each(|(r, row)| {
+                let (c, j) = (r / g.k, r % g.k);
+                let ts = g.taps(j);
+                for bb in 0..g.b {
+                    let src = &x[(bb * g.ci + c) * g.l..][..g.l];
+                    let dst = &mut row[bb * g.lo..][..g.lo];
+                    let s0 = ts.start + j - g.p;
+                    // The padding's zeros, then the tap's inputs, then zeros.
+                    dst[..ts.start].iter_mut().for_each(|d| {
+                        d.write(0.0);
+                    });
+                    for (d, &s) in dst[ts.clone()].iter_mut().zip(&src[s0..s0 + ts.len()]) {
+                        d.write(s);
+                    }
+                    dst[ts.end..].iter_mut().for_each(|d| {
+                        d.write(0.0);
+                    });
+                }
+            })
+        })
     }
     }
 
@@ -1247,6 +1282,32 @@ pub mod flex_kernels {
         accumulate: bool,
     ) {
         assert_eq!(dst.len(), m * n);
+        // SAFETY: `dst` holds the m x n floats gemm reads (when accumulating) and writes.
+        unsafe { gemm_raw(dst.as_mut_ptr(), (m, n, k), lhs, rhs, accumulate) }
+    }
+
+    /// `lhs [m, k] x rhs [k, n]` into a new row-major buffer, written by gemm whole (it does
+    /// not read its destination when not accumulating), so never zeroed first.
+    fn matmul_new(
+        (m, n, k): (usize, usize, usize),
+        lhs: (&[f32], isize, isize),
+        rhs: (&[f32], isize, isize),
+    ) -> Vec<f32> {
+        filled(m * n, |dst| {
+            // SAFETY: `dst` has room for the m x n floats gemm writes; it reads none of them.
+            unsafe { gemm_raw(dst.as_mut_ptr().cast(), (m, n, k), lhs, rhs, false) }
+        })
+    }
+
+    /// [`matmul`] into `dst`, which must have room for `m x n` floats (initialised when
+    /// `accumulate`).
+    unsafe fn gemm_raw(
+        dst: *mut f32,
+        (m, n, k): (usize, usize, usize),
+        lhs: (&[f32], isize, isize),
+        rhs: (&[f32], isize, isize),
+        accumulate: bool,
+    ) {
         let parallel =
             if m * n * k >= 1 << 18 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
         // SAFETY: every index the strides reach lies inside its slice: lhs (m-1) rs + (k-1) cs
@@ -1256,7 +1317,7 @@ pub mod flex_kernels {
                 m,
                 n,
                 k,
-                dst.as_mut_ptr(),
+                dst,
                 1,
                 n as isize,
                 accumulate,
