@@ -119,8 +119,8 @@ pub fn keep_freed_memory() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         #[cfg(all(target_os = "linux", target_env = "gnu"))]
-        // SAFETY: mallopt only sets allocator parameters; it is called before any worker thread
-        // of this module runs, and glibc serialises it against allocation anyway.
+        // SAFETY: mallopt only sets allocator parameters, and glibc takes its arena lock for
+        // it, so allocations on other threads meanwhile are safe.
         unsafe {
             libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
             libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
