@@ -604,7 +604,6 @@ fn mish_and_grad(x: f32) -> (f32, f32) {
     (x * t, t + x * (1.0 - t * t) * sig)
 }
 
-/// The flex kernels: loops over contiguous `f32` buffers.
 /// Forces the baseline (SSE2) versions of flex's kernels where [`wide!`] made two (tests
 /// compare the two bit for bit).
 pub(crate) static BASELINE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
@@ -647,6 +646,7 @@ macro_rules! wide {
     };
 }
 
+/// The flex kernels: loops over contiguous `f32` buffers.
 pub mod flex_kernels {
     use super::{Kernels, NormRows, mish_and_grad};
     use burn::backend::flex::{Flex, FlexTensor};
@@ -1132,7 +1132,7 @@ pub mod flex_kernels {
                         })
                     })
                 });
-                matmul(&mut out, (p, co, ci), (&v, ci as isize, 1), (&w, 1, ci as isize), true);
+                matmul_add(&mut out, (p, co, ci), (&v, ci as isize, 1), (&w, 1, ci as isize));
                 tensor(out, Shape::new([p, co]))
             }
         }
@@ -1272,18 +1272,17 @@ pub mod flex_kernels {
     }
     }
 
-    /// `dst [m, n] = lhs [m, k] x rhs [k, n]` (`+=` when `accumulate`), each operand given with
-    /// its (row, column) strides; `dst` row-major.
-    fn matmul(
+    /// `dst [m, n] += lhs [m, k] x rhs [k, n]`, each operand given with its (row, column)
+    /// strides; `dst` row-major.
+    fn matmul_add(
         dst: &mut [f32],
         (m, n, k): (usize, usize, usize),
         lhs: (&[f32], isize, isize),
         rhs: (&[f32], isize, isize),
-        accumulate: bool,
     ) {
         assert_eq!(dst.len(), m * n);
-        // SAFETY: `dst` holds the m x n floats gemm reads (when accumulating) and writes.
-        unsafe { gemm_raw(dst.as_mut_ptr(), (m, n, k), lhs, rhs, accumulate) }
+        // SAFETY: `dst` holds the m x n floats gemm reads and writes.
+        unsafe { gemm_raw(dst.as_mut_ptr(), (m, n, k), lhs, rhs, true) }
     }
 
     /// `lhs [m, k] x rhs [k, n]` into a new row-major buffer, written by gemm whole (it does
@@ -1299,7 +1298,7 @@ pub mod flex_kernels {
         })
     }
 
-    /// [`matmul`] into `dst`, which must have room for `m x n` floats (initialised when
+    /// `lhs x rhs` (`+=` when `accumulate`, as [`matmul_add`]) into `dst`, which must have room for `m x n` floats (initialised when
     /// `accumulate`).
     unsafe fn gemm_raw(
         dst: *mut f32,
