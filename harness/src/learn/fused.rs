@@ -691,7 +691,8 @@ pub mod flex_kernels {
     wide! {
     /// Per-channel sums of `x` and, when `squares`, of `x^2` over the rows, in f64.
     fn row_sums(x: &[f32], c: usize, squares: bool) -> (Vec<f64>, Vec<f64>) {
-        x.par_chunks(ROWS * c)
+        let parts = x
+            .par_chunks(ROWS * c)
             .map(|chunk| {
                 let (mut s1, mut s2) = (vec![0f64; c], vec![0f64; c]);
                 for row in chunk.chunks_exact(c) {
@@ -709,14 +710,21 @@ pub mod flex_kernels {
                 }
                 (s1, s2)
             })
-            .reduce(|| (vec![0f64; c], vec![0f64; c]), add_pair)
+            .collect();
+        in_order(parts, c)
     }
     }
 
-    fn add_pair(mut a: (Vec<f64>, Vec<f64>), b: (Vec<f64>, Vec<f64>)) -> (Vec<f64>, Vec<f64>) {
-        a.0.iter_mut().zip(&b.0).for_each(|(x, y)| *x += y);
-        a.1.iter_mut().zip(&b.1).for_each(|(x, y)| *x += y);
-        a
+    /// The per-chunk partial sums added in chunk order. Not rayon's `reduce`: it adds along
+    /// its split tree, which the threads and their work stealing shape (cells that train at
+    /// once share the engine's pool), and f64 addition is not associative, so the bits of a
+    /// training could change from run to run.
+    fn in_order(parts: Vec<(Vec<f64>, Vec<f64>)>, c: usize) -> (Vec<f64>, Vec<f64>) {
+        parts.into_iter().fold((vec![0f64; c], vec![0f64; c]), |mut a, b| {
+            a.0.iter_mut().zip(&b.0).for_each(|(x, y)| *x += y);
+            a.1.iter_mut().zip(&b.1).for_each(|(x, y)| *x += y);
+            a
+        })
     }
 
     /// Means and biased variances per channel.
@@ -914,7 +922,7 @@ pub mod flex_kernels {
                         *xh = x * i + k;
                     }
                 };
-                let (sdz, sdzx) = v
+                let parts = v
                     .par_chunks(ROWS * c)
                     .zip(dy.par_chunks(ROWS * c))
                     .map(|(i, d)| {
@@ -929,7 +937,8 @@ pub mod flex_kernels {
                         }
                         (s1, s2)
                     })
-                    .reduce(|| (vec![0f64; c], vec![0f64; c]), add_pair);
+                    .collect();
+                let (sdz, sdzx) = in_order(parts, c);
                 let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
                 let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
                 let dx = filled(v.len(), |dx| {
@@ -1356,6 +1365,57 @@ pub mod flex_kernels {
         let mean = s1 / n;
         let var = (s2 / n - mean * mean).max(0.0);
         (mean as f32, (1.0 / (var + epsilon).sqrt()) as f32)
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        /// A `[chunks x ROWS, c]` input whose chunk `k` holds `parts[k]` in its first row and
+        /// zeros below: each chunk's partial sum is exactly `parts[k]`.
+        fn chunked(parts: &[f32], c: usize) -> FlexTensor {
+            let mut v = vec![0f32; parts.len() * ROWS * c];
+            for (k, &s) in parts.iter().enumerate() {
+                v[k * ROWS * c..][..c].fill(s);
+            }
+            tensor(v, Shape::new([parts.len() * ROWS, c]))
+        }
+
+        /// Partial sums whose total depends on the order they are added in: `1 + B` is `B`
+        /// in f64, so summed left to right they give 1 (only the last 1 survives), while
+        /// any split into halves loses the 1s on both sides of `B` and `-B`.
+        const PARTS: [f32; 8] = [1.0, B, 1.0, 1.0, 1.0, 1.0, -B, 1.0];
+        /// 2^60, whose f64 spacing is 256.
+        const B: f32 = 1_152_921_504_606_846_976.0;
+
+        /// Per-channel sums are the same bits at every thread count (rayon's `reduce`, used
+        /// before, added along its split tree and gave 0 here, not the in-order 1): the bits a
+        /// training gives cannot depend on the threads, nor on the cells that share the pool.
+        #[test]
+        fn row_sums_add_in_chunk_order_at_any_thread_count() {
+            let c = 3;
+            let n = (PARTS.len() * ROWS) as f64;
+            let in_order = PARTS.iter().fold(0f64, |s, &p| s + p as f64);
+            assert_eq!(in_order, 1.0);
+            for threads in [1, 2, 3, 5, 8] {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let (stats, grads) = pool.install(|| {
+                    let stats = <Flex as Kernels>::row_stats(chunked(&PARTS, c));
+                    let ones = tensor(vec![1f32; c], Shape::new([c]));
+                    let zeros = tensor(vec![0f32; c], Shape::new([c]));
+                    let unit = tensor([vec![0f32; c], vec![1f32; c]].concat(), Shape::new([2, c]));
+                    let mode = NormRows { epsilon: 0.0, pool: 0, relu: false };
+                    let x = tensor(vec![0f32; PARTS.len() * ROWS * c], Shape::new([PARTS.len() * ROWS, c]));
+                    let grads =
+                        <Flex as Kernels>::batch_norm_rows_backward(x, unit, ones, zeros, chunked(&PARTS, c), mode);
+                    (stats, grads)
+                });
+                let stats = values(&stats).to_vec();
+                assert_eq!(stats[..c], vec![(in_order / n) as f32; c][..], "means at {threads} threads");
+                // beta's gradient is the sum of the output's gradient over the rows.
+                assert_eq!(values(&grads[2]).to_vec(), vec![in_order as f32; c], "d beta at {threads} threads");
+            }
+        }
     }
 }
 
