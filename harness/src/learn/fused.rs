@@ -127,6 +127,47 @@ pub trait Kernels: burn::backend::Backend {
         grad: FloatTensor<Self>,
         need_x: bool,
     ) -> (Option<FloatTensor<Self>>, FloatTensor<Self>, FloatTensor<Self>);
+    /// One AdamW step of one parameter, element by element, in burn's order of `f32`
+    /// operations (burn-optim 0.22.1 `AdamW` without AMSGrad): `m1 = m1 b1 + g (1 - b1)` and
+    /// `m2 = m2 b2 + g^2 (1 - b2)` (`m1 = g (1 - b1)`, `m2 = g^2 (1 - b2)` at the first step,
+    /// `moments` none), then `param keep - (m1 / c1) / (sqrt(m2 / c2) + eps) lr`. Gives
+    /// `[param, m1, m2]`.
+    fn adamw(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        moments: Option<[FloatTensor<Self>; 2]>,
+        step: AdamStep,
+    ) -> [FloatTensor<Self>; 3];
+    /// `ema keep + src take`, element by element (the EMA of the weights).
+    fn ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self>;
+}
+
+/// The scalars of one [`Kernels::adamw`] step, each already the `f32` burn's `AdamW` uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamStep {
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+    /// `1 - beta_1^t` and `1 - beta_2^t` at step `t` (from 1).
+    pub correction_1: f32,
+    pub correction_2: f32,
+    /// `1 - lr weight_decay` (1 without decay: burn then skips the product, and `x 1` is `x`).
+    pub keep: f32,
+    pub lr: f32,
+}
+
+impl AdamStep {
+    fn of(beta: [f32; 2], epsilon: f32, correction: [f32; 2], keep_lr: [f32; 2]) -> Self {
+        let [beta_1, beta_2] = beta;
+        let [correction_1, correction_2] = correction;
+        let [keep, lr] = keep_lr;
+        AdamStep { beta_1, beta_2, epsilon, correction_1, correction_2, keep, lr }
+    }
+
+    /// `(1 - beta_1, 1 - beta_2)`.
+    fn factors(self) -> (f32, f32) {
+        (1.0 - self.beta_1, 1.0 - self.beta_2)
+    }
 }
 
 pub use self::extension::FusedOps;
@@ -181,6 +222,27 @@ mod extension {
             weight: FloatTensor<Self>,
             bias: FloatTensor<Self>,
         ) -> FloatTensor<Self>;
+        #[allow(clippy::too_many_arguments)]
+        fn fused_adamw(
+            param: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+            moment_1: FloatTensor<Self>,
+            moment_2: FloatTensor<Self>,
+            beta: [f32; 2],
+            epsilon: f32,
+            correction: [f32; 2],
+            keep_lr: [f32; 2],
+        ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+        /// [`FusedOps::fused_adamw`] at the first step (no moments yet).
+        fn fused_adamw_first(
+            param: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+            beta: [f32; 2],
+            epsilon: f32,
+            correction: [f32; 2],
+            keep_lr: [f32; 2],
+        ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+        fn fused_ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self>;
     }
 }
 
@@ -240,6 +302,35 @@ macro_rules! direct {
             ) -> FloatTensor<Self> {
                 <$b as Kernels>::linear_rows(x, weight, bias)
             }
+            fn fused_adamw(
+                param: FloatTensor<Self>,
+                grad: FloatTensor<Self>,
+                moment_1: FloatTensor<Self>,
+                moment_2: FloatTensor<Self>,
+                beta: [f32; 2],
+                epsilon: f32,
+                correction: [f32; 2],
+                keep_lr: [f32; 2],
+            ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+                let step = AdamStep::of(beta, epsilon, correction, keep_lr);
+                let [p, m1, m2] = <$b as Kernels>::adamw(param, grad, Some([moment_1, moment_2]), step);
+                (p, m1, m2)
+            }
+            fn fused_adamw_first(
+                param: FloatTensor<Self>,
+                grad: FloatTensor<Self>,
+                beta: [f32; 2],
+                epsilon: f32,
+                correction: [f32; 2],
+                keep_lr: [f32; 2],
+            ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+                let step = AdamStep::of(beta, epsilon, correction, keep_lr);
+                let [p, m1, m2] = <$b as Kernels>::adamw(param, grad, None, step);
+                (p, m1, m2)
+            }
+            fn fused_ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self> {
+                <$b as Kernels>::ema_mix(ema, src, keep, take)
+            }
         }
     };
 }
@@ -260,6 +351,20 @@ macro_rules! register_grads {
             }
         }
     };
+}
+
+/// An autodiff tensor of `t` that no gradient flows through.
+fn untracked<B: Kernels, C: CheckpointStrategy>(t: FloatTensor<B>) -> FloatTensor<Autodiff<B, C>> {
+    #[derive(Debug)]
+    struct NoBackward;
+    impl<B: Kernels> Backward<B, 0> for NoBackward {
+        type State = ();
+        fn backward(self, _: Ops<(), 0>, _: &mut Gradients, _: &mut Checkpointer) {}
+    }
+    match NoBackward.prepare::<C>([]).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish((), t),
+        OpsKind::UnTracked(prep) => prep.finish(t),
+    }
 }
 
 impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
@@ -321,16 +426,7 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
 
     fn fused_row_stats(x: FloatTensor<Self>) -> FloatTensor<Self> {
         // Statistics for the running averages: not differentiated.
-        #[derive(Debug)]
-        struct NoBackward;
-        impl<B: Kernels> Backward<B, 0> for NoBackward {
-            type State = ();
-            fn backward(self, _: Ops<(), 0>, _: &mut Gradients, _: &mut Checkpointer) {}
-        }
-        match NoBackward.prepare::<C>([]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish((), B::row_stats(x.into_primitive())),
-            OpsKind::UnTracked(prep) => prep.finish(B::row_stats(x.into_primitive())),
-        }
+        untracked::<B, C>(B::row_stats(x.into_primitive()))
     }
 
     fn fused_group_norm_mish(
@@ -461,11 +557,85 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
             OpsKind::UnTracked(prep) => prep.finish(<B as Kernels>::linear_rows(x, weight, bias)),
         }
     }
+
+    // The optimiser's ops are never differentiated (burn steps the inner backend's tensors);
+    // on autodiff tensors they run on the primitives and give untracked tensors.
+    fn fused_adamw(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        moment_1: FloatTensor<Self>,
+        moment_2: FloatTensor<Self>,
+        beta: [f32; 2],
+        epsilon: f32,
+        correction: [f32; 2],
+        keep_lr: [f32; 2],
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let moments = Some([moment_1.into_primitive(), moment_2.into_primitive()]);
+        let step = AdamStep::of(beta, epsilon, correction, keep_lr);
+        let [p, m1, m2] = B::adamw(param.into_primitive(), grad.into_primitive(), moments, step);
+        (untracked::<B, C>(p), untracked::<B, C>(m1), untracked::<B, C>(m2))
+    }
+
+    fn fused_adamw_first(
+        param: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        beta: [f32; 2],
+        epsilon: f32,
+        correction: [f32; 2],
+        keep_lr: [f32; 2],
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let step = AdamStep::of(beta, epsilon, correction, keep_lr);
+        let [p, m1, m2] = B::adamw(param.into_primitive(), grad.into_primitive(), None, step);
+        (untracked::<B, C>(p), untracked::<B, C>(m1), untracked::<B, C>(m2))
+    }
+
+    fn fused_ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self> {
+        untracked::<B, C>(B::ema_mix(ema.into_primitive(), src.into_primitive(), keep, take))
+    }
 }
 
 /// Mish, `x tanh(softplus(x))`, as one op.
 pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(Dispatch::fused_mish(x.into_dispatch()))
+}
+
+/// One AdamW step of a parameter ([`Kernels::adamw`]), one op: `(param, moment_1,
+/// moment_2)`, `moments` none at the first step.
+pub fn adamw<const D: usize>(
+    param: Tensor<D>,
+    grad: Tensor<D>,
+    moments: Option<(Tensor<D>, Tensor<D>)>,
+    step: AdamStep,
+) -> (Tensor<D>, Tensor<D>, Tensor<D>) {
+    let (beta, correction, keep_lr) =
+        ([step.beta_1, step.beta_2], [step.correction_1, step.correction_2], [step.keep, step.lr]);
+    let (param, grad) = (param.into_dispatch(), grad.into_dispatch());
+    let (p, a, b) = match moments {
+        Some((m1, m2)) => Dispatch::fused_adamw(
+            param,
+            grad,
+            m1.into_dispatch(),
+            m2.into_dispatch(),
+            beta,
+            step.epsilon,
+            correction,
+            keep_lr,
+        ),
+        None => Dispatch::fused_adamw_first(param, grad, beta, step.epsilon, correction, keep_lr),
+    };
+    (Tensor::from_dispatch(p), Tensor::from_dispatch(a), Tensor::from_dispatch(b))
+}
+
+/// `ema decay + src (1 - decay)`, one op, with the `f32` scalars burn's `mul_scalar` would
+/// use (`decay` and `1 - decay` rounded from `f64`): the bits of
+/// `ema.mul_scalar(decay) + src.mul_scalar(1.0 - decay)`.
+pub fn ema_mix<const D: usize>(ema: Tensor<D>, src: Tensor<D>, decay: f64) -> Tensor<D> {
+    Tensor::from_dispatch(Dispatch::fused_ema_mix(
+        ema.into_dispatch(),
+        src.into_dispatch(),
+        decay as f32,
+        (1.0 - decay) as f32,
+    ))
 }
 
 /// `bn` applied to rows `[P, C]` (channels last: the P rows are its batch), then ReLU when
@@ -648,7 +818,7 @@ macro_rules! wide {
 
 /// The flex kernels: loops over contiguous `f32` buffers.
 pub mod flex_kernels {
-    use super::{Kernels, NormRows, mish_and_grad};
+    use super::{AdamStep, Kernels, NormRows, mish_and_grad};
     use burn::backend::flex::{Flex, FlexTensor};
     use burn::tensor::{DType, Shape, TensorData};
     use rayon::prelude::*;
@@ -1168,6 +1338,86 @@ pub mod flex_kernels {
         }
 
         wide! {
+            fn adamw(
+                param: FlexTensor,
+                grad: FlexTensor,
+                moments: Option<[FlexTensor; 2]>,
+                step: AdamStep,
+            ) -> [FlexTensor; 3] {
+                const CHUNK: usize = 1 << 12;
+                let shape = param.layout().shape().clone();
+                let (p, g) = (values(&param), values(&grad));
+                let n = p.len();
+                assert_eq!(g.len(), n, "adamw: the gradient's size");
+                let moments = moments.as_ref().map(|[a, b]| (values(a), values(b)));
+                let (f1, f2) = step.factors();
+                let (mut po, mut m1o, mut m2o) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+                let (pd, m1d, m2d) =
+                    (&mut po.spare_capacity_mut()[..n], &mut m1o.spare_capacity_mut()[..n], &mut m2o.spare_capacity_mut()[..n]);
+                // Every scalar a local copied into the loops (read through a reference, each
+                // would be reloaded per element, and the loop would not vectorise).
+                let AdamStep { beta_1: b1, beta_2: b2, epsilon: eps, correction_1: c1, correction_2: c2, keep, lr } =
+                    step;
+                let update = move |p: f32, a: f32, b: f32| p * keep - (a / c1) / ((b / c2).sqrt() + eps) * lr;
+                let (p, g, moments) = (&*p, &*g, moments.as_ref().map(|(a, b)| (&**a, &**b)));
+                pd.par_chunks_mut(CHUNK).zip(m1d.par_chunks_mut(CHUNK).zip(m2d.par_chunks_mut(CHUNK))).enumerate().for_each(
+                    move |(k, (pd, (m1d, m2d)))| {
+                        let r = k * CHUNK..k * CHUNK + pd.len();
+                        let outs = pd.iter_mut().zip(m1d.iter_mut().zip(m2d.iter_mut()));
+                        let ins = p[r.clone()].iter().zip(&g[r.clone()]);
+                        // Zipped slices, no index: the loops vectorise (the operations are
+                        // the same per element, so the bits are too).
+                        match moments {
+                            Some((m1, m2)) => {
+                                let olds = m1[r.clone()].iter().zip(&m2[r]);
+                                for ((po, (ao, bo)), ((&p, &g), (&a, &b))) in outs.zip(ins.zip(olds)) {
+                                    let (a, b) = (a * b1 + g * f1, b * b2 + g * g * f2);
+                                    po.write(update(p, a, b));
+                                    ao.write(a);
+                                    bo.write(b);
+                                }
+                            }
+                            None => {
+                                for ((po, (ao, bo)), (&p, &g)) in outs.zip(ins) {
+                                    let (a, b) = (g * f1, g * g * f2);
+                                    po.write(update(p, a, b));
+                                    ao.write(a);
+                                    bo.write(b);
+                                }
+                            }
+                        }
+                    },
+                );
+                // SAFETY: the loop above wrote all `n` elements of each buffer (its chunks
+                // cover the three alike).
+                unsafe {
+                    po.set_len(n);
+                    m1o.set_len(n);
+                    m2o.set_len(n);
+                }
+                [tensor(po, shape.clone()), tensor(m1o, shape.clone()), tensor(m2o, shape)]
+            }
+        }
+
+        wide! {
+            fn ema_mix(ema: FlexTensor, src: FlexTensor, keep: f32, take: f32) -> FlexTensor {
+                let shape = ema.layout().shape().clone();
+                let (e, s) = (values(&ema), values(&src));
+                assert_eq!(e.len(), s.len(), "ema_mix: the sizes");
+                let out = filled(e.len(), |out| {
+                    out.par_chunks_mut(1 << 14).zip(e.par_chunks(1 << 14).zip(s.par_chunks(1 << 14))).for_each(
+                        |(o, (e, s))| {
+                            for ((o, &e), &s) in o.iter_mut().zip(e).zip(s) {
+                                o.write(e * keep + s * take);
+                            }
+                        },
+                    )
+                });
+                tensor(out, shape)
+            }
+        }
+
+        wide! {
             fn conv1d_backward(
                 x: FlexTensor,
                 weight: FlexTensor,
@@ -1424,7 +1674,7 @@ pub mod flex_kernels {
 #[cfg(feature = "libtorch")]
 #[allow(deprecated)] // burn-tch is deprecated in 0.22; chosen by measurement (ARCHITECTURE.md)
 mod libtorch_kernels {
-    use super::{Kernels, NormRows};
+    use super::{AdamStep, Kernels, NormRows};
     use burn::backend::libtorch::{LibTorch, TchTensor};
     use burn::backend::tensor::FloatTensor;
     use tch::{Kind, Tensor};
@@ -1454,6 +1704,32 @@ mod libtorch_kernels {
     impl Kernels for LibTorch {
         fn mish(x: FloatTensor<Self>) -> FloatTensor<Self> {
             wrap(x.tensor.mish())
+        }
+
+        fn adamw(
+            param: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+            moments: Option<[FloatTensor<Self>; 2]>,
+            step: AdamStep,
+        ) -> [FloatTensor<Self>; 3] {
+            // The same operations as burn's AdamW on burn-tch, in its order.
+            let (f1, f2) = step.factors();
+            let g = &grad.tensor;
+            let (m1, m2) = match moments {
+                Some([a, b]) => (
+                    &a.tensor * step.beta_1 as f64 + g * f1 as f64,
+                    &b.tensor * step.beta_2 as f64 + (g * g) * f2 as f64,
+                ),
+                None => (g * f1 as f64, (g * g) * f2 as f64),
+            };
+            let delta =
+                (&m1 / step.correction_1 as f64) / ((&m2 / step.correction_2 as f64).sqrt() + step.epsilon as f64);
+            let p = &param.tensor * step.keep as f64 - delta * step.lr as f64;
+            [wrap(p), wrap(m1), wrap(m2)]
+        }
+
+        fn ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self> {
+            wrap(&ema.tensor * keep as f64 + &src.tensor * take as f64)
         }
 
         fn mish_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -1938,6 +2214,80 @@ pub(crate) mod tests {
         linear_rows_matches_burn(&Device::flex());
     }
 
+    /// The fused AdamW (`train::FusedAdamW`) against burn's `AdamW` over a few steps of a
+    /// small net, with and without weight decay, and the fused EMA against burn's two
+    /// `mul_scalar`s and an add: on flex the same bits, weights and optimiser records alike
+    /// (a checkpoint's record stays burn's); on libtorch within 1e-6.
+    pub fn adamw_and_ema_match_burn(device: &Device, exact: bool) {
+        use crate::learn::train::FusedAdamW;
+        use burn::nn::{Linear, LinearConfig};
+        use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+        let ad = device.clone().autodiff();
+        let weights = |m: &Linear| {
+            let mut v = values(m.weight.val().reshape([-1]));
+            v.extend(values(m.bias.as_ref().unwrap().val()));
+            v
+        };
+        let same = |what: &str, a: Vec<f32>, b: Vec<f32>| {
+            if exact {
+                let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+                assert_eq!(bits(a), bits(b), "{what}: fused and burn's differ in their bits");
+            } else {
+                close(what, a, b, 1e-6);
+            }
+        };
+        for weight_decay in [1e-2f32, 0.0] {
+            let (b1, b2, eps) = (0.95f32, 0.999f32, 1e-8f32);
+            let mut theirs = AdamWConfig::new()
+                .with_beta_1(b1)
+                .with_beta_2(b2)
+                .with_epsilon(eps)
+                .with_weight_decay(weight_decay)
+                .init();
+            let mut ours =
+                ModuleOptimizer::from(FusedAdamW { beta_1: b1, beta_2: b2, epsilon: eps, weight_decay });
+            let start = LinearConfig::new(9, 5).init(&ad);
+            let (mut a, mut b) = (start.clone(), start);
+            for step in 0..6u64 {
+                let x = random([4, 9], 40 + step, 1.5, &ad);
+                let lr = 1e-2 * (1.0 + step as f64) / 3.0;
+                let grads = |m: &Linear| GradientsParams::from_grads(m.forward(x.clone()).powi_scalar(2).sum().backward(), m);
+                let (ga, gb) = (grads(&a), grads(&b));
+                a = theirs.step(lr, a, ga);
+                b = ours.step(lr, b, gb);
+                same(&format!("weights after step {step}, decay {weight_decay}"), weights(&b), weights(&a));
+            }
+            // Our optimiser's record, through its bytes, is a state burn's AdamW resumes from
+            // (a checkpoint's record is read back so): one more step each, the same weights.
+            let bytes = ours.to_record().into_bytes().unwrap();
+            let record = OptimizerRecord::from_bytes(bytes).unwrap();
+            let mut resumed = AdamWConfig::new()
+                .with_beta_1(b1)
+                .with_beta_2(b2)
+                .with_epsilon(eps)
+                .with_weight_decay(weight_decay)
+                .init()
+                .load_record(record);
+            let x = random([4, 9], 60, 1.5, &ad);
+            let grads = |m: &Linear| GradientsParams::from_grads(m.forward(x.clone()).powi_scalar(2).sum().backward(), m);
+            let (ga, gb) = (grads(&b), grads(&b));
+            let next_theirs = resumed.step(1e-2, b.clone(), ga);
+            let next_ours = ours.step(1e-2, b, gb);
+            same(&format!("a step after a record round trip, decay {weight_decay}"), weights(&next_ours), weights(&next_theirs));
+            drop((a, theirs));
+        }
+        let (e, m) = (random([3, 70], 50, 1.0, device), random([3, 70], 51, 1.0, device));
+        for decay in [0.999, 0.9, 0.0] {
+            let want = e.clone().mul_scalar(decay) + m.clone().mul_scalar(1.0 - decay);
+            same(&format!("EMA at decay {decay}"), values(ema_mix(e.clone(), m.clone(), decay)), values(want));
+        }
+    }
+
+    #[test]
+    fn fused_adamw_and_ema_give_burns_bits_on_flex() {
+        adamw_and_ema_match_burn(&Device::flex(), true);
+    }
+
     #[test]
     fn fused_conv1d_matches_burn_on_flex() {
         conv1d_matches_burn(&Device::flex());
@@ -1962,10 +2312,12 @@ pub(crate) mod tests {
         fused_ops_match_composed(Compute::new(Backend::Libtorch, 1).unwrap().plain());
         conv1d_matches_burn(Compute::new(Backend::Libtorch, 1).unwrap().plain());
         linear_rows_matches_burn(Compute::new(Backend::Libtorch, 1).unwrap().plain());
+        adamw_and_ema_match_burn(Compute::new(Backend::Libtorch, 1).unwrap().plain(), false);
         if cuda_available() {
             fused_ops_match_composed(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
             conv1d_matches_burn(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
             linear_rows_matches_burn(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain());
+            adamw_and_ema_match_burn(Compute::new(Backend::LibtorchCuda, 1).unwrap().plain(), false);
         } else {
             eprintln!("libtorch-cuda: skipped: libtorch finds no CUDA device on this machine");
         }

@@ -5,7 +5,9 @@
 //! knows which method runs.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::optim::{AdamWConfig, GradientsParams, OptimizerRecord};
+use burn::optim::{
+    AdamWState, AdaptiveMomentumState, GradientsParams, LearningRate, ModuleOptimizer, Optimizer, OptimizerRecord,
+};
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use rand::Rng;
@@ -13,6 +15,8 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
+
+use super::fused;
 
 /// Optimisation settings (paper: AdamW, lr 3e-5, weight decay 1e-6; PFP: betas (0.95,
 /// 0.999), cosine schedule with warm-up, EMA of the weights).
@@ -384,12 +388,12 @@ where
     V: FnMut(&M) -> Option<f64>,
 {
     let mut val_curve = Vec::new();
-    let mut optim = AdamWConfig::new()
-        .with_beta_1(cfg.beta1 as f32)
-        .with_beta_2(cfg.beta2 as f32)
-        .with_epsilon(cfg.eps as f32)
-        .with_weight_decay(cfg.weight_decay as f32)
-        .init();
+    let mut optim = ModuleOptimizer::from(FusedAdamW {
+        beta_1: cfg.beta1 as f32,
+        beta_2: cfg.beta2 as f32,
+        epsilon: cfg.eps as f32,
+        weight_decay: cfg.weight_decay as f32,
+    });
     let mut batcher = Batcher::new(data, cfg.batch_size);
     let mut model = model;
     let mut ema = (cfg.ema_decay > 0.0).then(|| model.valid());
@@ -498,6 +502,55 @@ impl ModuleVisitor for Flatten {
     }
 }
 
+/// burn's `AdamW` (burn-optim 0.22.1, without AMSGrad or cautious decay) as one fused op per
+/// parameter ([`fused::adamw`]): the same `f32` operations in the same order, so the same
+/// bits (`fused_adamw_gives_burns_bits`), and the same state type, so a checkpoint's
+/// optimiser record is the one burn's would be. burn's composes about twelve passes per
+/// parameter, each on one thread: 7% of a cpu-profile step, with the other core idle.
+#[derive(Debug, Clone)]
+pub(crate) struct FusedAdamW {
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+    pub weight_decay: f32,
+}
+
+impl Optimizer for FusedAdamW {
+    type State<const D: usize> = AdamWState<D>;
+
+    fn step<const D: usize>(
+        &self,
+        lr: LearningRate,
+        tensor: Tensor<D>,
+        grad: Tensor<D>,
+        state: Option<Self::State<D>>,
+    ) -> (Tensor<D>, Option<Self::State<D>>) {
+        let (time, moments) = match state {
+            Some(s) => (s.momentum.time + 1, Some((s.momentum.moment_1, s.momentum.moment_2))),
+            None => (1, None),
+        };
+        let t = time as i32;
+        // burn: `tensor.mul_scalar(1 - lr wd)` unless the decay is 0, then `- delta.mul_scalar(lr)`.
+        let decay_rate = lr * self.weight_decay as f64;
+        let step = fused::AdamStep {
+            beta_1: self.beta_1,
+            beta_2: self.beta_2,
+            epsilon: self.epsilon,
+            correction_1: 1f32 - self.beta_1.powi(t),
+            correction_2: 1f32 - self.beta_2.powi(t),
+            keep: if decay_rate == 0.0 { 1.0 } else { (1.0 - decay_rate) as f32 },
+            lr: lr as f32,
+        };
+        let (p, m1, m2) = fused::adamw(tensor, grad, moments, step);
+        (p, Some(AdamWState::new(AdaptiveMomentumState::new(time, m1, m2))))
+    }
+
+    fn to_device<const D: usize>(mut state: Self::State<D>, device: &Device) -> Self::State<D> {
+        state.momentum = state.momentum.to_device(device);
+        state
+    }
+}
+
 struct EmaMix {
     src: std::vec::IntoIter<Tensor<1>>,
     decay: f64,
@@ -510,7 +563,7 @@ impl ModuleMapper for EmaMix {
         param.map(|t| {
             let shape = t.shape();
             let s: Tensor<D> = src.reshape(shape);
-            t.mul_scalar(decay) + s.mul_scalar(1.0 - decay)
+            fused::ema_mix(t, s, decay)
         })
     }
 }
