@@ -1077,15 +1077,18 @@ pub mod flex_kernels {
                     ];
                 }
                 // The gradient through the ReLU (where the output was positive) and xhat, per row;
-                // written as selects over whole rows so that the loops vectorise.
-                let row = |irow: &[f32], drow: &[f32], dz: &mut [f32], xh: &mut [f32]| {
+                // written as selects over whole rows so that the loops vectorise. The closures
+                // take slices by value (`move`): through a captured `&Vec` each length and
+                // pointer was reloaded per element.
+                let (scale, shift, is, k0) = (&a.scale[..], &a.shift[..], &a.is[..], &a.k0[..]);
+                let row = move |irow: &[f32], drow: &[f32], dz: &mut [f32], xh: &mut [f32]| {
                     for (((((dz, xh), &x), &d), (&s, &t)), (&i, &k)) in dz
                         .iter_mut()
                         .zip(xh.iter_mut())
                         .zip(irow)
                         .zip(drow)
-                        .zip(a.scale.iter().zip(&a.shift))
-                        .zip(a.is.iter().zip(&a.k0))
+                        .zip(scale.iter().zip(shift))
+                        .zip(is.iter().zip(k0))
                     {
                         let z = x * s + t;
                         *dz = if !relu || z > 0.0 { d } else { 0.0 };
@@ -1095,7 +1098,7 @@ pub mod flex_kernels {
                 let parts = v
                     .par_chunks(ROWS * c)
                     .zip(dy.par_chunks(ROWS * c))
-                    .map(|(i, d)| {
+                    .map(move |(i, d)| {
                         let (mut s1, mut s2) = (vec![0f64; c], vec![0f64; c]);
                         let (mut dz, mut xh) = (vec![0f32; c], vec![0f32; c]);
                         for (irow, drow) in i.chunks_exact(c).zip(d.chunks_exact(c)) {
@@ -1111,16 +1114,17 @@ pub mod flex_kernels {
                 let (sdz, sdzx) = in_order(parts, c);
                 let mdz: Vec<f32> = sdz.iter().map(|s| (s / n) as f32).collect();
                 let mdzx: Vec<f32> = sdzx.iter().map(|s| (s / n) as f32).collect();
+                let (mdz, mdzx) = (&mdz[..], &mdzx[..]);
                 let dx = filled(v.len(), |dx| {
                     dx.par_chunks_mut(ROWS * c).zip(v.par_chunks(ROWS * c).zip(dy.par_chunks(ROWS * c))).for_each(
-                        |(o, (i, d))| {
+                        move |(o, (i, d))| {
                             let (mut dz, mut xh) = (vec![0f32; c], vec![0f32; c]);
                             for ((orow, irow), drow) in
                                 o.chunks_exact_mut(c).zip(i.chunks_exact(c)).zip(d.chunks_exact(c))
                             {
                                 row(irow, drow, &mut dz, &mut xh);
                                 for (((((o, &dz), &xh), &k), &m1), &m2) in
-                                    orow.iter_mut().zip(&dz).zip(&xh).zip(&a.scale).zip(&mdz).zip(&mdzx)
+                                    orow.iter_mut().zip(&dz).zip(&xh).zip(scale).zip(mdz).zip(mdzx)
                                 {
                                     o.write(k * (dz - m1 - xh * m2));
                                 }
