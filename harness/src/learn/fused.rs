@@ -242,7 +242,12 @@ mod extension {
             correction: [f32; 2],
             keep_lr: [f32; 2],
         ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-        fn fused_ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self>;
+        fn fused_ema_mix(
+            ema: FloatTensor<Self>,
+            src: FloatTensor<Self>,
+            keep: f32,
+            take: f32,
+        ) -> FloatTensor<Self>;
     }
 }
 
@@ -328,7 +333,12 @@ macro_rules! direct {
                 let [p, m1, m2] = <$b as Kernels>::adamw(param, grad, None, step);
                 (p, m1, m2)
             }
-            fn fused_ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self> {
+            fn fused_ema_mix(
+                ema: FloatTensor<Self>,
+                src: FloatTensor<Self>,
+                keep: f32,
+                take: f32,
+            ) -> FloatTensor<Self> {
                 <$b as Kernels>::ema_mix(ema, src, keep, take)
             }
         }
@@ -589,7 +599,12 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
         (untracked::<B, C>(p), untracked::<B, C>(m1), untracked::<B, C>(m2))
     }
 
-    fn fused_ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self> {
+    fn fused_ema_mix(
+        ema: FloatTensor<Self>,
+        src: FloatTensor<Self>,
+        keep: f32,
+        take: f32,
+    ) -> FloatTensor<Self> {
         untracked::<B, C>(B::ema_mix(ema.into_primitive(), src.into_primitive(), keep, take))
     }
 }
@@ -1660,14 +1675,24 @@ pub mod flex_kernels {
                     let unit = tensor([vec![0f32; c], vec![1f32; c]].concat(), Shape::new([2, c]));
                     let mode = NormRows { epsilon: 0.0, pool: 0, relu: false };
                     let x = tensor(vec![0f32; PARTS.len() * ROWS * c], Shape::new([PARTS.len() * ROWS, c]));
-                    let grads =
-                        <Flex as Kernels>::batch_norm_rows_backward(x, unit, ones, zeros, chunked(&PARTS, c), mode);
+                    let grads = <Flex as Kernels>::batch_norm_rows_backward(
+                        x,
+                        unit,
+                        ones,
+                        zeros,
+                        chunked(&PARTS, c),
+                        mode,
+                    );
                     (stats, grads)
                 });
                 let stats = values(&stats).to_vec();
                 assert_eq!(stats[..c], vec![(in_order / n) as f32; c][..], "means at {threads} threads");
                 // beta's gradient is the sum of the output's gradient over the rows.
-                assert_eq!(values(&grads[2]).to_vec(), vec![in_order as f32; c], "d beta at {threads} threads");
+                assert_eq!(
+                    values(&grads[2]).to_vec(),
+                    vec![in_order as f32; c],
+                    "d beta at {threads} threads"
+                );
             }
         }
     }
@@ -1726,13 +1751,18 @@ mod libtorch_kernels {
                 ),
                 None => (g * f1 as f64, (g * g) * f2 as f64),
             };
-            let delta =
-                (&m1 / step.correction_1 as f64) / ((&m2 / step.correction_2 as f64).sqrt() + step.epsilon as f64);
+            let delta = (&m1 / step.correction_1 as f64)
+                / ((&m2 / step.correction_2 as f64).sqrt() + step.epsilon as f64);
             let p = &param.tensor * step.keep as f64 - delta * step.lr as f64;
             [wrap(p), wrap(m1), wrap(m2)]
         }
 
-        fn ema_mix(ema: FloatTensor<Self>, src: FloatTensor<Self>, keep: f32, take: f32) -> FloatTensor<Self> {
+        fn ema_mix(
+            ema: FloatTensor<Self>,
+            src: FloatTensor<Self>,
+            keep: f32,
+            take: f32,
+        ) -> FloatTensor<Self> {
             wrap(&ema.tensor * keep as f64 + &src.tensor * take as f64)
         }
 
@@ -2255,7 +2285,9 @@ pub(crate) mod tests {
             for step in 0..6u64 {
                 let x = random([4, 9], 40 + step, 1.5, &ad);
                 let lr = 1e-2 * (1.0 + step as f64) / 3.0;
-                let grads = |m: &Linear| GradientsParams::from_grads(m.forward(x.clone()).powi_scalar(2).sum().backward(), m);
+                let grads = |m: &Linear| {
+                    GradientsParams::from_grads(m.forward(x.clone()).powi_scalar(2).sum().backward(), m)
+                };
                 let (ga, gb) = (grads(&a), grads(&b));
                 a = theirs.step(lr, a, ga);
                 b = ours.step(lr, b, gb);
@@ -2273,17 +2305,27 @@ pub(crate) mod tests {
                 .init()
                 .load_record(record);
             let x = random([4, 9], 60, 1.5, &ad);
-            let grads = |m: &Linear| GradientsParams::from_grads(m.forward(x.clone()).powi_scalar(2).sum().backward(), m);
+            let grads = |m: &Linear| {
+                GradientsParams::from_grads(m.forward(x.clone()).powi_scalar(2).sum().backward(), m)
+            };
             let (ga, gb) = (grads(&b), grads(&b));
             let next_theirs = resumed.step(1e-2, b.clone(), ga);
             let next_ours = ours.step(1e-2, b, gb);
-            same(&format!("a step after a record round trip, decay {weight_decay}"), weights(&next_ours), weights(&next_theirs));
+            same(
+                &format!("a step after a record round trip, decay {weight_decay}"),
+                weights(&next_ours),
+                weights(&next_theirs),
+            );
             drop((a, theirs));
         }
         let (e, m) = (random([3, 70], 50, 1.0, device), random([3, 70], 51, 1.0, device));
         for decay in [0.999, 0.9, 0.0] {
             let want = e.clone().mul_scalar(decay) + m.clone().mul_scalar(1.0 - decay);
-            same(&format!("EMA at decay {decay}"), values(ema_mix(e.clone(), m.clone(), decay)), values(want));
+            same(
+                &format!("EMA at decay {decay}"),
+                values(ema_mix(e.clone(), m.clone(), decay)),
+                values(want),
+            );
         }
     }
 

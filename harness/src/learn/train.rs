@@ -6,7 +6,8 @@
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{
-    AdamWState, AdaptiveMomentumState, GradientsParams, LearningRate, ModuleOptimizer, Optimizer, OptimizerRecord,
+    AdamWState, AdaptiveMomentumState, GradientsParams, LearningRate, ModuleOptimizer, Optimizer,
+    OptimizerRecord,
 };
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
@@ -504,9 +505,9 @@ impl ModuleVisitor for Flatten {
 
 /// burn's `AdamW` (burn-optim 0.22.1, without AMSGrad or cautious decay) as one fused op per
 /// parameter ([`fused::adamw`]): the same `f32` operations in the same order, so the same
-/// bits (`fused_adamw_gives_burns_bits`), and the same state type, so a checkpoint's
-/// optimiser record is the one burn's would be. burn's composes about twelve passes per
-/// parameter, each on one thread: 7% of a cpu-profile step, with the other core idle.
+/// bits (`fused_adamw_and_ema_give_burns_bits_on_flex`), and the same state type, so a
+/// checkpoint's optimiser record is the one burn's would be. burn's composes about twelve
+/// passes per parameter, each on one thread: 7% of a cpu-profile step, the other core idle.
 #[derive(Debug, Clone)]
 pub(crate) struct FusedAdamW {
     pub beta_1: f32,
