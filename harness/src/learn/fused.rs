@@ -157,13 +157,6 @@ pub struct AdamStep {
 }
 
 impl AdamStep {
-    fn of(beta: [f32; 2], epsilon: f32, correction: [f32; 2], keep_lr: [f32; 2]) -> Self {
-        let [beta_1, beta_2] = beta;
-        let [correction_1, correction_2] = correction;
-        let [keep, lr] = keep_lr;
-        AdamStep { beta_1, beta_2, epsilon, correction_1, correction_2, keep, lr }
-    }
-
     /// `(1 - beta_1, 1 - beta_2)`.
     fn factors(self) -> (f32, f32) {
         (1.0 - self.beta_1, 1.0 - self.beta_2)
@@ -177,6 +170,7 @@ pub use self::extension::FusedOps;
 /// `allow` reaches generated items only through their module.
 #[allow(deprecated)]
 mod extension {
+    use super::AdamStep;
     use burn::backend::backend_extension;
     use burn::backend::tensor::FloatTensor;
 
@@ -222,25 +216,18 @@ mod extension {
             weight: FloatTensor<Self>,
             bias: FloatTensor<Self>,
         ) -> FloatTensor<Self>;
-        #[allow(clippy::too_many_arguments)]
         fn fused_adamw(
             param: FloatTensor<Self>,
             grad: FloatTensor<Self>,
             moment_1: FloatTensor<Self>,
             moment_2: FloatTensor<Self>,
-            beta: [f32; 2],
-            epsilon: f32,
-            correction: [f32; 2],
-            keep_lr: [f32; 2],
+            step: AdamStep,
         ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
         /// [`FusedOps::fused_adamw`] at the first step (no moments yet).
         fn fused_adamw_first(
             param: FloatTensor<Self>,
             grad: FloatTensor<Self>,
-            beta: [f32; 2],
-            epsilon: f32,
-            correction: [f32; 2],
-            keep_lr: [f32; 2],
+            step: AdamStep,
         ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
         fn fused_ema_mix(
             ema: FloatTensor<Self>,
@@ -312,24 +299,16 @@ macro_rules! direct {
                 grad: FloatTensor<Self>,
                 moment_1: FloatTensor<Self>,
                 moment_2: FloatTensor<Self>,
-                beta: [f32; 2],
-                epsilon: f32,
-                correction: [f32; 2],
-                keep_lr: [f32; 2],
+                step: AdamStep,
             ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-                let step = AdamStep::of(beta, epsilon, correction, keep_lr);
                 let [p, m1, m2] = <$b as Kernels>::adamw(param, grad, Some([moment_1, moment_2]), step);
                 (p, m1, m2)
             }
             fn fused_adamw_first(
                 param: FloatTensor<Self>,
                 grad: FloatTensor<Self>,
-                beta: [f32; 2],
-                epsilon: f32,
-                correction: [f32; 2],
-                keep_lr: [f32; 2],
+                step: AdamStep,
             ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-                let step = AdamStep::of(beta, epsilon, correction, keep_lr);
                 let [p, m1, m2] = <$b as Kernels>::adamw(param, grad, None, step);
                 (p, m1, m2)
             }
@@ -575,13 +554,9 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
         grad: FloatTensor<Self>,
         moment_1: FloatTensor<Self>,
         moment_2: FloatTensor<Self>,
-        beta: [f32; 2],
-        epsilon: f32,
-        correction: [f32; 2],
-        keep_lr: [f32; 2],
+        step: AdamStep,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         let moments = Some([moment_1.into_primitive(), moment_2.into_primitive()]);
-        let step = AdamStep::of(beta, epsilon, correction, keep_lr);
         let [p, m1, m2] = B::adamw(param.into_primitive(), grad.into_primitive(), moments, step);
         (untracked::<B, C>(p), untracked::<B, C>(m1), untracked::<B, C>(m2))
     }
@@ -589,12 +564,8 @@ impl<B: Kernels, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
     fn fused_adamw_first(
         param: FloatTensor<Self>,
         grad: FloatTensor<Self>,
-        beta: [f32; 2],
-        epsilon: f32,
-        correction: [f32; 2],
-        keep_lr: [f32; 2],
+        step: AdamStep,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let step = AdamStep::of(beta, epsilon, correction, keep_lr);
         let [p, m1, m2] = B::adamw(param.into_primitive(), grad.into_primitive(), None, step);
         (untracked::<B, C>(p), untracked::<B, C>(m1), untracked::<B, C>(m2))
     }
@@ -622,21 +593,10 @@ pub fn adamw<const D: usize>(
     moments: Option<(Tensor<D>, Tensor<D>)>,
     step: AdamStep,
 ) -> (Tensor<D>, Tensor<D>, Tensor<D>) {
-    let (beta, correction, keep_lr) =
-        ([step.beta_1, step.beta_2], [step.correction_1, step.correction_2], [step.keep, step.lr]);
     let (param, grad) = (param.into_dispatch(), grad.into_dispatch());
     let (p, a, b) = match moments {
-        Some((m1, m2)) => Dispatch::fused_adamw(
-            param,
-            grad,
-            m1.into_dispatch(),
-            m2.into_dispatch(),
-            beta,
-            step.epsilon,
-            correction,
-            keep_lr,
-        ),
-        None => Dispatch::fused_adamw_first(param, grad, beta, step.epsilon, correction, keep_lr),
+        Some((m1, m2)) => Dispatch::fused_adamw(param, grad, m1.into_dispatch(), m2.into_dispatch(), step),
+        None => Dispatch::fused_adamw_first(param, grad, step),
     };
     (Tensor::from_dispatch(p), Tensor::from_dispatch(a), Tensor::from_dispatch(b))
 }
