@@ -9,4 +9,7 @@ profile: cpu
 k: [8]
 methods: [expert, naive, amalgamation, target, velocity]
 lambda: [0.5]
-seeds: [0, 1]
+# Training seed 0 at the matched budget (issue 34: each student trains the sum of its
+# experts' budgets); seed 1 joins it as `seeds: [0, 1]` in the same archive once seed 0 is
+# committed (results/table1/README.md says what has been run).
+seeds: [0]

@@ -380,7 +380,7 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
                     .map(|c| c.id.clone())
                     .collect();
                 let rebuild = engine::rebuilds(&here, &p, &to_run);
-                print!("{}", render_plan(&p, &out, &copy, &rebuild));
+                print!("{}", render_plan(&p, registry, &out, &copy, &rebuild));
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -731,6 +731,7 @@ fn cells_without_manifest(a: &Archive) -> Vec<slurm::CellStatus> {
 /// `rebuild` (`rebuild`), and comes before them.
 pub fn render_plan(
     p: &plan::Plan,
+    registry: &Registry,
     out: &Path,
     copy: &std::collections::BTreeMap<String, PathBuf>,
     rebuild: &std::collections::BTreeSet<String>,
@@ -743,7 +744,8 @@ pub fn render_plan(
         p.cells.len(),
         out.display()
     );
-    let rows: Vec<[String; 7]> = p
+    let suite = registry.get(p.suite);
+    let rows: Vec<[String; 8]> = p
         .cells
         .iter()
         .map(|c| {
@@ -765,30 +767,31 @@ pub fn render_plan(
                 method,
                 c.seed.map(|s| s.to_string()).unwrap_or_else(|| "-".into()),
                 if c.variant_label.is_empty() { "-".into() } else { c.variant_label.clone() },
+                suite.and_then(|x| x.budget(c)).unwrap_or_else(|| "-".into()),
                 c.dependencies.len().to_string(),
                 status,
                 c.task_names().replace(',', ", "),
             ]
         })
         .collect();
-    let header = ["cell", "method", "seed", "variant", "deps", "status", "tasks"].map(String::from);
-    let width: Vec<usize> = (0..7)
+    let header = ["cell", "method", "seed", "variant", "steps", "deps", "status", "tasks"].map(String::from);
+    let width: Vec<usize> = (0..8)
         .map(|i| rows.iter().chain([&header]).map(|r| r[i].chars().count()).max().unwrap_or(0))
         .collect();
     for r in std::iter::once(&header).chain(&rows) {
         let line: Vec<String> = r
             .iter()
             .enumerate()
-            .map(|(i, v)| if i == 6 { v.clone() } else { format!("{v:<w$}", w = width[i]) })
+            .map(|(i, v)| if i == 7 { v.clone() } else { format!("{v:<w$}", w = width[i]) })
             .collect();
         s.push_str(line.join("  ").trim_end());
         s.push('\n');
     }
     let (done, copied) = (
-        rows.iter().filter(|r| r[5] == "done").count(),
-        rows.iter().filter(|r| r[5].starts_with("copy")).count(),
+        rows.iter().filter(|r| r[6] == "done").count(),
+        rows.iter().filter(|r| r[6].starts_with("copy")).count(),
     );
-    let rebuilt = rows.iter().filter(|r| r[5] == "rebuild").count();
+    let rebuilt = rows.iter().filter(|r| r[6] == "rebuild").count();
     s.push_str(&format!(
         "{done} done, {copied} to copy, {} to run{}\n",
         rows.len() - done - copied - rebuilt,

@@ -254,7 +254,7 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     let seeds = uints(&eps, "episode_seed").unwrap();
     let success: Vec<Option<bool>> = eps.column("success").unwrap().bool().unwrap().iter().collect();
     assert!(success.iter().all(Option::is_some));
-    for c in ["method", "steps", "seconds"] {
+    for c in ["method", "control_steps", "seconds"] {
         assert!(eps.column(c).is_ok(), "episodes has {c}");
     }
     // The same evaluation episodes for every model of a task.
@@ -371,6 +371,75 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     );
     assert_eq!(report("a", "success_table.csv"), report("c", "success_table.csv"));
     assert!(sb.run(&["verify", "c"]).status.success());
+}
+
+/// `plan`'s rows as (method, steps), read from its columns (two or more spaces apart).
+fn planned_steps(plan: &str) -> Vec<(String, String)> {
+    let mut lines = plan.lines().skip(1);
+    let header: Vec<&str> = lines.next().unwrap().split("  ").filter(|c| !c.is_empty()).collect();
+    let at = |name: &str| header.iter().position(|h| h.trim() == name).unwrap();
+    let (m, st) = (at("method"), at("steps"));
+    lines
+        .map(|l| l.split("  ").map(str::trim).filter(|c| !c.is_empty()).collect::<Vec<_>>())
+        .filter(|r| r.len() == header.len())
+        .map(|r| (r[m].to_string(), r[st].to_string()))
+        .collect()
+}
+
+/// The budget rule on the plan: at the cpu profile an expert trains 5000 steps and a student
+/// of K tasks the sum of its experts' budgets, for Table I's K = 8 and for K = 2; a student's
+/// steps fixed by hand (`student_steps`) or scaled (`budget`) are the plan's too.
+#[test]
+fn plan_gives_each_student_the_summed_budget_of_its_experts() {
+    let sb = Sandbox::new();
+    let table1 = concat!(env!("CARGO_MANIFEST_DIR"), "/../sweeps/table1.yaml");
+    let plan = |spec: &str| {
+        let o = sb.run(&["plan", spec, "--profile", "cpu", "--out", "none"]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        planned_steps(&stdout(&o))
+    };
+    let check = |rows: Vec<(String, String)>, expert: &str, student: &str| {
+        let models: Vec<_> = rows.into_iter().filter(|(m, _)| !m.starts_with("demos")).collect();
+        assert!(models.iter().any(|(m, _)| m.starts_with("expert")) && models.len() > 2, "{models:?}");
+        for (m, steps) in models {
+            let want = if m.starts_with("expert") { expert } else { student };
+            assert_eq!(steps, want, "{m}");
+        }
+    };
+    check(plan(table1), "5000", "40000");
+    let two = "{name: b, suite: panda, k: [2], methods: [expert, naive, amalgamation, target, velocity], lambda: [0.5], seeds: [0]";
+    sb.write("two.yaml", &format!("{two}}}\n"));
+    check(plan("two.yaml"), "5000", "10000");
+    sb.write("fixed.yaml", &format!("{two}, settings: {{student_steps: 1234}}}}\n"));
+    check(plan("fixed.yaml"), "5000", "1234");
+    sb.write("eighth.yaml", "{name: e, suite: panda, k: [8], methods: [expert, naive], seeds: [0], settings: {budget: 0.125}}\n");
+    check(plan("eighth.yaml"), "5000", "5000");
+}
+
+/// A budget study sweeps the settings that set a model's training, and its tables are
+/// written: no swept name collides with a column of a suite's table (`panda_demos` and
+/// `episodes` once had `steps` and `demo_seed`, and such a sweep failed after training).
+#[test]
+fn a_sweep_over_every_budget_setting_writes_its_tables() {
+    let sb = Sandbox::new();
+    sb.write(
+        "x.yaml",
+        "{name: x, suite: panda, profile: smoke, task_sets: [[close_door, open_box]], methods: [expert, naive], seeds: [0], settings: {demos: 2, validation_demos: 1, eval_episodes: 1, eval_max_steps: 12}, zip: {steps: [8, 10], student_steps: [0, 12], budget: [0.5, 1.0], warmup_steps: [2, 3], epochs: [0, 1], lr: [0.001, 0.002], batch_size: [4, 8], demo_seed: [0, 1]}}\n",
+    );
+    let plan = stdout(&sb.run(&["plan", "x.yaml", "--out", "a"]));
+    let rows = planned_steps(&plan);
+    for want in ["8", "1 epochs", "12"] {
+        assert!(rows.iter().any(|(_, s)| s == want), "{want} in {rows:?}");
+    }
+    let a = sb.run(&["run", "x.yaml", "--out", "a"]);
+    assert_eq!(a.status.code(), Some(0), "{}", stderr(&a));
+    let archive = harness::core::archive::Archive::new(sb.path("a"));
+    for table in ["panda_demos", "episodes", "panda_curves", "metrics"] {
+        let df = archive.read_table(table).unwrap();
+        for axis in ["steps", "student_steps", "budget", "epochs", "demo_seed"] {
+            assert!(df.column(axis).is_ok(), "{table} has the swept {axis}");
+        }
+    }
 }
 
 /// The path a GPU user runs, at test size: `--profile paper` (4096-point clouds from 128 px

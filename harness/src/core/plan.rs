@@ -19,7 +19,7 @@ use crate::learn::lambda::LambdaSchedule;
 
 /// Bumped whenever the learning core (losses, training loop, samplers, networks) would give
 /// other numbers for the same settings: part of every cell's hash.
-pub const LEARN_VERSION: &str = "learn-6";
+pub const LEARN_VERSION: &str = "learn-7";
 
 /// The method names a spec may list.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]

@@ -109,7 +109,7 @@ pub const fn unit_open() -> Kind {
     Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: true }
 }
 
-use MethodName::{Amalgamation, Expert, Naive, Target, Velocity};
+use MethodName::{Amalgamation, Naive, Target, Velocity};
 use Scope::{Eval, Methods, Shared};
 const SAMPLER: Scope = Eval { trains: &[Target] };
 const ALL_STUDENTS: Scope = Methods(&[Naive, Amalgamation, Target, Velocity]);
@@ -119,8 +119,9 @@ use Value::{Bool as B, Float as F, Int as I, Str as S};
 /// name them under `settings:`, `grid:` or `zip:`).
 #[rustfmt::skip] // a table: one setting a line
 pub const LEARNING: &[SettingDef] = &[
-    SettingDef { name: "steps", kind: POS, scope: Shared, smoke: I(150), default: I(1500), doc: "optimiser steps per model" },
-    SettingDef { name: "expert_steps", kind: NONNEG, scope: Methods(&[Expert]), smoke: I(0), default: I(0), doc: "optimiser steps of each expert when > 0 (0: `steps`); students keep `steps`" },
+    SettingDef { name: "steps", kind: POS, scope: Shared, smoke: I(150), default: I(1500), doc: "optimiser steps of an expert: each task's training budget; a student of K tasks trains the sum of its experts' (K x steps), its batches drawn from each task in proportion to that task's budget" },
+    SettingDef { name: "student_steps", kind: NONNEG, scope: ALL_STUDENTS, smoke: I(0), default: I(0), doc: "a student's optimiser steps fixed by hand when > 0 (0: the sum of its experts' budgets)" },
+    SettingDef { name: "budget", kind: positive(1e3), scope: ALL_STUDENTS, smoke: F(1.0), default: F(1.0), doc: "a student's steps as a multiple of the matched budget (or of `student_steps`), its warm-up scaled alike (`sweeps/budget.yaml`: 1/8 to 1)" },
     SettingDef { name: "batch_size", kind: POS, scope: Shared, smoke: I(128), default: I(256), doc: "examples per step" },
     SettingDef { name: "lr", kind: positive(1e4), scope: Shared, smoke: F(3e-3), default: F(3e-3), doc: "AdamW learning rate (the paper's PFP runs: 3e-5)" },
     SettingDef { name: "weight_decay", kind: Kind::Number { min: 0.0, max: 1.0, min_open: false, max_open: false }, scope: Shared, smoke: F(1e-6), default: F(1e-6), doc: "AdamW weight decay (paper: 1e-6)" },
@@ -341,27 +342,48 @@ impl Settings {
         }
     }
 
-    /// The optimiser of a model of `method`: `steps`, or `expert_steps` for an expert when
-    /// that is set.
-    pub fn optim(&self, method: MethodName) -> OptimConfig {
-        let expert_steps = self.count("expert_steps");
+    /// The optimiser of a model of `method` on `tasks` tasks, each with the budget `steps`
+    /// ([`Settings::optim_over`]).
+    pub fn optim(&self, method: MethodName, tasks: usize) -> OptimConfig {
+        self.optim_over(method, &vec![self.count("steps"); tasks.max(1)])
+    }
+
+    /// The optimiser of a model of `method` whose tasks' experts train `per_task` steps each
+    /// (the one place a model's step count is decided). An expert trains its task's budget.
+    /// A student trains the sum (`budget` times it, or `budget` times `student_steps` when
+    /// that is set), its warm-up stretched by the same factor as its steps against one
+    /// expert's, its cosine over its own length, and its batches drawn from each task in
+    /// proportion to that task's budget (`task_steps`), so that it sees each task's examples
+    /// as often as the task's expert does.
+    pub fn optim_over(&self, method: MethodName, per_task: &[usize]) -> OptimConfig {
+        let warmup = self.count("warmup_steps");
+        let (steps, warmup_steps, task_steps) = if method == MethodName::Expert {
+            let steps = per_task.first().copied().unwrap_or(1).max(1);
+            (steps, warmup.min(steps), Vec::new())
+        } else {
+            let matched: usize = per_task.iter().sum::<usize>().max(1);
+            let fixed = self.count("student_steps");
+            let base = if fixed > 0 { fixed } else { matched };
+            let steps = ((base as f64 * self.number("budget")).round() as usize).max(1);
+            // One expert's budget is matched / K: the warm-up keeps its fraction of it.
+            let stretch = steps as f64 * per_task.len() as f64 / matched as f64;
+            let warmup_steps = ((warmup as f64 * stretch).round() as usize).min(steps);
+            (steps, warmup_steps, if per_task.len() > 1 { per_task.to_vec() } else { Vec::new() })
+        };
         OptimConfig {
-            steps: if method == MethodName::Expert && expert_steps > 0 {
-                expert_steps
-            } else {
-                self.count("steps")
-            },
+            steps,
             batch_size: self.count("batch_size"),
             lr: self.number("lr"),
             weight_decay: self.number("weight_decay"),
             beta1: self.number("beta1"),
             beta2: self.number("beta2"),
             eps: self.number("eps"),
-            warmup_steps: self.count("warmup_steps"),
+            warmup_steps,
             cosine: self.flag("cosine"),
             ema_decay: self.number("ema_decay"),
             ema_power: self.number("ema_power"),
             divergence_threshold: self.number("divergence_threshold"),
+            task_steps,
         }
     }
 
@@ -423,7 +445,7 @@ mod tests {
                 };
                 assert!(check(d, &raw).is_ok(), "{} profile value {raw}", d.name);
             }
-            let _ = (s.optim(MethodName::Expert), s.optim(MethodName::Naive), s.sampler());
+            let _ = (s.optim(MethodName::Expert, 1), s.optim(MethodName::Naive, 8), s.sampler());
         }
     }
 
@@ -448,22 +470,51 @@ mod tests {
         // Only target distillation trains with the sampler.
         assert!(!s.training_of(Reader::Model(MethodName::Naive)).contains_key("sample_steps"));
         assert!(s.training_of(Reader::Model(MethodName::Target)).contains_key("sample_steps"));
-        // `expert_steps` is the experts' alone: in their ids, not in a student's.
-        assert!(expert.contains_key("expert_steps"));
-        assert!(!s.relevant_to(Reader::Model(MethodName::Naive)).contains_key("expert_steps"));
-        assert!(!s.relevant_to(Reader::Model(MethodName::Velocity)).contains_key("expert_steps"));
+        // A student's budget settings are the students' alone: in their ids, not an expert's.
+        for name in ["student_steps", "budget"] {
+            assert!(!expert.contains_key(name), "{name}");
+            assert!(s.relevant_to(Reader::Model(MethodName::Naive)).contains_key(name), "{name}");
+        }
     }
 
+    const STUDENTS: [MethodName; 4] =
+        [MethodName::Naive, MethodName::Amalgamation, MethodName::Target, MethodName::Velocity];
+
     #[test]
-    fn expert_steps_set_the_experts_steps_only() {
+    fn a_student_trains_the_sum_of_its_experts_budgets() {
         let mut s = Settings::profile(ALL, false);
         s.set("steps", Value::Int(300));
-        assert_eq!((s.optim(MethodName::Expert).steps, s.optim(MethodName::Naive).steps), (300, 300));
-        s.set("expert_steps", Value::Int(600));
-        assert_eq!(s.optim(MethodName::Expert).steps, 600);
-        for m in [MethodName::Naive, MethodName::Amalgamation, MethodName::Target, MethodName::Velocity] {
-            assert_eq!(s.optim(m).steps, 300, "{m:?}");
+        s.set("warmup_steps", Value::Int(20));
+        let expert = s.optim(MethodName::Expert, 1);
+        assert_eq!((expert.steps, expert.warmup_steps, expert.task_steps.len()), (300, 20, 0));
+        for m in STUDENTS {
+            for k in [2, 8] {
+                let o = s.optim(m, k);
+                assert_eq!((o.steps, o.warmup_steps), (300 * k, 20 * k), "{m:?} K = {k}");
+                assert_eq!(o.task_steps, vec![300; k], "{m:?}: each task's share is its expert's budget");
+            }
         }
+        // Experts of different budgets (the panda's epochs): the sum, shares in proportion.
+        let o = s.optim_over(MethodName::Naive, &[100, 300]);
+        assert_eq!((o.steps, o.warmup_steps, o.task_steps), (400, 40, vec![100, 300]));
+        // A fraction of the matched budget, warm-up alike.
+        s.set("budget", Value::Float(0.125));
+        let o = s.optim(MethodName::Velocity, 8);
+        assert_eq!((o.steps, o.warmup_steps), (300, 20));
+        assert_eq!(s.optim(MethodName::Expert, 1).steps, 300, "an expert keeps its budget");
+        // Fixed by hand: `student_steps` (times `budget`), the warm-up stretched as the steps.
+        s.set("budget", Value::Float(1.0));
+        s.set("student_steps", Value::Int(1200));
+        let o = s.optim(MethodName::Target, 2);
+        assert_eq!((o.steps, o.warmup_steps), (1200, 80));
+        assert_eq!(s.optim(MethodName::Expert, 1).steps, 300);
+        // A short fixed budget shortens the warm-up alike; it never outlasts the training.
+        s.set("student_steps", Value::Int(30));
+        assert_eq!(s.optim(MethodName::Naive, 2).warmup_steps, 2);
+        s.set("student_steps", Value::Int(0));
+        s.set("warmup_steps", Value::Int(500));
+        assert_eq!(s.optim(MethodName::Naive, 2).warmup_steps, 600);
+        assert_eq!(s.optim(MethodName::Expert, 1).warmup_steps, 300);
     }
 
     #[test]

@@ -205,6 +205,11 @@ pub trait Suite: Send + Sync {
     fn plan(&self, spec: &super::spec::Spec, b: &mut PlanBuilder<'_>) {
         plan::standard(spec, self.data(), b)
     }
+    /// What a model cell trains for, as `plan` shows it (none for a data cell): by default
+    /// the steps [`super::settings::Settings::optim`] decides for its method and tasks.
+    fn budget(&self, cell: &Cell) -> Option<String> {
+        cell.job.method().map(|m| cell.full_settings.optim(m, cell.tasks.len()).steps.to_string())
+    }
     /// Runs one cell (a data cell or a model), given its resolved dependencies.
     fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError>;
     /// The names of the suite's own tables (each row also gets the common key columns).

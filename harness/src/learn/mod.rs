@@ -394,6 +394,7 @@ mod backend_tests {
             ema_decay: 0.99,
             ema_power: 0.75,
             divergence_threshold: 1e6,
+            task_steps: Vec::new(),
         };
         let sampler = SamplerConfig { solver: Solver::Euler, grid: TimeGrid::Exp, steps: 4 };
         let weights = crate::suites::panda::model::pfp_weights(cfg.horizon);

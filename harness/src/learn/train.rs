@@ -42,6 +42,11 @@ pub struct OptimConfig {
     pub ema_power: f64,
     /// Loss above this (or not finite) stops the cell as diverged.
     pub divergence_threshold: f64,
+    /// Each task's share of the examples drawn, as the steps its expert trains (one entry
+    /// per task of the training set, by task index); empty: every example alike, in
+    /// epochs over the whole set.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub task_steps: Vec<usize>,
 }
 
 impl OptimConfig {
@@ -61,7 +66,7 @@ impl OptimConfig {
         if !self.cosine {
             return self.lr;
         }
-        let span = (self.steps - self.warmup_steps).max(1) as f64;
+        let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
         let p = ((step - self.warmup_steps) as f64 / span).min(1.0);
         self.lr * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
     }
@@ -167,23 +172,68 @@ impl Batch {
 
 /// Draws batches: an epoch is a seeded permutation of the examples; `t ~ U(0, 1)`,
 /// `z0 ~ N(0, I)`, `z_t` by Eq. 2.
+///
+/// With per-task shares ([`Batcher::weighted`]) each task has its own epochs over its own
+/// examples, and the first `n` examples drawn hold `floor(n P_k / T) - floor(n P_(k-1) / T)`
+/// of task `k`'s (`P_k` the shares summed up to task `k`, `T` all of them): each task gets
+/// its share of every batch to within one example, exactly over the training.
 pub struct Batcher<'a> {
     data: &'a TrainSet,
+    /// The permutation of the examples (with shares: grouped by task, each task's slice
+    /// permuted on its own).
     order: Vec<usize>,
     pos: usize,
     batch_size: usize,
+    /// Per task, with shares: its slice of `order`, its position there and its share.
+    shares: Vec<Share>,
+    /// Examples drawn so far.
+    drawn: u64,
+}
+
+#[derive(Debug, Clone)]
+struct Share {
+    start: usize,
+    len: usize,
+    pos: usize,
+    weight: u64,
 }
 
 impl<'a> Batcher<'a> {
     pub fn new(data: &'a TrainSet, batch_size: usize) -> Self {
-        Self { data, order: (0..data.len()).collect(), pos: data.len(), batch_size }
+        Self { data, order: (0..data.len()).collect(), pos: data.len(), batch_size, shares: Vec::new(), drawn: 0 }
     }
 
-    /// Where the batcher is in its epochs: the current permutation and the next position.
-    fn state(&self) -> (Vec<usize>, usize) {
-        (self.order.clone(), self.pos)
+    /// Draws task `k`'s examples in proportion to `weights[k]` (the steps of its expert);
+    /// with fewer than two weights, as [`Batcher::new`]. Refused when a weight is zero, when
+    /// a task with a weight has no example, or when the set holds tasks without one.
+    pub fn weighted(data: &'a TrainSet, batch_size: usize, weights: &[usize]) -> Result<Self, String> {
+        let mut b = Self::new(data, batch_size);
+        if weights.len() < 2 {
+            return Ok(b);
+        }
+        if let Some(&t) = data.task.iter().find(|&&t| t >= weights.len()) {
+            return Err(format!("an example of task {t}, but shares for {} tasks", weights.len()));
+        }
+        b.order.clear();
+        for (k, &w) in weights.iter().enumerate() {
+            let start = b.order.len();
+            b.order.extend((0..data.len()).filter(|&i| data.task[i] == k));
+            let len = b.order.len() - start;
+            if w == 0 || len == 0 {
+                return Err(format!("task {k} has {len} training examples and a share of {w} steps"));
+            }
+            b.shares.push(Share { start, len, pos: len, weight: w as u64 });
+        }
+        Ok(b)
     }
-    fn restore(&mut self, order: Vec<usize>, pos: usize) -> Result<(), String> {
+
+    /// Where the batcher is in its epochs: the permutation, the next position and, with
+    /// shares, each task's position.
+    fn state(&self) -> (Vec<usize>, usize, Vec<usize>) {
+        (self.order.clone(), self.pos, self.shares.iter().map(|s| s.pos).collect())
+    }
+    /// Back to a [`Batcher::state`] taken after `step` batches.
+    fn restore(&mut self, order: Vec<usize>, pos: usize, task_pos: Vec<usize>, step: usize) -> Result<(), String> {
         if order.len() != self.order.len() || pos > order.len() {
             return Err(format!(
                 "the checkpoint's epoch has {} examples, this training set {}",
@@ -191,22 +241,61 @@ impl<'a> Batcher<'a> {
                 self.order.len()
             ));
         }
+        if task_pos.len() != self.shares.len() || self.shares.iter().zip(&task_pos).any(|(s, &p)| p > s.len) {
+            return Err(format!(
+                "the checkpoint draws from {} tasks' shares, this training from {}",
+                task_pos.len(),
+                self.shares.len()
+            ));
+        }
         self.order = order;
         self.pos = pos;
+        for (s, p) in self.shares.iter_mut().zip(task_pos) {
+            s.pos = p;
+        }
+        self.drawn = (step * self.batch_size) as u64;
         Ok(())
+    }
+
+    /// The indices of the next batch's examples.
+    fn indices(&mut self, rng: &mut ChaCha8Rng) -> Vec<usize> {
+        let b = self.batch_size;
+        let mut idx = Vec::with_capacity(b);
+        if self.shares.is_empty() {
+            while idx.len() < b {
+                if self.pos >= self.order.len() {
+                    self.order.shuffle(rng);
+                    self.pos = 0;
+                }
+                idx.push(self.order[self.pos]);
+                self.pos += 1;
+            }
+            return idx;
+        }
+        let total: u128 = self.shares.iter().map(|s| s.weight as u128).sum();
+        let (n0, n1) = (self.drawn as u128, (self.drawn + b as u64) as u128);
+        let upto = |n: u128, p: u128| n * p / total;
+        let mut below = 0u128;
+        for s in &mut self.shares {
+            let above = below + s.weight as u128;
+            let quota = (upto(n1, above) - upto(n1, below)) - (upto(n0, above) - upto(n0, below));
+            below = above;
+            for _ in 0..quota {
+                if s.pos >= s.len {
+                    self.order[s.start..s.start + s.len].shuffle(rng);
+                    s.pos = 0;
+                }
+                idx.push(self.order[s.start + s.pos]);
+                s.pos += 1;
+            }
+        }
+        self.drawn += b as u64;
+        idx
     }
 
     pub fn next(&mut self, rng: &mut ChaCha8Rng, device: &Device) -> Batch {
         let (d, o, c, b) = (self.data.d, self.data.o, self.data.c, self.batch_size);
-        let mut idx = Vec::with_capacity(b);
-        while idx.len() < b {
-            if self.pos >= self.order.len() {
-                self.order.shuffle(rng);
-                self.pos = 0;
-            }
-            idx.push(self.order[self.pos]);
-            self.pos += 1;
-        }
+        let mut idx = self.indices(rng);
         // Group rows by task so each teacher sees one contiguous slice.
         idx.sort_by_key(|&i| self.data.task[i]);
         let mut segments: Vec<(usize, usize, usize)> = Vec::new();
@@ -256,6 +345,9 @@ pub enum TrainError {
     NotFinite { step: usize, loss: f64 },
     #[error("loss {loss:.3e} at step {step} exceeds the divergence threshold {threshold:.1e}")]
     Diverged { step: usize, loss: f64, threshold: f64 },
+    /// The training set cannot be drawn as the shares ask.
+    #[error("training data: {0}")]
+    Data(String),
     /// A training checkpoint could not be written, or the one to resume from not read.
     #[error("training checkpoint: {0}")]
     Checkpoint(String),
@@ -287,6 +379,9 @@ struct StateHeader {
     rng_word_pos: String,
     order: Vec<usize>,
     pos: usize,
+    /// Each task's position in its own epoch, when the batches draw by shares.
+    #[serde(default)]
+    task_pos: Vec<usize>,
     curve: Vec<(usize, f64)>,
     val_curve: Vec<(usize, f64)>,
     /// Byte lengths of the model's, the EMA's (0 without EMA) and the optimiser's records.
@@ -395,7 +490,7 @@ where
         epsilon: cfg.eps as f32,
         weight_decay: cfg.weight_decay as f32,
     });
-    let mut batcher = Batcher::new(data, cfg.batch_size);
+    let mut batcher = Batcher::weighted(data, cfg.batch_size, &cfg.task_steps).map_err(TrainError::Data)?;
     let mut model = model;
     let mut ema = (cfg.ema_decay > 0.0).then(|| model.valid());
     let mut curve = Vec::new();
@@ -420,7 +515,7 @@ where
         *rng = <ChaCha8Rng as rand::SeedableRng>::from_seed(seed);
         rng.set_stream(h.rng_stream);
         rng.set_word_pos(word_pos);
-        batcher.restore(h.order, h.pos).map_err(ck)?;
+        batcher.restore(h.order, h.pos, h.task_pos, h.step).map_err(ck)?;
         for &(s, v) in &h.curve {
             on_log(s, v);
         }
@@ -465,7 +560,7 @@ where
             && (step + 1) % c.every == 0
             && step + 1 < cfg.steps
         {
-            let (order, pos) = batcher.state();
+            let (order, pos, task_pos) = batcher.state();
             let (m, o) = (record_bytes(&model).map_err(ck)?, optim.to_record().into_bytes());
             let o = o.map_err(|e| ck(format!("{e:?}")))?.to_vec();
             let e = match &ema {
@@ -479,6 +574,7 @@ where
                 rng_word_pos: rng.get_word_pos().to_string(),
                 order,
                 pos,
+                task_pos,
                 curve: curve.clone(),
                 val_curve: val_curve.clone(),
                 parts: [m.len(), e.len(), o.len()],
@@ -595,6 +691,7 @@ mod tests {
             ema_decay: 0.0,
             ema_power: 0.0,
             divergence_threshold: 1e6,
+            task_steps: Vec::new(),
         }
     }
 
@@ -661,5 +758,101 @@ mod tests {
         }
         assert!(b.t_values.iter().all(|t| (0.0..1.0).contains(t)));
         assert_ne!(v(&b.zt), v(&b.z1));
+    }
+
+    /// Three tasks of 5, 20 and 3 examples, as a student's training set: uneven, as the
+    /// Panda's demos are (67 to 444 control steps a demo).
+    fn uneven() -> TrainSet {
+        let mut data = TrainSet::new(1, 0, 0);
+        for (task, n) in [(0, 5), (1, 20), (2, 3)] {
+            for i in 0..n {
+                data.push(task, &[(task * 100 + i) as f32], &[], &[]);
+            }
+        }
+        data
+    }
+
+    fn draws(b: &mut Batcher<'_>, rng: &mut ChaCha8Rng, steps: usize) -> Vec<usize> {
+        (0..steps).flat_map(|_| b.indices(rng)).collect()
+    }
+
+    #[test]
+    fn shares_give_each_task_its_quota_of_every_batch() {
+        let data = uneven();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        // Equal budgets (the cpu profile's experts): a third of each batch each, whatever
+        // the tasks' sizes.
+        let mut b = Batcher::weighted(&data, 6, &[100, 100, 100]).unwrap();
+        for _ in 0..40 {
+            let idx = b.indices(&mut rng);
+            let count = |k: usize| idx.iter().filter(|&&i| data.task[i] == k).count();
+            assert_eq!([count(0), count(1), count(2)], [2, 2, 2]);
+        }
+        // Uneven budgets, a batch that does not divide: within one example of the share in
+        // every batch, exact over the whole.
+        let mut b = Batcher::weighted(&data, 5, &[1, 2, 4]).unwrap();
+        let mut total = [0usize; 3];
+        for step in 1..=70 {
+            for i in b.indices(&mut rng) {
+                total[data.task[i]] += 1;
+            }
+            for (k, w) in [1, 2, 4].into_iter().enumerate() {
+                let want = (step * 5 * w) as f64 / 7.0;
+                assert!((total[k] as f64 - want).abs() < 1.0 + 1e-9, "task {k} after {step}: {total:?}");
+            }
+        }
+        assert_eq!(total, [50, 100, 200]);
+    }
+
+    #[test]
+    fn each_task_draws_epochs_of_its_own_examples() {
+        let data = uneven();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let mut b = Batcher::weighted(&data, 6, &[1, 1, 1]).unwrap();
+        // 10 batches: 20 draws per task, so task 0 (5 examples) has run 4 epochs, task 2
+        // (3 examples) 6 and two thirds: each example of an epoch once.
+        let idx = draws(&mut b, &mut rng, 10);
+        let of = |k: usize| idx.iter().copied().filter(|&i| data.task[i] == k).collect::<Vec<_>>();
+        for (k, n) in [(0, 5), (1, 20), (2, 3)] {
+            for epoch in of(k).chunks(n).filter(|c| c.len() == n) {
+                let mut e = epoch.to_vec();
+                e.sort();
+                e.dedup();
+                assert_eq!(e.len(), n, "task {k}: an epoch draws each example once");
+            }
+        }
+    }
+
+    #[test]
+    fn one_share_draws_as_the_plain_batcher() {
+        let data = uneven();
+        let seeded = || ChaCha8Rng::seed_from_u64(4);
+        let plain = draws(&mut Batcher::new(&data, 7), &mut seeded(), 12);
+        for w in [&[][..], &[5][..]] {
+            assert_eq!(draws(&mut Batcher::weighted(&data, 7, w).unwrap(), &mut seeded(), 12), plain, "{w:?}");
+        }
+    }
+
+    #[test]
+    fn shares_resume_from_their_state() {
+        let data = uneven();
+        let w = [3, 1, 2];
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut whole = Batcher::weighted(&data, 4, &w).unwrap();
+        let first = draws(&mut whole, &mut rng, 9);
+        let (order, pos, task_pos) = whole.state();
+        let mut later = rng.clone();
+        let rest = draws(&mut whole, &mut rng, 9);
+        let mut resumed = Batcher::weighted(&data, 4, &w).unwrap();
+        resumed.restore(order, pos, task_pos, 9).unwrap();
+        assert_eq!(draws(&mut resumed, &mut later, 9), rest);
+        assert_eq!(first.len(), 36);
+        // A state of another set of shares is refused, not misread.
+        let mut other = Batcher::weighted(&data, 4, &[1, 1]);
+        assert!(other.is_err(), "an example of task 2 with shares for 2 tasks");
+        let (order, pos, _) = whole.state();
+        assert!(Batcher::weighted(&data, 4, &w).unwrap().restore(order, pos, vec![0, 0], 9).is_err());
+        other = Batcher::weighted(&data, 4, &[1, 0, 1]);
+        assert!(other.is_err(), "a zero share");
     }
 }

@@ -20,7 +20,7 @@ use tasks::suite::demos::DemoConfig;
 use tasks::suite::{self, Task};
 
 use crate::core::archive::{ArchiveError, ColumnData, Columns};
-use crate::core::plan::{Job, MethodName};
+use crate::core::plan::{Cell, Job, MethodName};
 use crate::core::report::frame::{floats, strs, uints};
 use crate::core::report::{ReportFile, csv_field};
 use crate::core::settings::{Kind, Profile, Scope, SettingDef, Settings, Value};
@@ -60,7 +60,7 @@ const SETTINGS: &[SettingDef] = &[
     SettingDef { name: "obs_steps", kind: count(1, 16), scope: Scope::Shared, smoke: I(2), default: I(2), doc: "panda: observations per query (PFP: 2)" },
     SettingDef { name: "horizon", kind: count(4, 256), scope: Scope::Shared, smoke: I(32), default: I(32), doc: "panda: predicted poses, a multiple of 4 (PFP: 32)" },
     SettingDef { name: "stride", kind: count(1, 32), scope: Scope::Shared, smoke: I(3), default: I(3), doc: "panda: demo steps between observations and between poses; each pose is reached in this many control steps (PFP: 3)" },
-    SettingDef { name: "epochs", kind: Kind::Count { min: 0 }, scope: Scope::Shared, smoke: I(0), default: I(0), doc: "panda: when > 0, steps = epochs x windows / batch_size (PFP: 1500)" },
+    SettingDef { name: "epochs", kind: Kind::Count { min: 0 }, scope: Scope::Shared, smoke: I(0), default: I(0), doc: "panda: when > 0, an expert trains epochs x its windows / batch_size steps, a student the sum over its tasks (PFP: 1500)" },
     SettingDef { name: "xyz_scale", kind: Kind::Number { min: 0.01, max: 100.0, min_open: false, max_open: false }, scope: Scope::Shared, smoke: F(4.0), default: F(1.0), doc: "panda: xyz of clouds, proprioception and poses, centred, are multiplied by this before the net (PFP: 1)" },
     SettingDef { name: "student_scale", kind: count(1, 16), scope: STUDENTS, smoke: I(1), default: I(1), doc: "panda: students' U-Net is this many times wider (the paper's larger student at K = 16)" },
     SettingDef { name: "eval_episodes", kind: count(1, 100_000), scope: EVAL, smoke: I(2), default: I(100), doc: "panda: evaluation episodes per model and task (paper: 100)" },
@@ -78,10 +78,10 @@ const PROFILES: &[Profile] = &[
         ("ema_decay", F(0.9999)), ("ema_power", F(0.75)), ("sample_steps", I(50)),
         ("checkpoint_every", I(2000)),
     ]},
-    Profile { name: "cpu", smoke: false, doc: "sized for a 2-core CPU: 256 points above the table top, 48 px, PointNet 32-64-128, feature 64, U-Net [32, 64, 128], 5000 steps for experts and 2500 for students, batch 32, lr 1e-3, xyz scaled by 4", set: &[
+    Profile { name: "cpu", smoke: false, doc: "sized for a 2-core CPU: 256 points above the table top, 48 px, PointNet 32-64-128, feature 64, U-Net [32, 64, 128], 5000 steps per expert (a student of K tasks: K x 5000), batch 32, lr 1e-3, xyz scaled by 4", set: &[
         ("cloud_points", I(256)), ("camera_resolution", I(48)), ("crop_floor", F(0.005)), ("xyz_scale", F(4.0)),
         ("pointnet_width", I(32)), ("pointnet_out", I(128)), ("feature_dim", I(64)), ("unet_width", I(32)), ("time_dim", I(64)),
-        ("steps", I(2500)), ("expert_steps", I(5000)), ("batch_size", I(32)), ("lr", F(1e-3)), ("beta1", F(0.95)), ("warmup_steps", I(200)),
+        ("steps", I(5000)), ("batch_size", I(32)), ("lr", F(1e-3)), ("beta1", F(0.95)), ("warmup_steps", I(200)),
         ("ema_decay", F(0.999)), ("ema_power", F(0.75)), ("sample_steps", I(4)), ("ka_hidden", I(64)),
         ("checkpoint_every", I(500)),
     ]},
@@ -158,6 +158,24 @@ impl Suite for Panda {
     fn data(&self) -> Option<DataKind> {
         Some(DataKind { name: "demos" })
     }
+    fn budget(&self, cell: &Cell) -> Option<String> {
+        let method = cell.job.method()?;
+        let s = &cell.full_settings;
+        let epochs = s.count("epochs");
+        if epochs == 0 {
+            return Some(s.optim(method, cell.tasks.len()).steps.to_string());
+        }
+        // By epochs the steps follow the demos' windows, known once the demos exist.
+        if method == MethodName::Expert {
+            return Some(format!("{epochs} epochs"));
+        }
+        let (fixed, budget) = (s.count("student_steps"), s.number("budget"));
+        Some(match fixed {
+            0 if budget == 1.0 => format!("{epochs} epochs of each task"),
+            0 => format!("{budget} x {epochs} epochs of each task"),
+            n => ((n as f64 * budget).round() as usize).max(1).to_string(),
+        })
+    }
     fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
         let Job::Data { task, .. } = &cx.cell.job else {
             return model::run_model(cx);
@@ -175,11 +193,11 @@ impl Suite for Panda {
             .with("task", ColumnData::Str(vec![Some(task.clone())]))
             .with("n", ColumnData::U64(vec![Some(config.n as u64)]))
             .with("validation", ColumnData::U64(vec![Some(config.validation as u64)]))
-            .with("demo_seed", ColumnData::U64(vec![Some(config.seed)]))
+            .with("demos_seed", ColumnData::U64(vec![Some(config.seed)]))
             .with("kept", ColumnData::U64(vec![Some(kept as u64)]))
             .with("failed_attempts", ColumnData::U64(vec![Some(set.failed.len() as u64)]))
-            .with("steps", ColumnData::U64(vec![Some(steps as u64)]))
-            .with("mean_steps", ColumnData::F64(vec![Some(steps as f64 / kept.max(1) as f64)]))
+            .with("control_steps", ColumnData::U64(vec![Some(steps as u64)]))
+            .with("mean_control_steps", ColumnData::F64(vec![Some(steps as f64 / kept.max(1) as f64)]))
             .with("seconds", ColumnData::F64(vec![Some(seconds)]));
         Ok(CellOutput {
             tables: [("panda_demos".to_string(), row)].into_iter().collect(),
@@ -269,11 +287,11 @@ fn demos_report(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> 
     let task = strs(&df, "task").map_err(polars)?;
     let id = strs(&df, "cell").map_err(polars)?;
     let [n, val, seed, kept, failed, steps] =
-        ["n", "validation", "demo_seed", "kept", "failed_attempts", "steps"]
+        ["n", "validation", "demos_seed", "kept", "failed_attempts", "control_steps"]
             .map(|c| uints(&df, c).unwrap_or_default());
     // Wall-clock seconds stay in the archive (`panda_demos.seconds`): a report is a function
     // of what was computed, so it regenerates to the same bytes.
-    let mean = floats(&df, "mean_steps").unwrap_or_default();
+    let mean = floats(&df, "mean_control_steps").unwrap_or_default();
     let mut md = String::from(
         "| task | train + validation demos | failed attempts | steps | mean steps |\n|---|---|---|---|---|\n",
     );

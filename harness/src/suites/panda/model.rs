@@ -25,7 +25,7 @@ use tasks::suite::{self, Episode};
 
 use super::files::{DemoRows, read_demos};
 use crate::core::archive::{CellDir, ColumnData, Columns, TrainedModel};
-use crate::core::plan::{Cell, Job};
+use crate::core::plan::{Cell, Job, MethodName};
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
 use crate::learn::amalgam::FeatureSite;
@@ -34,7 +34,7 @@ use crate::learn::methods::{Run, train_method, validation_batches};
 use crate::learn::net::NetError;
 use crate::learn::pfp::{PfpConfig, PfpNet, checkpoint_bytes, load_checkpoint};
 use crate::learn::sampler::SamplerConfig;
-use crate::learn::train::{TrainSet, Trained};
+use crate::learn::train::{OptimConfig, TrainSet, Trained};
 use crate::learn::{sample_flow, seeded};
 
 /// The point every xyz is centred on (PFP: `norm_pcd_center`, [0.4, 0, 1.4] in RLBench's
@@ -478,7 +478,7 @@ impl Episodes {
             .with("episode", ColumnData::U64(self.episode))
             .with("episode_seed", ColumnData::U64(self.seed))
             .with("success", ColumnData::Bool(self.success))
-            .with("steps", ColumnData::U64(self.steps))
+            .with("control_steps", ColumnData::U64(self.steps))
             .with("seconds", ColumnData::F64(self.seconds))
     }
 }
@@ -521,17 +521,7 @@ fn train_model(
     let expert_cfg = PfpConfig { extra_cond: 0, ..net_config(s, false, 0) };
     let teachers = experts_of(cx, &expert_cfg, plain)?;
     let method = cell.job.method().ok_or_else(|| CellError::Other("a data cell trains no model".into()))?;
-    let mut optim = s.optim(method);
-    let epochs = s.count("epochs");
-    if epochs > 0 {
-        optim.steps = (epochs * data.len()).div_ceil(optim.batch_size).max(1);
-        log.push(format!(
-            "{epochs} epochs of {} windows at batch {}: {} steps",
-            data.len(),
-            optim.batch_size,
-            optim.steps
-        ));
-    }
+    let optim = optim_of(s, method, &data, k, log);
     let sampler = s.sampler();
     let weights = pfp_weights(cfg.horizon);
     let label = cell.job.label();
@@ -611,6 +601,28 @@ pub fn random_windows(cfg: &PfpConfig, n: usize, rng: &mut ChaCha8Rng) -> TrainS
     data
 }
 
+/// A model's optimiser: each task's expert trains `steps`, or with `epochs` > 0 that many
+/// epochs of the task's training windows (PFP's recipe); a student trains the sum over its
+/// tasks ([`Settings::optim_over`]), so by epochs it trains as many epochs of their union.
+fn optim_of(s: &Settings, method: MethodName, data: &TrainSet, k: usize, log: &mut Vec<String>) -> OptimConfig {
+    let epochs = s.count("epochs");
+    if epochs == 0 {
+        return s.optim(method, k);
+    }
+    let batch = s.count("batch_size");
+    let per_task: Vec<usize> = (0..k)
+        .map(|t| (epochs * data.task.iter().filter(|&&x| x == t).count()).div_ceil(batch).max(1))
+        .collect();
+    let optim = s.optim_over(method, &per_task);
+    log.push(format!(
+        "{epochs} epochs of {} windows at batch {}: {} steps (per task: {per_task:?})",
+        data.len(),
+        batch,
+        optim.steps
+    ));
+    optim
+}
+
 /// `steps` training steps (`optim`'s AdamW and EMA, PFP's loss) of a freshly initialised net
 /// on `data`, on `compute`; the time of the steps alone (the initialisation not counted).
 pub fn time_steps(
@@ -655,7 +667,7 @@ pub fn step_cost(
     let data = random_windows(&cfg, batch, &mut seeded(0, "step cost data"));
     let optim = crate::learn::train::OptimConfig {
         batch_size: batch,
-        ..s.optim(crate::core::plan::MethodName::Expert)
+        ..s.optim(crate::core::plan::MethodName::Expert, 1)
     };
     let threads = compute.threads();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;

@@ -302,7 +302,7 @@ fn train_cell(
     let k = tasks.len();
     let (conditioned, d_cond) = conditioning(cell);
     let method = cell.job.method().ok_or_else(|| CellError::Other("a data cell trains no model".into()))?;
-    let optim = s.optim(method);
+    let optim = s.optim(method, k);
     let sampler = s.sampler();
 
     // Data: task k's examples are the same for its expert and every student of this seed.
