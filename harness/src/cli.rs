@@ -402,6 +402,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             if jobs == Some(0) {
                 return Err(Failure::input("--jobs must be at least 1"));
             }
+            // The revision every cell of this run records is the one it starts from.
+            let _ = crate::core::provenance::revision();
             let s = load_spec(&spec, registry, profile.as_deref())?;
             let p = plan::plan(&s, registry);
             let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));

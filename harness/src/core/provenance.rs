@@ -5,8 +5,14 @@ use std::process::Command;
 
 /// `git` revision of the checkout this binary was built from (not of the current folder),
 /// with `-dirty` when it has uncommitted changes to tracked files; `unknown` when that
-/// checkout is gone or git is missing.
+/// checkout is gone or git is missing. Read once, at the first call (the run's start): a
+/// run of hours records the revision it started from, not a commit made while it ran.
 pub fn revision() -> String {
+    static REVISION: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    REVISION.get_or_init(read_revision).clone()
+}
+
+fn read_revision() -> String {
     let source = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
     let out = |args: &[&str]| {
         Command::new("git")
