@@ -283,6 +283,10 @@ impl Settings {
     pub fn values(&self) -> &BTreeMap<&'static str, Value> {
         &self.values
     }
+    /// The rows these are values of.
+    pub fn table(&self) -> Table {
+        self.table
+    }
 
     /// The settings the result of a cell read by `reader` depends on: its id's.
     pub fn relevant_to(&self, reader: Reader) -> BTreeMap<&'static str, Value> {

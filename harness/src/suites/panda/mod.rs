@@ -13,6 +13,7 @@ pub mod files;
 pub mod model;
 pub mod paper;
 pub mod report;
+pub mod training;
 
 use serde_saphyr::Spanned;
 use tasks::sim::CloudConfig;
@@ -215,7 +216,9 @@ impl Suite for Panda {
     fn report(&self, view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
         let mut out = success_report(view)?;
         let models = report::models(view)?;
-        out.extend(report::tables(view, &models));
+        let trained = training::trained(view, &models)?;
+        out.extend(report::tables(view, &models, &trained));
+        out.extend(training::files(view, &trained));
         out.extend(figure::figures(view, &models)?);
         out.extend(demos_report(view)?);
         Ok(out)

@@ -18,6 +18,7 @@ use std::collections::BTreeMap;
 use polars::prelude::DataType;
 
 use super::paper::{self, Published, table1_tasks};
+use super::training;
 use crate::core::archive::ArchiveError;
 use crate::core::plan::MethodName;
 use crate::core::report::frame::{self, ModelKey};
@@ -288,12 +289,31 @@ fn note(rows: &[&Row<'_>], tasks: &[String]) -> String {
     )
 }
 
+/// Each model's net size (the first seed's cell of each).
+pub type Sizes = BTreeMap<ModelKey, training::Size>;
+
+/// A row's parameters and multiply-adds per decision: an expert row's experts are one per
+/// task (`8 x 1.41 M` parameters in all, one expert's multiply-adds per decision).
+fn size_cells(r: &Row<'_>, sizes: &Sizes) -> [String; 2] {
+    let of: Vec<Option<training::Size>> = r.per_task.iter().map(|m| m.and_then(|m| sizes.get(&m.key).copied())).collect();
+    let Some(first) = of.first().copied().flatten() else { return ["–".into(), "–".into()] };
+    if of.iter().any(|s| *s != Some(first)) {
+        return ["–".into(), "–".into()];
+    }
+    let params = training::millions(first.parameters);
+    let n = r.per_task.len();
+    let params = if r.method == "expert" && n > 1 { format!("{n} x {params}") } else { params };
+    [params, training::millions(first.macs)]
+}
+
 /// Table I for one group in `style`.
-fn table1(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
+fn table1(g: &Group<'_>, published: &[Published], sizes: &Sizes, style: Style) -> TableData {
     let mut header = vec!["Method".to_string()];
     header.extend(g.tasks.iter().map(|t| short(t)));
     header.push("Avg.".into());
     header.push("IQM".into());
+    header.push("Params".into());
+    header.push("MACs / decision".into());
     // Best pooled rate per task column among measured rows.
     let rate = |r: &Row<'_>, i: usize| {
         r.per_task[i].and_then(|m| m.pooled(&g.tasks[i])).map(|(k, n)| k as f64 / n.max(1) as f64)
@@ -326,6 +346,7 @@ fn table1(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
             }
             None => cells.extend(["–".to_string(), "–".to_string()]),
         }
+        cells.extend(size_cells(r, sizes));
         rows.push(cells);
         if g.paper
             && let Some(avg) = paper::lookup(published, r.method, r.lambda, "average")
@@ -341,7 +362,7 @@ fn table1(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
                 );
             }
             p.push(format!("{avg:.1}"));
-            p.push("–".into());
+            p.extend(["–".into(), "–".into(), "–".into()]);
             if style == Style::Markdown {
                 p = p
                     .into_iter()
@@ -353,7 +374,12 @@ fn table1(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
         }
     }
     let refs: Vec<&Row<'_>> = g.rows.iter().collect();
-    let mut caption = format!("Table I layout, {}. {}", group_title(g), note(&refs, &g.tasks));
+    let mut caption = format!(
+        "Table I layout, {}. {} Params: the deployed net's parameters (the experts: one net per \
+         task); MACs / decision: its multiply-adds per decision (training.md).",
+        group_title(g),
+        note(&refs, &g.tasks)
+    );
     if g.paper {
         caption.push_str(" *paper*: the published value (RLBench, reports/paper/).");
     }
@@ -636,12 +662,21 @@ fn csv(groups: &[Group<'_>], published: &[Published]) -> String {
     s
 }
 
-/// The table files of a Panda archive (nothing when no model was evaluated).
-pub fn tables(view: &ReportView<'_>, models: &[Model]) -> Vec<ReportFile> {
+/// The table files of a Panda archive (nothing when no model was evaluated), with each
+/// model's size from `trained`, and a note under `success_table.md`'s title when a compared
+/// model was still improving ([`training::improving_note`]).
+pub fn tables(view: &ReportView<'_>, models: &[Model], trained: &[training::Trained]) -> Vec<ReportFile> {
     let groups = groups(models);
     if groups.is_empty() {
         return Vec::new();
     }
+    let mut sizes = Sizes::new();
+    for t in trained {
+        if let Some(s) = t.size {
+            sizes.entry(t.key.clone()).or_insert(s);
+        }
+    }
+    let sizes = &sizes;
     let published = paper::published();
     let title = format!("{}: success rates", view.manifest.spec_name);
     let mut out = Vec::new();
@@ -652,11 +687,15 @@ pub fn tables(view: &ReportView<'_>, models: &[Model]) -> Vec<ReportFile> {
         groups
             .iter()
             .flat_map(|g| {
-                [Some(table1(g, &published, st)), Some(per_seed(g)), paired_table(g)].into_iter().flatten()
+                [Some(table1(g, &published, sizes, st)), Some(per_seed(g)), paired_table(g)].into_iter().flatten()
             })
             .collect()
     });
-    out.push(("success_table.md".to_string(), md.into_bytes()));
+    let md = match training::improving_note(trained) {
+        Some(note) => crate::core::report::with_note("success_table.md", md.into_bytes(), &note),
+        None => md.into_bytes(),
+    };
+    out.push(("success_table.md".to_string(), md));
     out.push(("success_table.tex".to_string(), tex.into_bytes()));
     out.push(("success_table.csv".to_string(), csv(&groups, &published).into_bytes()));
     let lam: Vec<&Group<'_>> = groups.iter().filter(|g| has_lambda_sweep(g)).collect();
@@ -738,7 +777,7 @@ mod tests {
         let g = &gs[0];
         assert_eq!(g.rows.len(), 4);
         assert_eq!(g.rows[0].name, "Expert (single-task)");
-        let t = table1(g, &[], Style::Markdown);
+        let t = table1(g, &[], &Sizes::new(), Style::Markdown);
         // Expert on a: 12 of 20 pooled; Wilson [39, 78].
         let (lo, hi) = stats::wilson(12, 20, 0.95);
         assert_eq!(t.rows[0][1], format!("60 [{}, {}]", pct(lo), pct(hi)));
@@ -794,11 +833,24 @@ mod tests {
         let published = paper::published();
         let gs = groups(&models);
         assert!(gs[0].paper);
-        let t = table1(&gs[0], &published, Style::Markdown);
+        // Sizes: every expert 1.41 M parameters, the student twice as wide.
+        let mut sizes = Sizes::new();
+        for m in &models {
+            let s = if m.is(MethodName::Expert) { (1_410_000, 2_000_000) } else { (5_200_000, 7_000_000) };
+            sizes.insert(m.key.clone(), training::Size { parameters: s.0, macs: s.1 });
+        }
+        let t = table1(&gs[0], &published, &sizes, Style::Markdown);
         assert_eq!(t.rows[1][0], "*paper*");
         assert_eq!(t.rows[1][1], "*70*");
         assert_eq!(t.rows[3][9], "*61.4*");
-        let tex = table1(&gs[0], &published, Style::Latex);
+        assert_eq!(t.header[11..], ["Params", "MACs / decision"]);
+        assert_eq!(t.rows[0][11..], ["8 x 1.41 M", "2.00 M"], "one expert per task, one runs per decision");
+        assert_eq!(t.rows[2][11..], ["5.20 M", "7.00 M"]);
+        assert_eq!(t.rows[1][11..], ["*–*", "*–*"]);
+        // Without a size (an archive whose plan lacks the cell): a dash, not a guess.
+        let t = table1(&gs[0], &published, &Sizes::new(), Style::Markdown);
+        assert_eq!(t.rows[2][11..], ["–", "–"]);
+        let tex = table1(&gs[0], &published, &sizes, Style::Latex);
         assert_eq!(tex.rows[0][1], "$50_{\\,[24,76]}$", "ties everywhere: nothing in bold");
     }
 }
