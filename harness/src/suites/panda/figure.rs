@@ -621,6 +621,51 @@ fn scalability_figure(groups: &[Group<'_>]) -> Option<Lines> {
     })
 }
 
+/// Success against the student's budget (a fraction of the matched one, on a log axis),
+/// one line with its band per student method, the experts' average dashed.
+fn budget_figure(p: &report::BudgetPanel<'_>) -> Lines {
+    let mut budgets: Vec<f64> = p.methods.iter().flat_map(|m| m.2.iter().map(|x| x.0)).collect();
+    budgets.sort_by(f64::total_cmp);
+    budgets.dedup();
+    let x = |b: f64| b.log2();
+    let (lo, hi) = (x(budgets[0]) - 0.3, x(*budgets.last().expect("two or more")) + 0.3);
+    let mut lines = Vec::new();
+    let mut vel = 0;
+    for (name, method, at) in &p.methods {
+        if *method == "velocity" {
+            vel += 1;
+        }
+        lines.push(Line {
+            name: name.clone(),
+            colour: colour(method, vel.max(1) - 1),
+            points: at
+                .iter()
+                .filter_map(|(b, g, r)| report::average(&r.runs(&g.tasks)).map(|a| pts(&a, x(*b))))
+                .collect(),
+            stars: false,
+            dashed: false,
+            published: false,
+        });
+    }
+    if let Some(a) = p.experts {
+        lines.push(Line {
+            name: "single-task experts' average".into(),
+            colour: colour("expert", 0),
+            points: vec![pts(&a, x(budgets[0])), pts(&a, x(*budgets.last().expect("two or more")))],
+            stars: false,
+            dashed: true,
+            published: false,
+        });
+    }
+    Lines {
+        title: format!("Budget study, {}: average success against the student's budget", p.title),
+        x_desc: "student's budget, as a fraction of the matched budget (its experts' steps summed)".into(),
+        x_range: (lo, hi),
+        ticks: budgets.iter().map(|&b| (x(b), report::fraction(b))).collect(),
+        lines,
+    }
+}
+
 fn curves(view: &ReportView<'_>, models: &[Model]) -> Result<Option<Curves>, ArchiveError> {
     if !view.manifest.tables.contains_key("panda_curves") {
         return Ok(None);
@@ -681,6 +726,11 @@ pub fn figures(view: &ReportView<'_>, models: &[Model]) -> Result<Vec<ReportFile
     }
     if let Some(f) = scalability_figure(&groups) {
         out.extend(render("scalability", &f).map_err(fail)?);
+    }
+    let panels = report::budget_panels(&groups);
+    for p in &panels {
+        let k = p.methods.first().and_then(|m| m.2.first()).map_or(0, |x| x.1.tasks.len());
+        out.extend(render(&unique(format!("budget_k{k}")), &budget_figure(p)).map_err(fail)?);
     }
     if let Some(f) = curves(view, models)? {
         out.extend(render("loss_curves", &f).map_err(fail)?);

@@ -561,6 +561,137 @@ fn table2(g: &Group<'_>, published: &[Published], style: Style) -> TableData {
     }
 }
 
+/// `1/8`, `1/2`, `1`, `1.5`: a budget fraction as the budget study names it.
+pub fn fraction(b: f64) -> String {
+    for d in [2u32, 4, 8, 16, 32] {
+        let n = b * d as f64;
+        if b < 1.0 && (n - 1.0).abs() < 1e-9 {
+            return format!("1/{d}");
+        }
+    }
+    format!("{b}")
+}
+
+/// A group's `budget` (the grid's axis of the budget study) and the rest of its variant.
+fn budget_of(variant: &str) -> Option<(f64, String)> {
+    let mut budget = None;
+    let mut rest = Vec::new();
+    for part in variant.split(',').filter(|p| !p.is_empty()) {
+        match part.strip_prefix("budget=") {
+            Some(v) => budget = Some(v.parse::<f64>().ok()?),
+            None => rest.push(part),
+        }
+    }
+    Some((budget?, rest.join(",")))
+}
+
+/// One panel of the budget study: a task set (and the rest of the variant), its experts'
+/// average, and per student method its rows by budget, smallest first.
+pub struct BudgetPanel<'a> {
+    pub title: String,
+    pub experts: Option<Average>,
+    pub methods: Vec<(String, &'static str, Vec<(f64, &'a Group<'a>, &'a Row<'a>)>)>,
+}
+
+/// The budget study's panels (none when no two groups differ by `budget` alone).
+pub fn budget_panels<'a>(groups: &'a [Group<'a>]) -> Vec<BudgetPanel<'a>> {
+    let mut panels: Vec<(String, String, BudgetPanel<'a>)> = Vec::new();
+    for g in groups {
+        let Some((budget, rest)) = budget_of(&g.variant) else { continue };
+        let at = match panels.iter().position(|(set, r, _)| *set == g.set && *r == rest) {
+            Some(i) => i,
+            None => {
+                let mut title = format!("K = {}: {}", g.tasks.len(), g.tasks.join(", "));
+                if !rest.is_empty() {
+                    title.push_str(&format!(" ({rest})"));
+                }
+                let experts = g.rows.first().filter(|r| r.complete()).and_then(|r| average(&r.runs(&g.tasks)));
+                panels.push((g.set.clone(), rest.clone(), BudgetPanel { title, experts, methods: Vec::new() }));
+                panels.len() - 1
+            }
+        };
+        let panel = &mut panels[at].2;
+        for r in g.rows.iter().filter(|r| r.method != "expert" && r.complete()) {
+            match panel.methods.iter_mut().find(|m| m.0 == r.name) {
+                Some(m) => m.2.push((budget, g, r)),
+                None => panel.methods.push((r.name.clone(), r.method, vec![(budget, g, r)])),
+            }
+        }
+    }
+    let mut out: Vec<BudgetPanel<'a>> = panels.into_iter().map(|p| p.2).collect();
+    out.retain(|p| p.methods.iter().any(|m| m.2.len() >= 2));
+    for p in &mut out {
+        for m in &mut p.methods {
+            m.2.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+    }
+    out
+}
+
+/// `budget.md` / `budget.tex`: per panel the task average by student budget, and each
+/// student against the naive one of the same budget on the same episodes.
+fn budget_tables(panels: &[BudgetPanel<'_>], style: Style) -> Vec<TableData> {
+    let mut out = Vec::new();
+    for p in panels {
+        let mut budgets: Vec<f64> = p.methods.iter().flat_map(|m| m.2.iter().map(|x| x.0)).collect();
+        budgets.sort_by(f64::total_cmp);
+        budgets.dedup();
+        let mut header = vec!["Method".to_string()];
+        header.extend(budgets.iter().map(|b| format!("budget {}", fraction(*b))));
+        let avg = |a: Option<Average>| match a {
+            Some(a) => entry(style, pct1(a.mean), (pct1(a.ci.0), pct1(a.ci.1)), false),
+            None => "–".into(),
+        };
+        let mut rows = vec![{
+            let mut r = vec!["Experts (single-task, average)".to_string()];
+            r.extend(budgets.iter().map(|_| avg(p.experts)));
+            r
+        }];
+        for (name, _, at) in &p.methods {
+            let mut r = vec![name.clone()];
+            r.extend(budgets.iter().map(|b| {
+                at.iter().find(|x| x.0 == *b).map_or("–".into(), |(_, g, row)| avg(average(&row.runs(&g.tasks))))
+            }));
+            rows.push(r);
+        }
+        out.push(TableData {
+            caption: format!(
+                "Budget study, {}: the task average (%) of each student by its training budget, as a \
+                 fraction of the matched budget (the sum of its experts' steps), with its 95% \
+                 stratified bootstrap interval; the experts' average does not depend on it.",
+                p.title
+            ),
+            header: header.clone(),
+            rows,
+        });
+        let naive = p.methods.iter().find(|m| m.1 == "naive");
+        let Some(naive) = naive else { continue };
+        let mut rows = Vec::new();
+        for (name, _, at) in p.methods.iter().filter(|m| m.1 != "naive") {
+            let mut r = vec![format!("{name} - naive")];
+            r.extend(budgets.iter().map(|b| {
+                match (at.iter().find(|x| x.0 == *b), naive.2.iter().find(|x| x.0 == *b)) {
+                    (Some((_, g, row)), Some((_, _, base))) => paired_entry(g, base, row),
+                    _ => "–".into(),
+                }
+            }));
+            rows.push(r);
+        }
+        out.push(TableData {
+            caption: format!(
+                "Budget study, {}: each student against the naive student of the same budget on the \
+                 same evaluation episodes: the task average's difference in points with its 95% paired \
+                 bootstrap interval, and the tasks whose success differs by McNemar's exact test after \
+                 Holm's correction.",
+                p.title
+            ),
+            header,
+            rows,
+        });
+    }
+    out
+}
+
 /// `(method row name, K -> average)` per method across groups of different sizes, and the
 /// experts' average per K.
 pub fn scalability<'a>(groups: &'a [Group<'a>]) -> Vec<(String, BTreeMap<usize, Average>)> {
@@ -703,6 +834,12 @@ pub fn tables(view: &ReportView<'_>, models: &[Model], trained: &[training::Trai
         let (md, tex) = both(&|st| lam.iter().map(|g| table2(g, &published, st)).collect());
         out.push(("lambda_table.md".to_string(), md.into_bytes()));
         out.push(("lambda_table.tex".to_string(), tex.into_bytes()));
+    }
+    let panels = budget_panels(&groups);
+    if !panels.is_empty() {
+        let title = format!("{}: success by training budget", view.manifest.spec_name);
+        out.push(("budget.md".to_string(), markdown(&title, &budget_tables(&panels, Style::Markdown)).into_bytes()));
+        out.push(("budget.tex".to_string(), latex(&budget_tables(&panels, Style::Latex)).into_bytes()));
     }
     let mut ks: Vec<usize> = groups.iter().map(|g| g.tasks.len()).collect();
     ks.sort();
@@ -852,5 +989,39 @@ mod tests {
         assert_eq!(t.rows[2][11..], ["–", "–"]);
         let tex = table1(&gs[0], &published, &sizes, Style::Latex);
         assert_eq!(tex.rows[0][1], "$50_{\\,[24,76]}$", "ties everywhere: nothing in bold");
+    }
+
+    #[test]
+    fn the_budget_study_lines_up_students_by_budget_against_naive() {
+        let at = |mut m: Model, variant: &str| {
+            m.key.variant = variant.into();
+            m
+        };
+        let ab = |wins: usize| [("a", 0, wins), ("b", 0, wins)];
+        let mut models = vec![
+            at(model("expert", "a", None, &[("a", 0, 8)]), "budget=0.25"),
+            at(model("expert", "b", None, &[("b", 0, 6)]), "budget=0.25"),
+        ];
+        for (b, naive, vel) in [("0.25", 1, 4), ("0.5", 3, 5), ("1", 6, 6)] {
+            models.push(at(model("naive", "a,b", None, &ab(naive)), &format!("budget={b}")));
+            models.push(at(model("velocity", "a,b", Some(0.5), &ab(vel)), &format!("budget={b}")));
+        }
+        let gs = groups(&models);
+        let panels = budget_panels(&gs);
+        assert_eq!(panels.len(), 1);
+        let p = &panels[0];
+        assert!((p.experts.unwrap().mean - 0.7).abs() < 1e-12);
+        let budgets: Vec<Vec<f64>> = p.methods.iter().map(|m| m.2.iter().map(|x| x.0).collect()).collect();
+        assert_eq!(budgets, vec![vec![0.25, 0.5, 1.0]; 2], "smallest first, per method");
+        let t = budget_tables(&panels, Style::Markdown);
+        assert_eq!(t[0].header, ["Method", "budget 1/4", "budget 1/2", "budget 1"]);
+        assert!(t[0].rows[1][1].starts_with("10.0 [") && t[0].rows[2][1].starts_with("40.0 ["), "{:?}", t[0].rows);
+        // Velocity against naive of the same budget: +30, +20, 0 points.
+        assert_eq!(t[1].rows.len(), 1);
+        let d: Vec<&str> = t[1].rows[0][1..].iter().map(|c| c.split(' ').next().unwrap()).collect();
+        assert_eq!(d, ["+30.0", "+20.0", "+0.0"]);
+        // No budget axis, no study.
+        assert!(budget_panels(&groups(&fixture())).is_empty());
+        assert_eq!([fraction(0.125), fraction(0.5), fraction(1.0), fraction(1.5)], ["1/8", "1/2", "1", "1.5"]);
     }
 }
