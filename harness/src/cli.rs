@@ -156,6 +156,9 @@ pub enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Print the settings reference (every suite's rows, scopes and profile values) as
+    /// Markdown: `docs/settings.md` is its output.
+    Settings,
     /// The MuJoCo Franka Panda task suite: list, export, check and look at its tasks.
     Tasks {
         #[command(subcommand)]
@@ -362,6 +365,10 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             let s = load_spec(&spec, registry, None)?;
             let p = plan::plan(&s, registry);
             println!("{}: ok ({} cells)", spec.display(), p.cells.len());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Settings => {
+            print!("{}", crate::core::settings::reference(registry));
             Ok(ExitCode::SUCCESS)
         }
         Command::Plan { spec, json, profile, out } => {

@@ -144,6 +144,91 @@ pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "checkpoint_every", kind: NONNEG, scope: Scope::Run, smoke: I(0), default: I(0), doc: "a model saves its whole training state every this many steps (0: never), and a killed cell resumes from the last one; in no id" },
 ];
 
+/// The settings reference (`docs/settings.md`, `flowdistill settings --markdown`): every
+/// row of every suite in `registry`, with its kind, scope (which cells' ids it enters),
+/// values at each profile and meaning. A test keeps the committed file equal to it.
+pub fn reference(registry: &super::suite::Registry) -> String {
+    let mut out = String::from(
+        "# Settings\n\nGenerated from the settings tables (`harness/src/core/settings.rs`, \
+         `harness/src/suites/*/mod.rs`) by `./flowdistill settings > docs/settings.md`; \
+         a test keeps this file equal to them. A spec sets them under `settings:` (every cell), \
+         `grid:` (the product of the lists) or `zip:` (the lists side by side), and a spec may \
+         set only its suite's rows. A row's scope decides which cells' ids it enters: a model of \
+         every method, only some methods' models, evaluation (the trained weights are reused; \
+         target distillation also samples with these while it trains), the data cells (models \
+         see them through their data's id) or none.\n",
+    );
+    let scope = |s: Scope| match s {
+        Scope::Shared => "every model".to_string(),
+        Scope::Methods(ms) => ms.iter().map(|m| m.as_str()).collect::<Vec<_>>().join(", "),
+        Scope::Eval { trains: [] } => "evaluation".to_string(),
+        Scope::Eval { trains } => {
+            format!("evaluation; training of {}", trains.iter().map(|m| m.as_str()).collect::<Vec<_>>().join(", "))
+        }
+        Scope::Data => "data cells".to_string(),
+        Scope::Run => "none".to_string(),
+    };
+    let number = |x: f64| {
+        if x != 0.0 && (x.abs() < 1e-3 || x.abs() >= 1e6) { format!("{x:e}") } else { format!("{x}") }
+    };
+    let kind = |k: Kind| match k {
+        Kind::Count { min } => format!("integer >= {min}"),
+        Kind::CountIn { min, max } => format!("integer {min} to {max}"),
+        Kind::Number { min, max, min_open, max_open } => {
+            let lo = if min_open { "(" } else { "[" };
+            let hi = if max_open { ")" } else { "]" };
+            if max == f64::MAX {
+                format!("number > {}", number(min))
+            } else {
+                format!("number in {lo}{}, {}{hi}", number(min), number(max))
+            }
+        }
+        Kind::Flag => "true or false".to_string(),
+        Kind::Choice(cs) => cs.join(", "),
+    };
+    let value = |v: &Value| match v {
+        Value::Bool(b) => b.to_string(),
+        Value::Int(i) => i.to_string(),
+        Value::Float(x) => number(*x),
+        Value::Str(s) => s.to_string(),
+    };
+    let table = |out: &mut String, rows: &[SettingDef], profiles: &[Profile], t: Table| {
+        let settings: Vec<Settings> = profiles.iter().map(|p| Settings::of_profile(t, p)).collect();
+        out.push_str(&format!(
+            "\n| setting | kind | scope | {} | meaning |\n|---|---|---|{}---|\n",
+            profiles.iter().map(|p| format!("`{}`", p.name)).collect::<Vec<_>>().join(" | "),
+            "---|".repeat(profiles.len())
+        ));
+        for d in rows {
+            let vals: Vec<String> = settings.iter().map(|s| value(&s.get(d.name))).collect();
+            out.push_str(&format!(
+                "| `{}` | {} | {} | {} | {} |\n",
+                d.name,
+                kind(d.kind),
+                scope(d.scope),
+                vals.join(" | "),
+                d.doc.replace('|', "\\|")
+            ));
+        }
+    };
+    for suite in registry.all() {
+        let t = Table { learning: !suite.methods().is_empty(), suite: suite.settings() };
+        out.push_str(&format!("\n## Suite `{}`\n\nProfiles (`profile:` in a spec; the first is the default):\n\n", suite.name()));
+        for p in suite.profiles() {
+            out.push_str(&format!("- `{}`: {}\n", p.name, p.doc));
+        }
+        if t.learning {
+            out.push_str("\nTraining and sampling (every suite that trains models):\n");
+            table(&mut out, LEARNING, suite.profiles(), t);
+        }
+        if !suite.settings().is_empty() {
+            out.push_str(&format!("\nThe `{}` suite's own:\n", suite.name()));
+            table(&mut out, suite.settings(), suite.profiles(), t);
+        }
+    }
+    out
+}
+
 /// A named set of settings values: a column of the table (`smoke` or `default`) with some
 /// rows set otherwise. Suites name theirs ([`crate::core::suite::Suite::profiles`]); the
 /// first is what a spec without `profile:` gets.

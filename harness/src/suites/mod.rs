@@ -17,13 +17,16 @@ mod tests {
     use super::*;
 
     #[test]
-    fn readme_documents_every_setting_of_every_suite() {
-        let readme = include_str!("../../../README.md");
-        let registry = registry();
-        let rows =
-            crate::core::settings::LEARNING.iter().chain(registry.all().iter().flat_map(|s| s.settings()));
-        for d in rows {
-            assert!(readme.contains(&format!("`{}`", d.name)), "README's settings table lacks `{}`", d.name);
+    fn docs_settings_reference_is_the_tables() {
+        let committed = include_str!("../../../docs/settings.md");
+        let generated = crate::core::settings::reference(&registry());
+        assert!(
+            committed == generated,
+            "docs/settings.md differs from the settings tables: regenerate it with \
+             `./flowdistill settings > docs/settings.md`"
+        );
+        for d in crate::core::settings::LEARNING.iter().chain(registry().all().iter().flat_map(|s| s.settings())) {
+            assert!(generated.contains(&format!("| `{}` |", d.name)), "the reference lacks `{}`", d.name);
         }
     }
 
