@@ -6,6 +6,7 @@ mod archive;
 mod bad_input;
 mod dag;
 mod fake_suite;
+mod latex;
 mod panda;
 mod run;
 mod slurm;
