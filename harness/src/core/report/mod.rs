@@ -1,8 +1,9 @@
 //! Tables and figures, regenerated from an archive alone (its manifest and parquet tables),
 //! after checking it against its checksums.
 //!
-//! The core writes `metrics.csv` (the metrics in long form, aggregated over seeds: mean, 95%
-//! t-interval, n) for every suite; the archive's suite adds its own pieces (the toy: its
+//! The core writes `metrics.csv` (the metrics in long form, aggregated over seeds: mean, a
+//! 95% interval (Wilson over the pooled episodes for a rate, Student-t over seeds otherwise),
+//! n) for every suite; the archive's suite adds its own pieces (the toy: its
 //! tables in Markdown and LaTeX and its figure; the Panda: its demo table), built with the
 //! helpers here.
 
@@ -127,18 +128,23 @@ pub struct Summary {
     pub models: Vec<ModelKey>,
     pub lambda: BTreeMap<ModelKey, Option<f64>>,
     pub values: BTreeMap<(ModelKey, String, Option<String>), Vec<f64>>,
+    /// Beside each value, the episodes or samples it is over (its row's `n`).
+    pub counts: BTreeMap<(ModelKey, String, Option<String>), Vec<u64>>,
 }
 
 pub fn summarize(rows: &[MetricRow]) -> Summary {
     let mut values: BTreeMap<(ModelKey, String, Option<String>), Vec<f64>> = BTreeMap::new();
+    let mut counts: BTreeMap<(ModelKey, String, Option<String>), Vec<u64>> = BTreeMap::new();
     let mut lambda = BTreeMap::new();
     for r in rows {
-        values.entry((r.model.clone(), r.metric.clone(), r.task.clone())).or_default().push(r.value);
+        let key = (r.model.clone(), r.metric.clone(), r.task.clone());
+        values.entry(key.clone()).or_default().push(r.value);
+        counts.entry(key).or_default().push(r.n);
         lambda.insert(r.model.clone(), r.lambda);
     }
     let mut models: Vec<ModelKey> = lambda.keys().cloned().collect();
     models.sort_by(|a, b| model_order(a, b, &lambda));
-    Summary { models, lambda, values }
+    Summary { models, lambda, values, counts }
 }
 
 impl Summary {
@@ -287,21 +293,44 @@ pub fn csv_field(s: &str) -> String {
     if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() }
 }
 
+/// A rate's pooled successes and trials over its seeds' rows, when every row is a fraction
+/// of a count (`*_rate` metrics: `value` successes of `n` trials).
+fn pooled_rate(metric: &str, vals: &[f64], counts: Option<&Vec<u64>>) -> Option<(usize, usize)> {
+    let counts = counts?;
+    if !metric.ends_with("_rate") || counts.len() != vals.len() || counts.contains(&0) {
+        return None;
+    }
+    if vals.iter().any(|v| !(0.0..=1.0).contains(v)) {
+        return None;
+    }
+    let k: f64 = vals.iter().zip(counts).map(|(v, &n)| (v * n as f64).round()).sum();
+    Some((k as usize, counts.iter().sum::<u64>() as usize))
+}
+
+/// `metrics.csv`: every metric in long form, aggregated over training seeds. A rate
+/// (`*_rate`) has its 95% Wilson interval over the pooled episodes (never outside [0, 1]);
+/// any other metric a Student-t interval over seeds; the `interval` column says which.
 fn csv(s: &Summary) -> String {
-    let mut out =
-        String::from("task_set,variant,method,label,lambda,metric,task,n,mean,ci95_low,ci95_high\n");
+    let mut out = String::from(
+        "task_set,variant,method,label,lambda,metric,task,n,mean,ci95_low,ci95_high,interval\n",
+    );
     for m in &s.models {
-        for ((mk, metric, task), vals) in s.values.range((m.clone(), String::new(), None)..) {
+        for (key, vals) in s.values.range((m.clone(), String::new(), None)..) {
+            let (mk, metric, task) = key;
             if mk != m {
                 break;
             }
             let a = aggregate(vals);
-            let (lo, hi) = match a.half {
-                Some(h) => (format!("{}", a.mean - h), format!("{}", a.mean + h)),
-                None => (String::new(), String::new()),
+            let (lo, hi, interval) = match (pooled_rate(metric, vals, s.counts.get(key)), a.half) {
+                (Some((k, n)), _) => {
+                    let (lo, hi) = wilson(k, n, 0.95);
+                    (format!("{lo}"), format!("{hi}"), "wilson")
+                }
+                (None, Some(h)) => (format!("{}", a.mean - h), format!("{}", a.mean + h), "t"),
+                (None, None) => (String::new(), String::new(), ""),
             };
             out.push_str(&format!(
-                "{},{},{},{},{},{},{},{},{},{},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 csv_field(&m.task_set),
                 csv_field(&m.variant),
                 m.method,
@@ -312,7 +341,8 @@ fn csv(s: &Summary) -> String {
                 a.n,
                 a.mean,
                 lo,
-                hi
+                hi,
+                interval
             ));
         }
     }
@@ -534,5 +564,36 @@ mod tests {
         assert_eq!(put("t.tex", "% gen\n\\begin\n"), "% gen\n% N.\n\\begin\n");
         assert_eq!(put("t.tex", "\\begin\n"), "% N.\n\\begin\n");
         assert_eq!(put("t.csv", "a,b\n"), "a,b\n");
+    }
+
+    #[test]
+    fn a_rates_interval_is_wilsons_over_pooled_episodes_and_stays_in_0_1() {
+        use super::frame::{MetricRow, ModelKey};
+        let key = ModelKey {
+            task_set: "a".into(),
+            variant: String::new(),
+            method: "expert".into(),
+            label: "expert[a]".into(),
+            schedule: None,
+        };
+        let row = |metric: &str, seed, value, n| MetricRow {
+            cell: format!("c{seed}"),
+            model: key.clone(),
+            lambda: None,
+            seed: Some(seed),
+            task: Some("a".into()),
+            metric: metric.into(),
+            value,
+            n,
+        };
+        // Two seeds at 100% and 85%: a t interval over 2 seeds runs far past 1.
+        let rows = [row("success_rate", 0, 1.0, 100), row("success_rate", 1, 0.85, 100), row("w1", 0, 0.2, 50), row("w1", 1, 0.3, 50)];
+        let text = super::csv(&super::summarize(&rows));
+        let line = |m: &str| text.lines().find(|l| l.contains(m)).unwrap().split(',').map(str::to_string).collect::<Vec<_>>();
+        let rate = line("success_rate");
+        let (lo, hi) = super::wilson(185, 200, 0.95);
+        assert_eq!(rate[9..], [lo.to_string(), hi.to_string(), "wilson".to_string()]);
+        assert!(hi <= 1.0 && lo >= 0.0);
+        assert_eq!(line("w1")[11], "t");
     }
 }
