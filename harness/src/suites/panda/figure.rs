@@ -228,6 +228,12 @@ impl Figure for Bars {
             .map_err(e)?
             .label(name.as_str())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], col.filled()));
+            // A rate of 0 has no height: an outlined sliver on the axis shows it is there.
+            c.draw_series(vals.iter().enumerate().filter_map(|(i, v)| {
+                let (p, _, _) = (*v)?;
+                (p == 0.0).then(|| Rectangle::new([(x0(i), 0.0), (x0(i) + w * 0.9, 1.2)], col.stroke_width(2)))
+            }))
+            .map_err(e)?;
             for (i, v) in vals.iter().enumerate() {
                 let Some((p, lo, hi)) = *v else { continue };
                 interval(&mut c, x0(i) + w * 0.45, 100.0 * lo, 100.0 * hi, BLACK)?;
@@ -321,7 +327,7 @@ impl Figure for Lines {
             } else if l.dashed {
                 c.draw_series(DashedLineSeries::new(pts.clone(), 8, 6, col.stroke_width(2))).map_err(e)?
             } else if l.published {
-                c.draw_series(pts.iter().map(|&p| Circle::new(p, 6, RGBColor(120, 120, 120).stroke_width(2))))
+                c.draw_series(pts.iter().map(|&p| Circle::new(p, 6, col.stroke_width(2))))
                     .map_err(e)?
             } else {
                 c.draw_series(LineSeries::new(pts.clone(), col.stroke_width(2))).map_err(e)?
@@ -508,23 +514,25 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
         dashed: false,
         published: false,
     }];
-    // A schedule λ(t) has no place on the λ axis: it is a level across it, as the
-    // experts' average is, in its own colour.
-    for (i, (name, _, a)) in cols.iter().filter(|c| c.1.is_none()).enumerate() {
+    // A schedule λ(t) has no place on the λ axis: each is a mark with its interval at its own
+    // place right of it (two levels across the axis hid each other when they were close).
+    let schedules: Vec<&(String, Option<f64>, Average)> = cols.iter().filter(|c| c.1.is_none()).collect();
+    for (i, (name, _, a)) in schedules.iter().enumerate() {
         lines.push(Line {
             name: format!("velocity, λ(t) = {name}"),
             colour: colour("velocity", i + 1),
-            points: vec![pts(a, -0.2), pts(a, 4.2)],
-            stars: false,
-            dashed: true,
+            points: vec![pts(a, 5.0 + i as f64)],
+            stars: true,
+            dashed: false,
             published: false,
         });
     }
+    let right = if schedules.is_empty() { 4.2 } else { 4.5 + schedules.len() as f64 };
     if let Some(x) = experts {
         lines.push(Line {
             name: "single-task experts' average".into(),
             colour: colour("expert", 0),
-            points: vec![pts(&x, -0.2), pts(&x, 4.2)],
+            points: vec![pts(&x, -0.2), pts(&x, right)],
             stars: false,
             dashed: true,
             published: false,
@@ -532,6 +540,16 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
     }
     if g.paper {
         let published = paper::published();
+        if let Some(v) = paper::lookup(&published, "expert", None, "average") {
+            lines.push(Line {
+                name: "paper: experts' average (RLBench)".into(),
+                colour: RGBColor(170, 170, 170),
+                points: vec![(-0.2, v, v, v), (right, v, v, v)],
+                stars: false,
+                dashed: true,
+                published: false,
+            });
+        }
         let p: Vec<(f64, f64, f64, f64)> = constant
             .iter()
             .filter_map(|(l, _)| {
@@ -548,12 +566,14 @@ fn lambda_figure(g: &Group<'_>) -> Option<Lines> {
             published: true,
         });
     }
-    // λ on whole-number positions (4λ): 0, 0.25, ..., 1 at 0, 1, ..., 4.
-    let ticks = [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&x| (4.0 * x, format!("{x}"))).collect();
+    // λ on whole-number positions (4λ): 0, 0.25, ..., 1 at 0, 1, ..., 4; the schedules after.
+    let mut ticks: Vec<(f64, String)> =
+        [0.0, 0.25, 0.5, 0.75, 1.0].iter().map(|&x| (4.0 * x, format!("{x}"))).collect();
+    ticks.extend(schedules.iter().enumerate().map(|(i, c)| (5.0 + i as f64, format!("λ(t) {}", c.0))));
     Some(Lines {
         title: format!("Sensitivity to λ, K = {}", g.tasks.len()),
-        x_desc: "distillation weight λ".into(),
-        x_range: (-0.2, 4.2),
+        x_desc: "distillation weight λ (then each λ(t) schedule)".into(),
+        x_range: (-0.2, right),
         ticks,
         lines,
     })
@@ -594,16 +614,25 @@ fn scalability_figure(groups: &[Group<'_>]) -> Option<Lines> {
             published: false,
         });
     }
+    // The paper's stated values, one ring per method in the method's colour (at K = 8 the
+    // experts' and velocity's would otherwise be two grey rings).
     let published = paper::published();
-    let p: Vec<(f64, f64, f64, f64)> = published
-        .iter()
-        .filter(|p| p.table == "figure3" && ks.contains(&p.k))
-        .map(|p| (x(p.k), p.success, p.success, p.success))
-        .collect();
-    if !p.is_empty() {
+    let mut methods: Vec<&str> = Vec::new();
+    for p in published.iter().filter(|p| p.table == "figure3" && ks.contains(&p.k)) {
+        if !methods.contains(&p.method.as_str()) {
+            methods.push(&p.method);
+        }
+    }
+    for m in methods {
+        let p: Vec<(f64, f64, f64, f64)> = published
+            .iter()
+            .filter(|p| p.table == "figure3" && ks.contains(&p.k) && p.method == m)
+            .map(|p| (x(p.k), p.success, p.success, p.success))
+            .collect();
+        let who = if m == "expert" { "experts' average".to_string() } else { m.to_string() };
         lines.push(Line {
-            name: "paper (RLBench, K = 8, as stated)".into(),
-            colour: RGBColor(120, 120, 120),
+            name: format!("paper: {who} (RLBench, as stated)"),
+            colour: colour(m, 0),
             points: p,
             stars: false,
             dashed: false,

@@ -68,6 +68,7 @@ where
         .x_labels(2)
         .y_labels(7)
         .x_desc("p0")
+        .y_desc("x")
         .label_style(("sans-serif", 11))
         .draw()
         .map_err(e)?;
@@ -153,6 +154,8 @@ where
         .disable_mesh()
         .x_labels(3)
         .y_labels(0)
+        // Its 0 would sit on the t axis's 1.0, at the same pixel.
+        .x_label_formatter(&|x| if *x == 0.0 { String::new() } else { format!("{x:.1}") })
         .x_desc("p1")
         .label_style(("sans-serif", 11))
         .draw()
