@@ -66,7 +66,7 @@ pub enum Command {
         /// replaced), and over a report folder of another archive.
         #[arg(long)]
         force: bool,
-        /// Which burn backend runs the networks (libtorch ones: see README, "Backends and speed")
+        /// Which burn backend runs the networks (libtorch ones: see docs/backends.md)
         #[arg(long, value_enum, default_value_t = Backend::Flex)]
         backend: Backend,
         /// Run at this profile instead of the spec's own (cpu, paper, smoke, ...).

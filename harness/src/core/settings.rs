@@ -2,7 +2,7 @@
 //! them. One table per spec is the single source of truth: [`LEARNING`] (the rows every
 //! suite that trains models shares) followed by the rows its suite registers
 //! ([`crate::core::suite::Suite::settings`]). The spec validates against it, the plan
-//! hashes through it, README lists every row.
+//! hashes through it, docs/settings.md lists every row (generated).
 
 use std::collections::BTreeMap;
 

@@ -182,7 +182,7 @@ pub fn parse_with_profile(
         let loc = e.location().unwrap_or(Location::UNKNOWN);
         let msg = e.without_snippet().to_string();
         let msg = msg.trim().lines().next().unwrap_or("not a valid spec").to_string();
-        ctx.at(loc, format!("{msg} (expected a spec mapping: name, suite, methods, seeds, ...; see README)"))
+        ctx.at(loc, format!("{msg} (expected a spec mapping: name, suite, methods, seeds, ...; see docs/sweeps.md)"))
     })?;
     resolve(raw, text, &ctx, registry, profile)
 }

@@ -185,7 +185,7 @@ pub trait Suite: Send + Sync {
     /// Bumped whenever this suite's cells would give other numbers for the same settings:
     /// part of every cell id of the suite.
     fn version(&self) -> &'static str;
-    /// The suite's own settings rows (documented in README, hashed like every other).
+    /// The suite's own settings rows (documented in docs/settings.md, hashed like every other).
     fn settings(&self) -> &'static [SettingDef];
     /// Its profiles (`profile:` in a spec); the first is what a spec without one gets.
     fn profiles(&self) -> &'static [Profile] {

@@ -78,7 +78,7 @@ impl Backend {
 /// (`ATEN_CPU_CAPABILITY`), MKL's BLAS (`MKL_ENABLE_INSTRUCTIONS`, the highest instruction
 /// set it may dispatch to, and `MKL_CBWR`, its conditional numerical reproducibility) and
 /// oneDNN's convolutions (`ONEDNN_MAX_CPU_ISA`). Unset, libtorch picks kernels by the CPU it
-/// finds, and the bits of a result change with them (README, "The same cell on every CPU"),
+/// finds, and the bits of a result change with them (docs/backends.md),
 /// so the manifest records their values beside the CPU's model, family and vector extensions.
 /// The binary sets none of them; the launcher (`./flowdistill`) sets `ATEN_CPU_CAPABILITY=avx2
 /// ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2` on a CPU with AVX-512 where they are

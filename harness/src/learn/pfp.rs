@@ -261,7 +261,7 @@ impl PointNet {
     /// over the same `M * N` rows: the numbers of PFP's `Conv1d(k = 1)` + `BatchNorm1d` on
     /// `[M, 3, N]`, with a matmul's backward instead of a convolution's (a profile of the
     /// training step put the convolutions' weight gradients and layout copies at a fifth of
-    /// it; README, "Speed"). BatchNorm and its ReLU are one fused op over those rows
+    /// it; docs/backends.md). BatchNorm and its ReLU are one fused op over those rows
     /// ([`batch_norm_rows`]: no transpose). The parameters stay `Conv1d`'s and `BatchNorm`'s,
     /// so checkpoints keep PFP's names and layouts.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<2> {
