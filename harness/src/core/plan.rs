@@ -389,6 +389,10 @@ pub fn standard(spec: &Spec, data: Option<DataKind>, b: &mut PlanBuilder<'_>) {
     for variant in 0..spec.variants.len() {
         for &seed in &seeds {
             for set in &spec.task_sets {
+                if spec.excludes(variant, set.len()) {
+                    b.note("`exclude:` leaves some (variant, task set) pairs out of the plan");
+                    continue;
+                }
                 let tasks: Vec<TaskDef> = set.iter().map(|&i| spec.tasks[i].clone()).collect();
                 let data_deps: Vec<Dep> = match data {
                     None => Vec::new(),

@@ -46,10 +46,42 @@ pub struct Spec {
     pub axes: Vec<&'static str>,
     /// One resolved setting assignment per point of the `grid` x `zip` expansion.
     pub variants: Vec<Variant>,
+    /// (variant, task set) pairs the spec leaves out (`exclude:`).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub exclude: Vec<Exclude>,
     #[serde(skip)]
     pub source: String,
     #[serde(skip)]
     pub path: PathBuf,
+}
+
+/// An `exclude:` entry: the (variant, task set) pairs whose variant has every one of these
+/// axis values and whose task set's size is in `k` (any size when `k` is not given) are
+/// not planned, as a matrix exclude is (`{student_scale: 2, k: [2, 4, 8]}`: the larger
+/// student only at K = 16).
+#[derive(Debug, Clone, Serialize)]
+pub struct Exclude {
+    pub axes: BTreeMap<&'static str, Value>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub k: Option<Vec<usize>>,
+}
+
+impl Spec {
+    /// Whether `variant` on a task set of `k` tasks is left out by an `exclude:` entry.
+    pub fn excludes(&self, variant: usize, k: usize) -> bool {
+        let Some(v) = self.variants.get(variant) else { return false };
+        self.exclude.iter().any(|x| {
+            x.k.as_ref().is_none_or(|ks| ks.contains(&k)) && x.axes.iter().all(|(a, val)| v.axes.get(a) == Some(val))
+        })
+    }
+}
+
+/// One value of an `exclude:` entry: an axis's value, or `k`'s list of sizes.
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum ExcludeValue {
+    Sizes(Vec<Spanned<i64>>),
+    One(Scalar),
 }
 
 /// One point of the hyper-parameter expansion: the full settings and what the axes set.
@@ -110,6 +142,8 @@ struct RawSpec {
     grid: Option<BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>>,
     #[serde(default)]
     zip: Option<BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>>,
+    #[serde(default)]
+    exclude: Option<Spanned<Vec<Spanned<BTreeMap<String, Spanned<ExcludeValue>>>>>>,
 }
 
 /// Names of specs, tasks and axes: `[a-z0-9_-]+`.
@@ -429,6 +463,11 @@ fn resolve(
         base.set(def.name, value);
     }
     let (axes, variants) = expand_axes(ctx, table, suite.name(), &base, raw.grid.as_ref(), raw.zip.as_ref())?;
+    let sizes: Vec<usize> = task_sets.iter().map(Vec::len).collect();
+    let exclude = match &raw.exclude {
+        None => Vec::new(),
+        Some(list) => parse_exclude(ctx, table, list, &axes, &variants, &sizes)?,
+    };
     Ok(Spec {
         name: raw.name.value,
         description: raw.description,
@@ -441,6 +480,7 @@ fn resolve(
         seeds,
         axes,
         variants,
+        exclude,
         source: text.to_string(),
         path: ctx.file.to_path_buf(),
     })
@@ -462,6 +502,64 @@ fn setting_def(
             ),
         )
     })
+}
+
+/// `exclude:`'s entries, each checked at its line: a key is `k` (a list of the spec's task
+/// set sizes) or a swept setting (one of its values).
+fn parse_exclude(
+    ctx: &Ctx<'_>,
+    table: Table,
+    list: &Spanned<Vec<Spanned<BTreeMap<String, Spanned<ExcludeValue>>>>>,
+    axes: &[&'static str],
+    variants: &[Variant],
+    sizes: &[usize],
+) -> Result<Vec<Exclude>, SpecError> {
+    let mut out = Vec::new();
+    for entry in &list.value {
+        if entry.value.is_empty() {
+            return Err(ctx.at(entry.referenced, "an empty `exclude` entry; expected `k` or swept settings with a value"));
+        }
+        let mut x = Exclude { axes: BTreeMap::new(), k: None };
+        for (key, v) in &entry.value {
+            match (key.as_str(), &v.value) {
+                ("k", ExcludeValue::Sizes(ks)) => {
+                    let mut got = Vec::new();
+                    for k in ks {
+                        if k.value < 1 || !sizes.contains(&(k.value as usize)) {
+                            return Err(ctx.at(
+                                entry.referenced,
+                                format!("no task set of {} tasks in this spec; expected one of {sizes:?}", k.value),
+                            ));
+                        }
+                        got.push(k.value as usize);
+                    }
+                    x.k = Some(got);
+                }
+                ("k", ExcludeValue::One(_)) => {
+                    return Err(ctx.at(entry.referenced, "`k` in `exclude` is a list of task set sizes, e.g. [2, 4]"));
+                }
+                (name, ExcludeValue::One(raw)) => {
+                    let Some(&axis) = axes.iter().find(|a| **a == name) else {
+                        return Err(ctx.at(
+                            entry.referenced,
+                            format!("`{name}` is not swept by `grid` or `zip`; expected `k` or one of {axes:?}"),
+                        ));
+                    };
+                    let def = table.def(axis).expect("an axis is a row");
+                    let value = settings::check(def, raw).map_err(|m| ctx.at(entry.referenced, m))?;
+                    if !variants.iter().any(|var| var.axes.get(axis) == Some(&value)) {
+                        return Err(ctx.at(entry.referenced, format!("`{name}` never takes the value {raw} in this spec")));
+                    }
+                    x.axes.insert(axis, value);
+                }
+                (name, ExcludeValue::Sizes(_)) => {
+                    return Err(ctx.at(entry.referenced, format!("`{name}` in `exclude` takes one value, not a list")));
+                }
+            }
+        }
+        out.push(x);
+    }
+    Ok(out)
 }
 
 type Axes = BTreeMap<String, Spanned<Vec<Spanned<Scalar>>>>;
@@ -605,6 +703,30 @@ mod tests {
         assert!(s.axes.is_empty());
         let table = Table { learning: true, suite: registry().get("toy").unwrap().settings() };
         assert_eq!(s.variants[0].settings, Settings::profile(table, false));
+    }
+
+    #[test]
+    fn exclude_leaves_out_a_variant_at_some_sizes_and_checks_its_entries() {
+        let spec = "name: x\nmethods: [naive]\nseeds: [0]\ntasks:\n  - {name: a, mu: 0, sigma: 1}\n  - {name: b, mu: 1, sigma: 1}\n  - {name: c, mu: 2, sigma: 1}\nk: [2, 3]\ngrid:\n  hidden: [32, 64]\n";
+        let s = parse(&format!("{spec}exclude:\n  - {{hidden: 64, k: [2]}}\n")).unwrap();
+        let wide = s.variants.iter().position(|v| v.axes.get("hidden") == Some(&Value::Int(64))).unwrap();
+        assert!(s.excludes(wide, 2) && !s.excludes(wide, 3) && !s.excludes(1 - wide, 2));
+        let p = crate::core::plan::plan(&s, &registry());
+        let naive: Vec<_> = p.cells.iter().filter(|c| c.job.method().is_some()).map(|c| (c.tasks.len(), c.variant)).collect();
+        assert_eq!(naive.len(), 3, "{naive:?}: 2 sizes x 2 widths less one");
+        assert!(!naive.contains(&(2, wide)));
+        // Without k: that variant everywhere.
+        let s = parse(&format!("{spec}exclude:\n  - {{hidden: 64}}\n")).unwrap();
+        assert!(s.excludes(wide, 2) && s.excludes(wide, 3));
+        // Each entry checked at its line.
+        let e = err(&format!("{spec}exclude:\n  - {{hidden: 64, k: [5]}}\n"));
+        assert!(e.message.contains("no task set of 5 tasks") && e.line == 12, "{e}");
+        let e = err(&format!("{spec}exclude:\n  - {{lr: 0.1}}\n"));
+        assert!(e.message.contains("`lr` is not swept"), "{e}");
+        let e = err(&format!("{spec}exclude:\n  - {{hidden: 16}}\n"));
+        assert!(e.message.contains("never takes the value 16"), "{e}");
+        let e = err(&format!("{spec}exclude:\n  - {{k: 2}}\n"));
+        assert!(e.message.contains("a list of task set sizes"), "{e}");
     }
 
     #[test]
