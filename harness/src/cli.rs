@@ -133,10 +133,38 @@ pub enum Command {
     /// loss curves and episodes stay, so report, compare, status and verify still work.
     Prune {
         archive: PathBuf,
-        /// Keep the latest training checkpoint of each unfinished cell, so that the light
-        /// archive carries those trainings on to another machine.
+        /// Keep the latest training checkpoint of each unfinished cell, and the weights of
+        /// the finished cells an unfinished one reads (its teachers), so that the light
+        /// archive carries those trainings on to another machine without rebuilding them.
         #[arg(long)]
         keep_checkpoints: bool,
+    },
+    /// Simulate one evaluation episode of a trained Panda model again (from a full archive:
+    /// it needs the weights) and draw it: `--out F.gif` an animation of every `--every`-th
+    /// step, `--out F.png` a strip of `--frames` frames; the step, the gripper and the
+    /// outcome marked. Prints the outcome beside the one the archive recorded.
+    Render {
+        archive: PathBuf,
+        /// The model cell (its id, as `plan` and `cells.parquet` give it).
+        #[arg(long)]
+        cell: String,
+        /// One of the cell's tasks.
+        #[arg(long)]
+        task: String,
+        /// The evaluation episode's index (0 .. eval_episodes).
+        #[arg(long, default_value_t = 0)]
+        episode: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// An animation's step between frames.
+        #[arg(long, default_value_t = 2)]
+        every: usize,
+        /// A strip's frames.
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+        /// Which burn backend runs the net (the cell's own gives its episode to the bit).
+        #[arg(long, value_enum, default_value_t = Backend::Flex)]
+        backend: Backend,
     },
     /// Time and peak memory of the Panda policy's training step at a profile's size, on random
     /// data: to choose a batch that fits a machine before a long run.
@@ -207,6 +235,21 @@ pub enum TasksCommand {
         seed: u64,
         #[arg(long)]
         out: PathBuf,
+        #[command(flatten)]
+        cloud: CloudArgs,
+    },
+    /// Draw an episode of the scripted expert from its seed: `--out F.gif` an animation of
+    /// every `--every`-th step, `--out F.png` a strip of `--frames` frames.
+    Render {
+        task: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        every: usize,
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
         #[command(flatten)]
         cloud: CloudArgs,
     },
@@ -645,18 +688,27 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Render { archive, cell, task, episode, out, every, frames, backend } => {
+            let picture =
+                crate::suites::panda::rollout::Picture::for_path(&out, every, frames).map_err(Failure::input)?;
+            render(registry, &archive, &cell, &task, episode, &out, picture, backend)
+        }
         Command::Prune { archive, keep_checkpoints } => {
             let a = Archive::new(&archive);
             let before = crate::core::archive::dir_bytes(&a.root);
             let p = a.prune(keep_checkpoints).map_err(Failure::archive)?;
             println!(
-                "{}: {} files pruned ({} bytes), {} of {} bytes left ({:.1}%)",
+                "{}: {} files pruned ({} bytes), {} of {} bytes left ({:.1}%){}",
                 archive.display(),
                 p.files,
                 p.bytes,
                 p.left,
                 before,
-                100.0 * p.left as f64 / before.max(1) as f64
+                100.0 * p.left as f64 / before.max(1) as f64,
+                match p.kept_weights {
+                    0 => String::new(),
+                    n => format!("; kept the weights of {n} finished cells that unfinished ones read"),
+                }
             );
             Ok(ExitCode::SUCCESS)
         }
@@ -841,6 +893,62 @@ fn cloud_config(&CloudArgs { points, resolution }: &CloudArgs) -> Result<tasks::
     Ok(tasks::sim::CloudConfig { points, resolution, ..Default::default() })
 }
 
+/// "success in 41 control steps", "failure after 200 control steps".
+fn outcome(success: bool, steps: usize) -> String {
+    if success { format!("success in {steps} control steps") } else { format!("failure after {steps} control steps") }
+}
+
+/// `render`: the cell from the archive's plan, its weights (checked against their record),
+/// the episode simulated again and drawn.
+#[allow(clippy::too_many_arguments)]
+fn render(
+    registry: &Registry,
+    archive: &Path,
+    id: &str,
+    task: &str,
+    episode: u64,
+    out: &Path,
+    picture: crate::suites::panda::rollout::Picture,
+    backend: Backend,
+) -> Result<ExitCode, Failure> {
+    use crate::suites::panda::{model, rollout};
+    let a = Archive::new(archive);
+    let m = a.open_verified().map_err(Failure::archive)?;
+    let (_, p) = slurm::replan(&slurm::Submission::of_manifest(&m), registry).map_err(Failure::slurm)?;
+    let cell = p.cell(id).ok_or_else(|| Failure::input(format!("{}: no cell {id} in its plan", archive.display())))?;
+    if cell.suite != "panda" || cell.is_data() {
+        return Err(Failure::input(format!("{id} is not a Panda model cell: {}", engine::describe(cell))));
+    }
+    let n = cell.full_settings.count("eval_episodes") as u64;
+    if episode >= n {
+        return Err(Failure::input(format!("--episode {episode}: the cell evaluated episodes 0 to {}", n - 1)));
+    }
+    let trained = a.read_trained(&cell.train_id).map_err(Failure::input)?.ok_or_else(|| {
+        Failure::input(format!(
+            "{}: the weights of {id} (models/{}.safetensors) are not there; a light archive keeps none, run its spec again",
+            archive.display(),
+            cell.train_id
+        ))
+    })?;
+    let compute = Compute::new(backend, 1).map_err(Failure::input)?;
+    let run = model::rerun_episode(cell, &trained.checkpoint, task, episode, &compute)
+        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    let recorded = rollout::recorded(&a, &m, id, task, episode).map_err(Failure::archive)?;
+    eprintln!(
+        "{} on {task}, episode {episode}: {} (recorded: {})",
+        cell.job.label(),
+        outcome(run.record.success, run.record.steps),
+        recorded.map_or("none".into(), |(ok, steps)| outcome(ok, steps as usize))
+    );
+    let d = rollout::Drawn { seed: run.record.seed, index: episode, success: run.record.success, states: &run.states };
+    let title = format!("{}: {task}, episode {episode}", cell.job.label());
+    let bytes = rollout::draw(tasks::suite::find(task).map_err(Failure::input)?, &title, &d, picture, &crate::suites::panda::cloud_config(&cell.full_settings))
+        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    write_out(out, &bytes)?;
+    eprintln!("wrote {}", out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
 fn write_out(path: &Path, bytes: &[u8]) -> Result<(), Failure> {
     crate::core::archive::atomic_write(path, bytes).map_err(Failure::archive)
 }
@@ -922,6 +1030,22 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             let png = panda::snapshot_png(t, seed, &cfg, (480, 380))
                 .map_err(|e| Failure { code: 1, message: e.to_string() })?;
             write_out(&out, &png)?;
+            eprintln!("wrote {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        TasksCommand::Render { task, seed, out, every, frames, cloud } => {
+            use crate::suites::panda::rollout;
+            let t = find_task(&task)?;
+            let cfg = cloud_config(&cloud)?;
+            let picture = rollout::Picture::for_path(&out, every, frames).map_err(Failure::input)?;
+            let drawing = || -> Result<Vec<u8>, panda::FilesError> {
+                let run = rollout::scripted_episode(t, seed)?;
+                let d = rollout::Drawn { seed, index: 0, success: run.record.success, states: &run.states };
+                eprintln!("{task} seed {seed}, scripted expert: {}", outcome(run.record.success, run.record.steps));
+                rollout::draw(t, &format!("scripted expert: {task}, seed {seed}"), &d, picture, &cfg)
+            };
+            let bytes = drawing().map_err(|e| Failure { code: 1, message: e.to_string() })?;
+            write_out(&out, &bytes)?;
             eprintln!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }

@@ -95,6 +95,26 @@ fn tasks_snapshot_writes_a_png() {
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
 }
 
+#[test]
+fn tasks_render_draws_the_scripted_expert() {
+    let sb = Sandbox::new();
+    let args = ["tasks", "render", "close_door", "--seed", "2", "--points", "128", "--resolution", "24"];
+    let o = sb.run(&[&args[..], &["--out", "e.gif", "--every", "40"]].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stderr(&o).contains("scripted expert: success in"), "{}", stderr(&o));
+    let mut d = gif::DecodeOptions::new().read_info(std::fs::File::open(sb.path("e.gif")).unwrap()).unwrap();
+    let mut frames = 0;
+    while d.read_next_frame().unwrap().is_some() {
+        frames += 1;
+    }
+    assert!(frames >= 2, "{frames}");
+    let o = sb.run(&[&args[..], &["--out", "e.png", "--frames", "3"]].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(&std::fs::read(sb.path("e.png")).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+    let o = sb.run(&[&args[..], &["--out", "e.png", "--frames", "0"]].concat());
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
 const SMOKE: &str = "name: demos_smoke\nsuite: panda\nprofile: smoke\ntask_sets:\n  - [close_door]\nsettings:\n  demos: 2\n  cloud_points: 64\n  camera_resolution: 24\n";
 
 /// The one demo cell folder of an archive.
@@ -300,6 +320,66 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     let curves = archive.read_table("panda_curves").unwrap();
     let split = strs(&curves, "split").unwrap();
     assert!(split.iter().any(|s| s.as_deref() == Some("validation")), "validation loss is logged");
+    // The traces: of each (model, task) the first successful and the first failed episode
+    // there is, from step 0 (reset) to its last control step.
+    let traces = archive.read_table("panda_traces").unwrap();
+    let (tcell, ttask, tvar) =
+        (strs(&traces, "cell").unwrap(), strs(&traces, "task").unwrap(), strs(&traces, "variable").unwrap());
+    let (tep, tstep) = (uints(&traces, "episode").unwrap(), uints(&traces, "step").unwrap());
+    let steps_of = |cell: &str, task: &str, ep: u64| -> u64 {
+        let steps = uints(&eps, "control_steps").unwrap();
+        let epi = uints(&eps, "episode").unwrap();
+        (0..eps.height())
+            .find(|&i| ecell[i].as_deref() == Some(cell) && etask[i].as_deref() == Some(task) && epi[i] == Some(ep))
+            .map(|i| steps[i].unwrap())
+            .unwrap()
+    };
+    let mut traced = std::collections::BTreeSet::new();
+    for i in 0..traces.height() {
+        traced.insert((tcell[i].clone().unwrap(), ttask[i].clone().unwrap(), tep[i].unwrap()));
+    }
+    assert!(!traced.is_empty());
+    for (cell, task, ep) in &traced {
+        let last = (0..traces.height())
+            .filter(|&i| {
+                tcell[i].as_deref() == Some(cell) && ttask[i].as_deref() == Some(task) && tep[i] == Some(*ep)
+            })
+            .filter(|&i| tvar[i].as_deref() == Some("tcp_x"))
+            .map(|i| tstep[i].unwrap())
+            .max()
+            .unwrap();
+        assert_eq!(last, steps_of(cell, task, *ep), "{cell} {task} {ep}: a state per control step");
+    }
+    // `render` simulates a recorded episode again: the outcome the archive has, a GIF of
+    // every `every`-th step and the last, and a strip.
+    let (cell, task, ep) = traced.iter().next().unwrap().clone();
+    let steps = steps_of(&cell, &task, ep);
+    let ep_arg = ep.to_string();
+    let r = sb.run(&["render", "a", "--cell", &cell, "--task", &task, "--episode", &ep_arg, "--out", "r.gif", "--every", "3"]);
+    assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
+    let said = stderr(&r);
+    let outcome = said.lines().find(|l| l.contains("(recorded: ")).unwrap_or_else(|| panic!("{said}"));
+    let (now, then) = outcome.split_once(" (recorded: ").unwrap();
+    assert!(now.ends_with(&then[..then.len() - 1]), "the same outcome as recorded: {outcome}");
+    let gif = std::fs::File::open(sb.path("r.gif")).unwrap();
+    let mut d = gif::DecodeOptions::new().read_info(gif).expect("a GIF");
+    let mut frames = 0;
+    while d.read_next_frame().unwrap().is_some() {
+        frames += 1;
+    }
+    let states = steps as usize + 1;
+    assert_eq!(frames, states.div_ceil(3) + usize::from((states - 1) % 3 != 0), "{steps} control steps");
+    let r = sb.run(&["render", "a", "--cell", &cell, "--task", &task, "--episode", &ep_arg, "--out", "r.png", "--frames", "4"]);
+    assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
+    assert_eq!(&std::fs::read(sb.path("r.png")).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+    for bad in [
+        vec!["render", "a", "--cell", &cell, "--task", &task, "--out", "r.bmp"],
+        vec!["render", "a", "--cell", "nope", "--task", &task, "--out", "r.png"],
+        vec!["render", "a", "--cell", &cell, "--task", &task, "--episode", "99", "--out", "r.png"],
+    ] {
+        let o = sb.run(&bad);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
+    }
     let again = sb.run(&["run", "x.yaml", "--out", "a"]);
     assert_eq!(again.status.code(), Some(0), "{}", stderr(&again));
     assert!(stderr(&again).contains("8 of 8 cells already finished"), "{}", stderr(&again));
@@ -329,6 +409,15 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     assert!(String::from_utf8(report("a", "success_table.tex")).unwrap().contains("\\toprule"));
     for f in ["success_bars.png", "success_bars.svg", "loss_curves.png", "loss_curves.svg"] {
         assert!(report("a", f).len() > 1000, "{f}");
+    }
+    // A strip per (model, task) with traces, each shown in strips.md.
+    let strips = String::from_utf8(report("a", "strips.md")).unwrap();
+    let pairs: std::collections::BTreeSet<(String, String)> =
+        traced.iter().map(|(c, t, _)| (c.clone(), t.clone())).collect();
+    for (c, t) in &pairs {
+        let f = format!("strips/{c}-{t}.png");
+        assert!(strips.contains(&format!("]({f})")), "{f} in {strips}");
+        assert_eq!(&report("a", &f)[..8], b"\x89PNG\r\n\x1a\n");
     }
     // An archive against itself: every pair agrees, McNemar and Holm say p = 1.
     let c = sb.run(&["compare", "a", "a", "--json"]);

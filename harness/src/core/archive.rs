@@ -666,6 +666,16 @@ impl Archive {
         train_id: &str,
         inputs: &BTreeMap<String, String>,
     ) -> Result<Option<TrainedModel>, String> {
+        let Some(m) = self.read_trained(train_id)? else { return Ok(None) };
+        if !m.inputs.is_empty() && m.inputs != *inputs {
+            let (_, meta) = self.model_paths(train_id);
+            return Err(format!("{}: trained on other inputs than its cell has now", meta.display()));
+        }
+        Ok(Some(m))
+    }
+    /// The model of `train_id` with its weights, checked against the record's blake3 (none
+    /// when its files are not there).
+    pub fn read_trained(&self, train_id: &str) -> Result<Option<TrainedModel>, String> {
         let (weights, meta) = self.model_paths(train_id);
         if !(weights.is_file() && meta.is_file()) {
             return Ok(None);
@@ -680,9 +690,6 @@ impl Archive {
                     weights.display()
                 ));
             }
-        }
-        if !m.inputs.is_empty() && m.inputs != *inputs {
-            return Err(format!("{}: trained on other inputs than its cell has now", meta.display()));
         }
         Ok(Some(m))
     }
@@ -988,6 +995,10 @@ impl Archive {
             .filter(|(_, k)| k.as_deref() == Some("data"))
             .filter_map(|(i, _)| i)
             .collect();
+        // With the checkpoints, the weights a cell still to finish reads: its teachers'
+        // (decision 0006). Their `models/` copy goes (the cell folder's is what is read).
+        let teachers = if keep_checkpoints { unfinished_deps(&m) } else { Default::default() };
+        let mut out = Pruned::default();
         let mut heavy: BTreeMap<String, String> = BTreeMap::new();
         let folders = m
             .cells
@@ -1000,8 +1011,11 @@ impl Archive {
                 let keep = if data.contains(id) {
                     name == "cell.json" || name == "log.txt" || name.starts_with("rows-")
                 } else {
-                    !name.ends_with(".safetensors")
+                    !name.ends_with(".safetensors") || (rel.starts_with("cells/") && teachers.contains(id))
                 };
+                if keep && name.ends_with(".safetensors") {
+                    out.kept_weights += 1;
+                }
                 if !keep {
                     heavy.insert(format!("{rel}/{name}"), hash.clone());
                 }
@@ -1029,7 +1043,6 @@ impl Archive {
                 heavy.insert(rel, file_hash(&e.path())?);
             }
         }
-        let mut out = Pruned::default();
         let mut record = m.pruned.clone();
         for (rel, hash) in &heavy {
             let path = self.root.join(rel);
@@ -1405,6 +1418,21 @@ pub struct Pruned {
     pub files: usize,
     pub bytes: u64,
     pub left: u64,
+    /// Weights kept because an unfinished cell reads them (`--keep-checkpoints`).
+    pub kept_weights: usize,
+}
+
+/// The finished cells of the manifest's plan that a cell still to finish depends on.
+fn unfinished_deps(m: &Manifest) -> std::collections::BTreeSet<String> {
+    let cells = m.plan.get("cells").and_then(|c| c.as_array()).map(Vec::as_slice).unwrap_or_default();
+    cells
+        .iter()
+        .filter(|c| c.get("id").and_then(|i| i.as_str()).is_some_and(|id| !m.cells.contains_key(id)))
+        .flat_map(|c| c.get("deps").and_then(|d| d.as_array()).map(Vec::as_slice).unwrap_or_default())
+        .filter_map(|d| d.as_str())
+        .filter(|d| m.cells.contains_key(*d))
+        .map(str::to_string)
+        .collect()
 }
 
 /// The bytes of every file under `dir`.

@@ -113,6 +113,21 @@ pub fn read_submission(archive: &Archive) -> Result<Submission, ArchiveError> {
 }
 
 /// The spec and plan of a submission, re-planned as the submitter planned them.
+impl Submission {
+    /// What re-plans an archive run locally: its manifest's spec and profile.
+    pub fn of_manifest(m: &super::archive::Manifest) -> Submission {
+        let profile = m.resolved.get("profile").and_then(|p| p.as_str()).map(str::to_string);
+        Submission {
+            spec_path: m.spec_path.clone(),
+            spec_source: m.spec_source.clone(),
+            profile,
+            backend: String::new(),
+            cpus_per_task: 1,
+            report_dir: String::new(),
+        }
+    }
+}
+
 pub fn replan(sub: &Submission, registry: &Registry) -> Result<(Spec, Plan), SlurmError> {
     let s = spec::parse_with_profile(
         &sub.spec_source,
@@ -476,19 +491,7 @@ pub struct CellStatus {
 pub fn status(archive: &Archive, registry: &Registry) -> Result<Vec<CellStatus>, SlurmError> {
     let (_, plan) = match read_submission(archive) {
         Ok(sub) => replan(&sub, registry)?,
-        Err(_) => {
-            let m = archive.read_manifest()?;
-            let profile = m.resolved.get("profile").and_then(|p| p.as_str()).map(str::to_string);
-            let sub = Submission {
-                spec_path: m.spec_path.clone(),
-                spec_source: m.spec_source.clone(),
-                profile,
-                backend: String::new(),
-                cpus_per_task: 1,
-                report_dir: String::new(),
-            };
-            replan(&sub, registry)?
-        }
+        Err(_) => replan(&Submission::of_manifest(&archive.read_manifest()?), registry)?,
     };
     let jobs = read_jobs(archive)?;
     let live = if jobs.jobs.is_empty() { BTreeMap::new() } else { active(&jobs)? };

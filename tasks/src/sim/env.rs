@@ -227,6 +227,19 @@ impl Sim {
         self.data.qpos()[self.model.jnt_qposadr()[joint] as usize]
     }
 
+    /// Puts every generalised coordinate (a recorded `qpos` of this scene), at rest, and runs
+    /// forward kinematics: to draw a recorded state. `false` (and nothing changed) when `q`
+    /// is not this scene's length.
+    pub fn set_qpos(&mut self, q: &[f64]) -> bool {
+        if q.len() != self.data.qpos().len() {
+            return false;
+        }
+        self.data.qpos_mut().copy_from_slice(q);
+        self.data.qvel_mut().fill(0.0);
+        self.data.forward();
+        true
+    }
+
     /// Sets a hinge or slide joint and runs forward kinematics (for hand-set states).
     pub fn set_joint_value(&mut self, joint: usize, value: f64) {
         let a = self.model.jnt_qposadr()[joint] as usize;

@@ -41,6 +41,9 @@ pub struct EvalConfig {
     pub cloud: CloudConfig,
     /// Keep every decision's observation and the first control action taken on it.
     pub record: bool,
+    /// Keep each episode's state at reset and after every control step ([`StepState`]): the
+    /// small trajectory a picture of the episode is drawn from.
+    pub states: bool,
     /// When > 0, episodes end after at most this many control steps (or the task's own limit
     /// when that is lower): a cap for test-sized runs. 0: the task's limit.
     pub max_steps: usize,
@@ -54,6 +57,7 @@ impl Default for EvalConfig {
             pose_steps: 1,
             cloud: CloudConfig::default(),
             record: false,
+            states: false,
             max_steps: 0,
         }
     }
@@ -73,6 +77,33 @@ pub struct EpisodeRecord {
     pub seconds: f64,
 }
 
+/// The simulated state at one step of an episode (reading it changes nothing).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepState {
+    /// The tcp's position (world, m) and the first two columns of its rotation.
+    pub tcp: [f64; 9],
+    /// The gripper's opening in [0, 1] ([`crate::sim::Sim::gripper_opening`]).
+    pub gripper: f64,
+    /// The gripper command in force (1 open, 0 closed).
+    pub command: f64,
+    /// Every generalised coordinate of the scene: the arm's and fingers' joints and the
+    /// task's own (hinges, slides, free bodies), in the compiled model's order.
+    pub qpos: Vec<f64>,
+}
+
+impl StepState {
+    fn of(sim: &crate::sim::Sim, command: f64) -> StepState {
+        let p = sim.tcp();
+        let r = geom::rot6d(&p.rot);
+        StepState {
+            tcp: [p.pos.x, p.pos.y, p.pos.z, r[0], r[1], r[2], r[3], r[4], r[5]],
+            gripper: sim.gripper_opening(),
+            command,
+            qpos: sim.data.qpos().to_vec(),
+        }
+    }
+}
+
 /// An episode's outcome with where its base stood and, when recording, its trace.
 #[derive(Clone, Debug)]
 pub struct EpisodeRun {
@@ -80,6 +111,8 @@ pub struct EpisodeRun {
     pub base: Pose2,
     /// (observation, first control action taken on it) per decision, when recording.
     pub trace: Vec<(Observation, Action)>,
+    /// The state at reset and after each control step, when [`EvalConfig::states`].
+    pub states: Vec<StepState>,
 }
 
 struct Slot {
@@ -93,6 +126,7 @@ struct Slot {
     success: bool,
     seconds: f64,
     trace: Vec<(Observation, Action)>,
+    states: Vec<StepState>,
 }
 
 impl Slot {
@@ -126,6 +160,7 @@ pub fn evaluate(
             let t0 = Instant::now();
             let ep = Episode::reset(task, seed)?;
             let target = Action { pose: ep.sim.tcp(), gripper: 1.0 };
+            let states = if cfg.states { vec![StepState::of(&ep.sim, target.gripper)] } else { Vec::new() };
             Ok(Slot {
                 ep,
                 index,
@@ -136,6 +171,7 @@ pub fn evaluate(
                 success: false,
                 seconds: t0.elapsed().as_secs_f64(),
                 trace: Vec::new(),
+                states,
             })
         })
         .collect::<Result<_, SimError>>()?;
@@ -189,6 +225,9 @@ pub fn evaluate(
             s.target = a;
             s.steps += 1;
             s.success = s.ep.success()?;
+            if cfg.states {
+                s.states.push(StepState::of(&s.ep.sim, a.gripper));
+            }
             s.seconds += t0.elapsed().as_secs_f64();
             Ok(())
         })?;
@@ -206,6 +245,7 @@ pub fn evaluate(
             },
             base: s.ep.base,
             trace: s.trace,
+            states: s.states,
         })
         .collect())
 }

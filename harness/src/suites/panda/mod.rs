@@ -5,14 +5,17 @@
 //!
 //! A demo cell's folder holds the demo files of [`files::write_demos`] (`demos.json`,
 //! `episodes.parquet`, `steps.parquet`); its own table, `panda_demos`, has one row per cell.
-//! A model cell adds rows to `episodes` (one per evaluation episode) and `panda_curves`
-//! (training and validation loss), and a `success_rate` metric per task.
+//! A model cell adds rows to `episodes` (one per evaluation episode), `panda_curves`
+//! (training and validation loss) and `panda_traces` (the states of one successful and one
+//! failed episode per task, which the report's strips are drawn from), and a
+//! `success_rate` metric per task.
 
 pub mod figure;
 pub mod files;
 pub mod model;
 pub mod paper;
 pub mod report;
+pub mod rollout;
 pub mod training;
 
 use serde_saphyr::Spanned;
@@ -211,7 +214,7 @@ impl Suite for Panda {
         })
     }
     fn tables(&self) -> &'static [&'static str] {
-        &["panda_demos", "episodes", "panda_curves"]
+        &["panda_demos", "episodes", "panda_curves", "panda_traces"]
     }
     fn report(&self, view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
         let mut out = success_report(view)?;
@@ -220,6 +223,7 @@ impl Suite for Panda {
         out.extend(report::tables(view, &models, &trained));
         out.extend(training::files(view, &trained));
         out.extend(figure::figures(view, &models)?);
+        out.extend(rollout::strips(view)?);
         out.extend(demos_report(view)?);
         Ok(out)
     }

@@ -306,12 +306,13 @@ pub fn eval_config(s: &Settings) -> EvalConfig {
         pose_steps: s.count("stride"),
         cloud: super::cloud_config(s),
         record: false,
+        states: true,
         max_steps: s.count("eval_max_steps"),
     }
 }
 
 /// One model on one task: `eval_episodes` episodes from the evaluation seed stream
-/// `eval_seed`, in one lock-step batch.
+/// `eval_seed`, in one lock-step batch; with each episode's states ([`tasks::suite::eval::StepState`]).
 pub fn evaluate_on(
     net: &PfpNet,
     s: &Settings,
@@ -319,14 +320,41 @@ pub fn evaluate_on(
     task_id: Vec<f32>,
     name: String,
     device: &Device,
-) -> Result<Vec<suite::eval::EpisodeRecord>, CellError> {
+) -> Result<Vec<suite::eval::EpisodeRun>, CellError> {
     let seed = s.count("eval_seed") as u64;
     let episodes: Vec<(u64, u64)> =
         (0..s.count("eval_episodes") as u64).map(|i| (i, suite::eval_seed(seed, i))).collect();
     let mut policy = Learned::new(net, s.sampler(), task_id, device.clone(), name).in_frame(Frame::of(s));
-    let runs = evaluate(task, &episodes, &mut policy, &eval_config(s))
-        .map_err(|e| CellError::Other(e.to_string()))?;
-    Ok(runs.into_iter().map(|r| r.record).collect())
+    evaluate(task, &episodes, &mut policy, &eval_config(s)).map_err(|e| CellError::Other(e.to_string()))
+}
+
+/// Episode `index` of `task` under the model cell `cell` with the trained weights
+/// `checkpoint`, simulated again alone, its states kept: the episode its evaluation ran
+/// (the evaluator's episodes do not depend on their batch; on the backend and threads the
+/// cell ran on, the same to the bit).
+pub fn rerun_episode(
+    cell: &Cell,
+    checkpoint: &[u8],
+    task: &str,
+    index: u64,
+    compute: &crate::learn::Compute,
+) -> Result<suite::eval::EpisodeRun, CellError> {
+    let s = &cell.full_settings;
+    let k = cell
+        .tasks
+        .iter()
+        .position(|t| t.name == task)
+        .ok_or_else(|| CellError::Other(format!("the cell has no task {task}; its tasks: {}", cell.tasks.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", "))))?;
+    let (given, k_id) = conditioning(cell);
+    let cfg = net_config(s, !cell.is_expert(), k_id);
+    let net = load_checkpoint(&cfg, checkpoint, compute.plain())?;
+    let t = suite::find(task).map_err(CellError::Other)?;
+    let episode = (index, suite::eval_seed(s.count("eval_seed") as u64, index));
+    let mut policy = Learned::new(&net, s.sampler(), task_row(given, k, cell.tasks.len()), compute.plain().clone(), cell.job.label())
+        .in_frame(Frame::of(s));
+    let mut runs =
+        evaluate(t, &[episode], &mut policy, &eval_config(s)).map_err(|e| CellError::Other(e.to_string()))?;
+    Ok(runs.remove(0))
 }
 
 /// The finished folders of the cell's dependencies that `pick` names a task for, one per
@@ -421,10 +449,12 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let started = Instant::now();
     let mut metrics = Vec::new();
     let mut ep = Episodes::default();
+    let mut traces = Traces::default();
     for (k, t) in cell.tasks.iter().enumerate() {
         let task = suite::find(&t.name).map_err(CellError::Other)?;
-        let records =
-            evaluate_on(&net, s, task, task_row(given, k, cell.tasks.len()), cell.job.label(), plain)?;
+        let runs = evaluate_on(&net, s, task, task_row(given, k, cell.tasks.len()), cell.job.label(), plain)?;
+        traces.add(&runs);
+        let records: Vec<_> = runs.into_iter().map(|r| r.record).collect();
         let wins = records.iter().filter(|r| r.success).count();
         log.push(format!("{}: {wins}/{} episodes succeeded", t.name, records.len()));
         metrics.push(Metric {
@@ -440,6 +470,7 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let mut tables = BTreeMap::new();
     tables.insert("episodes".to_string(), ep.columns());
     tables.insert("panda_curves".to_string(), curve_rows(&trained.curve, &trained.val_curve));
+    tables.insert("panda_traces".to_string(), traces.columns());
     Ok(CellOutput {
         metrics,
         tables,
@@ -480,6 +511,64 @@ impl Episodes {
             .with("success", ColumnData::Bool(self.success))
             .with("control_steps", ColumnData::U64(self.steps))
             .with("seconds", ColumnData::F64(self.seconds))
+    }
+}
+
+/// Rows of `panda_traces`: of each task, the first successful and the first failed episode
+/// (by index), one row per (step, variable): the tcp pose, the gripper and every joint of
+/// the scene, from reset (step 0) to the episode's last control step. The strips of the
+/// report are drawn from these.
+#[derive(Default)]
+struct Traces {
+    task: Vec<Option<String>>,
+    episode: Vec<Option<u64>>,
+    seed: Vec<Option<u64>>,
+    success: Vec<Option<bool>>,
+    step: Vec<Option<u64>>,
+    variable: Vec<Option<String>>,
+    value: Vec<Option<f64>>,
+}
+
+/// The names of [`tasks::suite::eval::StepState`]'s numbers in `panda_traces`, in order, for a scene of `nq`
+/// coordinates.
+pub fn trace_variables(nq: usize) -> Vec<String> {
+    let fixed = ["tcp_x", "tcp_y", "tcp_z", "tcp_r0", "tcp_r1", "tcp_r2", "tcp_r3", "tcp_r4", "tcp_r5"];
+    let mut v: Vec<String> = fixed.iter().map(|s| s.to_string()).collect();
+    v.extend(["gripper".to_string(), "command".to_string()]);
+    v.extend((0..nq).map(|i| format!("qpos_{i}")));
+    v
+}
+
+impl Traces {
+    fn add(&mut self, runs: &[suite::eval::EpisodeRun]) {
+        for outcome in [true, false] {
+            let Some(r) = runs.iter().filter(|r| r.record.success == outcome).min_by_key(|r| r.record.index) else {
+                continue;
+            };
+            let names = trace_variables(r.states.first().map_or(0, |s| s.qpos.len()));
+            for (step, st) in r.states.iter().enumerate() {
+                let values = st.tcp.iter().copied().chain([st.gripper, st.command]).chain(st.qpos.iter().copied());
+                for (name, v) in names.iter().zip(values) {
+                    self.task.push(Some(r.record.task.clone()));
+                    self.episode.push(Some(r.record.index));
+                    self.seed.push(Some(r.record.seed));
+                    self.success.push(Some(outcome));
+                    self.step.push(Some(step as u64));
+                    self.variable.push(Some(name.clone()));
+                    self.value.push(Some(v));
+                }
+            }
+        }
+    }
+    fn columns(self) -> Columns {
+        Columns::default()
+            .with("task", ColumnData::Str(self.task))
+            .with("episode", ColumnData::U64(self.episode))
+            .with("episode_seed", ColumnData::U64(self.seed))
+            .with("success", ColumnData::Bool(self.success))
+            .with("step", ColumnData::U64(self.step))
+            .with("variable", ColumnData::Str(self.variable))
+            .with("value", ColumnData::F64(self.value))
     }
 }
 
@@ -774,6 +863,7 @@ mod tests {
             pose_steps: 3,
             cloud: CloudConfig { points: 64, resolution: 24, ..Default::default() },
             record: true,
+            states: true,
             max_steps: 0,
         };
         let eps: Vec<(u64, u64)> = (0..3).map(|i| (i, suite::eval_seed(5, i))).collect();
@@ -784,6 +874,9 @@ mod tests {
             let alone = evaluate(task, &[*e], &mut p, &ecfg).unwrap().remove(0);
             assert_eq!(alone.record.steps, together[i].record.steps);
             assert_eq!(alone.record.success, together[i].record.success);
+            // The states too: an episode re-simulated alone (`render`) is the one evaluated.
+            assert_eq!(alone.states, together[i].states);
+            assert_eq!(alone.states.len(), alone.record.steps + 1);
             let acts =
                 |r: &suite::eval::EpisodeRun| r.trace.iter().map(|(_, a)| a.to_array()).collect::<Vec<_>>();
             assert_eq!(acts(&alone), acts(&together[i]), "episode {i}");

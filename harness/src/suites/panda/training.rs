@@ -103,7 +103,7 @@ pub struct Trained {
 
 /// A model cell's settings as `plan` resolved them, from the manifest's plan (none when the
 /// plan lacks the cell or a value does not read).
-fn plan_settings(view: &ReportView<'_>, cell: &str) -> Option<Settings> {
+pub(super) fn plan_settings(view: &ReportView<'_>, cell: &str) -> Option<Settings> {
     let cells = view.manifest.plan.get("cells")?.as_array()?;
     let c = cells.iter().find(|c| c.get("id").and_then(|v| v.as_str()) == Some(cell))?;
     let mut s = super::model::profile_settings("paper").ok()?;
