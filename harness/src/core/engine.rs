@@ -435,12 +435,15 @@ pub fn rebuilds(archive: &Archive, plan: &Plan, to_run: &BTreeSet<String>) -> BT
     if m.pruned.is_empty() {
         return BTreeSet::new();
     }
+    // What a dependent reads is the dependency's folder (a model's `model.safetensors`, a
+    // demo cell's files); the `models/` copy of its weights only serves reuse by training id.
     let lacks = |id: &str| {
         let Ok(r) = archive.cell(id).read_result() else { return false };
-        let cell_files = r.files.keys().map(|n| format!("cells/{id}/{n}"));
-        let weights = r.models.keys().filter(|p| p.ends_with(".safetensors")).cloned();
-        let pruned =
-            cell_files.chain(weights).any(|p| m.pruned.contains_key(&p) && !archive.root.join(&p).exists());
+        let pruned = r
+            .files
+            .keys()
+            .map(|n| format!("cells/{id}/{n}"))
+            .any(|p| m.pruned.contains_key(&p) && !archive.root.join(&p).exists());
         pruned && archive.read_rebuilt(id, &m.pruned, true).is_none()
     };
     let mut need = BTreeSet::new();
