@@ -340,21 +340,24 @@ fn demo_files_are_checked_and_a_pruned_archive_reports_what_the_full_one_did() {
 
     // A light archive of a run in flight (`--keep-checkpoints`) keeps the weights its
     // unfinished cells read: the new student's two experts; only their demos are rebuilt.
-    copy_tree(&sb.path("full"), &sb.path("k"));
-    ok(&sb.run(&["run", "y.yaml", "--out", "k", "--tables-only", "--no-report"]));
-    let p = ok_stdout(&sb.run(&["prune", "k", "--keep-checkpoints"]));
+    // (In a folder of its own: beside `a`, where that student finished, it would be copied.)
+    copy_tree(&sb.path("full"), &sb.path("alone/k"));
+    let k = sb.path("alone/k");
+    let k = k.to_str().unwrap();
+    ok(&sb.run(&["run", "y.yaml", "--out", k, "--tables-only", "--no-report"]));
+    let p = ok_stdout(&sb.run(&["prune", k, "--keep-checkpoints"]));
     assert!(p.contains("kept the weights of 2 finished cells"), "{p}");
-    let experts: Vec<String> = ["close_door", "open_box"].map(|t| cell_of(&sb.path("k"), "expert", Some(t))).to_vec();
-    for e in &experts {
-        assert!(sb.path("k").join("cells").join(e).join("model.safetensors").is_file(), "{e}");
+    for t in ["close_door", "open_box"] {
+        let e = cell_of(Path::new(k), "expert", Some(t));
+        assert!(Path::new(k).join("cells").join(&e).join("model.safetensors").is_file(), "{e}");
     }
-    ok(&sb.run(&["verify", "k"]));
-    let plan = ok_stdout(&sb.run(&["plan", "y.yaml", "--out", "k"]));
+    ok(&sb.run(&["verify", k]));
+    let plan = ok_stdout(&sb.run(&["plan", "y.yaml", "--out", k]));
     assert!(plan.contains("1 to run, 2 to rebuild"), "{plan}");
-    let err = ok(&sb.run(&["run", "y.yaml", "--out", "k", "--no-report", "--no-reuse"]));
+    let err = ok(&sb.run(&["run", "y.yaml", "--out", k, "--no-report"]));
     assert_eq!(err.matches("rebuilt identical").count(), 2, "{err}");
-    ok(&sb.run(&["verify", "k"]));
-    assert_eq!(metric_values(&sb.path("k")), after, "the student the rebuilt experts taught, to the bit");
+    ok(&sb.run(&["verify", k]));
+    assert_eq!(metric_values(Path::new(k)), after, "the student the kept experts taught, to the bit");
 }
 
 fn ok_stdout(o: &Output) -> String {

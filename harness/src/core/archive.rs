@@ -753,6 +753,28 @@ impl Archive {
         pruned: &BTreeMap<String, PrunedFile>,
         need_files: bool,
     ) -> Result<(CellResult, String), String> {
+        self.check_result_needing(rel, listed, pruned, need_files, need_files)
+    }
+
+    /// [`Archive::check_cell`] as a dependent needs it: every file of the cell's folder here
+    /// (what a dependent reads), its `models/` copies here or pruned (they serve reuse
+    /// only; decision 0006).
+    pub fn check_dependency(
+        &self,
+        id: &str,
+        pruned: &BTreeMap<String, PrunedFile>,
+    ) -> Result<(CellResult, String), String> {
+        self.check_result_needing(&format!("cells/{id}"), None, pruned, true, false)
+    }
+
+    fn check_result_needing(
+        &self,
+        rel: &str,
+        listed: Option<&str>,
+        pruned: &BTreeMap<String, PrunedFile>,
+        need_files: bool,
+        need_models: bool,
+    ) -> Result<(CellResult, String), String> {
         let path = self.root.join(rel).join("result.json");
         let bytes = fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
         let digest = blake3::hash(&bytes).to_hex().to_string();
@@ -769,7 +791,7 @@ impl Archive {
             self.check_file(&format!("{rel}/{name}"), want, pruned, need_files)?;
         }
         for (rel, want) in &r.models {
-            self.check_file(rel, want, pruned, need_files)?;
+            self.check_file(rel, want, pruned, need_models)?;
         }
         Ok((r, digest))
     }

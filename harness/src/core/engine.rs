@@ -684,7 +684,7 @@ fn resolve<'p>(
                 if why == "skipped" { "was skipped" } else { "failed" }
             )));
         }
-        let (dir, digest) = match archive.check_cell(&dep.id, None, pruned, true) {
+        let (dir, digest) = match archive.check_dependency(&dep.id, pruned) {
             Ok((r, _)) => (d, r.artifact_digest()),
             Err(why) => {
                 let rebuilt = archive.read_rebuilt(&dep.id, pruned, true);
