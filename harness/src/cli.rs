@@ -165,6 +165,10 @@ pub enum Command {
         /// Which burn backend runs the net (the cell's own gives its episode to the bit).
         #[arg(long, value_enum, default_value_t = Backend::Flex)]
         backend: Backend,
+        /// Draw the observation clouds (as the report's strips are) even where MuJoCo's
+        /// renderer runs.
+        #[arg(long)]
+        clouds: bool,
     },
     /// Time and peak memory of the Panda policy's training step at a profile's size, on random
     /// data: to choose a batch that fits a machine before a long run.
@@ -250,6 +254,9 @@ pub enum TasksCommand {
         every: usize,
         #[arg(long, default_value_t = 8)]
         frames: usize,
+        /// Draw the observation clouds even where MuJoCo's renderer runs.
+        #[arg(long)]
+        clouds: bool,
         #[command(flatten)]
         cloud: CloudArgs,
     },
@@ -688,10 +695,10 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Render { archive, cell, task, episode, out, every, frames, backend } => {
+        Command::Render { archive, cell, task, episode, out, every, frames, backend, clouds } => {
             let picture =
                 crate::suites::panda::rollout::Picture::for_path(&out, every, frames).map_err(Failure::input)?;
-            render(registry, &archive, &cell, &task, episode, &out, picture, backend)
+            render(registry, &archive, (&cell, &task, episode), &out, picture, backend, clouds)
         }
         Command::Prune { archive, keep_checkpoints } => {
             let a = Archive::new(&archive);
@@ -893,6 +900,13 @@ fn cloud_config(&CloudArgs { points, resolution }: &CloudArgs) -> Result<tasks::
     Ok(tasks::sim::CloudConfig { points, resolution, ..Default::default() })
 }
 
+/// Says that MuJoCo's renderer did not open and the clouds were drawn instead.
+fn say_fallback(why: Option<String>) {
+    if let Some(why) = why {
+        eprintln!("MuJoCo's renderer is not available here ({why}): drawing the observation clouds");
+    }
+}
+
 /// "success in 41 control steps", "failure after 200 control steps".
 fn outcome(success: bool, steps: usize) -> String {
     if success { format!("success in {steps} control steps") } else { format!("failure after {steps} control steps") }
@@ -900,16 +914,14 @@ fn outcome(success: bool, steps: usize) -> String {
 
 /// `render`: the cell from the archive's plan, its weights (checked against their record),
 /// the episode simulated again and drawn.
-#[allow(clippy::too_many_arguments)]
 fn render(
     registry: &Registry,
     archive: &Path,
-    id: &str,
-    task: &str,
-    episode: u64,
+    (id, task, episode): (&str, &str, u64),
     out: &Path,
     picture: crate::suites::panda::rollout::Picture,
     backend: Backend,
+    clouds: bool,
 ) -> Result<ExitCode, Failure> {
     use crate::suites::panda::{model, rollout};
     let a = Archive::new(archive);
@@ -942,8 +954,11 @@ fn render(
     );
     let d = rollout::Drawn { seed: run.record.seed, index: episode, success: run.record.success, states: &run.states };
     let title = format!("{}: {task}, episode {episode}", cell.job.label());
-    let bytes = rollout::draw(tasks::suite::find(task).map_err(Failure::input)?, &title, &d, picture, &crate::suites::panda::cloud_config(&cell.full_settings))
-        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    let cfg = crate::suites::panda::cloud_config(&cell.full_settings);
+    let t = tasks::suite::find(task).map_err(Failure::input)?;
+    let (bytes, fallback) =
+        rollout::draw(t, &title, &d, picture, &cfg, !clouds).map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    say_fallback(fallback);
     write_out(out, &bytes)?;
     eprintln!("wrote {}", out.display());
     Ok(ExitCode::SUCCESS)
@@ -1033,7 +1048,7 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             eprintln!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        TasksCommand::Render { task, seed, out, every, frames, cloud } => {
+        TasksCommand::Render { task, seed, out, every, frames, clouds, cloud } => {
             use crate::suites::panda::rollout;
             let t = find_task(&task)?;
             let cfg = cloud_config(&cloud)?;
@@ -1042,7 +1057,9 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
                 let run = rollout::scripted_episode(t, seed)?;
                 let d = rollout::Drawn { seed, index: 0, success: run.record.success, states: &run.states };
                 eprintln!("{task} seed {seed}, scripted expert: {}", outcome(run.record.success, run.record.steps));
-                rollout::draw(t, &format!("scripted expert: {task}, seed {seed}"), &d, picture, &cfg)
+                let (bytes, fallback) = rollout::draw(t, &format!("scripted expert: {task}, seed {seed}"), &d, picture, &cfg, !clouds)?;
+                say_fallback(fallback);
+                Ok(bytes)
             };
             let bytes = drawing().map_err(|e| Failure { code: 1, message: e.to_string() })?;
             write_out(&out, &bytes)?;

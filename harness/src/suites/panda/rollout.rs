@@ -5,9 +5,10 @@
 //! evenly spaced frames per episode, one row per episode (the report's `strips/`); an
 //! **animation** is a GIF of every `every`-th step (`flowdistill render`).
 //!
-//! MuJoCo's own renderer needs an OpenGL context; this machine has none without a display
-//! (no EGL or OSMesa build of MuJoCo in the PyPI wheel's Linux library), so the frames are
-//! the observation clouds, which need only ray casts.
+//! `render` draws with MuJoCo's own renderer where it runs headless (an offscreen EGL
+//! context: Debian's `libegl1` with Mesa, or a GPU driver's), else, and always in reports,
+//! with the snapshot renderer: the observation clouds, which need only MuJoCo's ray casts and
+//! so give the same bytes on every machine (an OpenGL rasteriser's need not).
 
 use plotters::prelude::*;
 use tasks::sim::{CameraRig, CloudConfig};
@@ -74,13 +75,8 @@ where
     // The cloud's down-sampling seed: the evaluation's for that episode and step.
     let pts = CameraRig::default().cloud(&mut ep.sim, cfg, tasks::suite::obs::cloud_seed(d.seed, step)).points;
     area.fill(&WHITE).map_err(e)?;
-    let last = step + 1 == d.states.len();
     let gripper = if st.gripper > tasks::sim::env::GRIPPER_OPEN_AMOUNT { "open" } else { "closed" };
-    let caption = match (last, d.success) {
-        (false, _) => format!("step {step} · gripper {gripper}"),
-        (true, true) => format!("step {step} · {gripper} · success"),
-        (true, false) => format!("step {step} · {gripper} · failure"),
-    };
+    let caption = caption(d, step);
     let (lo, hi) = (cfg.crop_min, cfg.crop_max);
     let zmax = pts.iter().map(|p| p[2] as f64).fold(0.05, f64::max).max(st.tcp[2] + 0.02);
     let mut chart = ChartBuilder::on(area)
@@ -169,8 +165,64 @@ pub fn strip_png(
     Ok(out)
 }
 
+/// MuJoCo's renderer on an offscreen EGL context, looking at the robot and the task's scene
+/// from the front left.
+pub struct Camera {
+    renderer: mujoco_rs::renderer::MjRenderer,
+}
+
+impl Camera {
+    /// `Err` (why) where no offscreen context opens: no libEGL, no device.
+    pub fn new(ep: &Episode, size: (u32, u32)) -> Result<Camera, String> {
+        use mujoco_rs::prelude::*;
+        let mut cam = MjvCamera::new_free(&ep.sim.model);
+        cam.lookat = [0.5, 0.0, 0.3];
+        cam.distance = 1.5;
+        cam.azimuth = 150.0;
+        cam.elevation = -25.0;
+        let renderer = mujoco_rs::renderer::MjRenderer::builder()
+            .width(size.0)
+            .height(size.1)
+            .camera(cam)
+            .build(&ep.sim.model)
+            .map_err(|e| e.to_string())?;
+        Ok(Camera { renderer })
+    }
+
+    /// The RGB pixels of `ep` in state `st`.
+    fn rgb(&mut self, ep: &mut Episode, st: &StepState) -> Result<Vec<u8>, String> {
+        if !ep.sim.set_qpos(&st.qpos) {
+            return Err("a recorded state is not of this scene".into());
+        }
+        self.renderer.sync_data(&mut ep.sim.data).map_err(|e| e.to_string())?;
+        self.renderer.render().map_err(|e| e.to_string())?;
+        self.renderer.rgb_flat().map(<[u8]>::to_vec).ok_or_else(|| "the renderer gave no RGB image".into())
+    }
+}
+
+/// Writes `text` (the step, the gripper, the outcome) over a rendered frame.
+fn caption_over(rgb: &mut [u8], size: (u32, u32), text: &str) -> Result<(), FilesError> {
+    let root = BitMapBackend::with_buffer(rgb, size).into_drawing_area();
+    root.fill(&TRANSPARENT).map_err(e)?;
+    root.draw(&Rectangle::new([(0, 0), (size.0 as i32, 22)], WHITE.mix(0.8).filled())).map_err(e)?;
+    root.draw_text(text, &("sans-serif", 15).into_font().color(&BLACK), (6, 4)).map_err(e)?;
+    root.present().map_err(e)
+}
+
+/// The caption of a state of an episode.
+fn caption(d: &Drawn<'_>, step: usize) -> String {
+    let st = &d.states[step];
+    let gripper = if st.gripper > tasks::sim::env::GRIPPER_OPEN_AMOUNT { "open" } else { "closed" };
+    match (step + 1 == d.states.len(), d.success) {
+        (false, _) => format!("step {step} · gripper {gripper}"),
+        (true, true) => format!("step {step} · {gripper} · success"),
+        (true, false) => format!("step {step} · {gripper} · failure"),
+    }
+}
+
 /// An animated GIF of the episode: every `every`-th state and the last, `size` pixels, each
-/// frame shown `delay_cs` hundredths of a second (the last one a second longer).
+/// frame shown `delay_cs` hundredths of a second (the last one a second longer); drawn by
+/// `camera` when given, else by the snapshot renderer.
 pub fn animation_gif(
     task: &'static dyn Task,
     d: &Drawn<'_>,
@@ -178,6 +230,7 @@ pub fn animation_gif(
     cfg: &CloudConfig,
     size: (u32, u32),
     delay_cs: u16,
+    mut camera: Option<&mut Camera>,
 ) -> Result<Vec<u8>, FilesError> {
     let (w, h) = size;
     let mut steps: Vec<usize> = (0..d.states.len()).step_by(every.max(1)).collect();
@@ -193,12 +246,22 @@ pub fn animation_gif(
         let mut ep = Episode::reset(task, d.seed)?;
         crate::core::report::register_font();
         for (i, &step) in steps.iter().enumerate() {
-            let mut raw = vec![0u8; (w * h * 3) as usize];
-            {
-                let root = BitMapBackend::with_buffer(&mut raw, (w, h)).into_drawing_area();
-                draw_frame(&root, &mut ep, d, step, cfg)?;
-                root.present().map_err(e)?;
-            }
+            let raw = match camera.as_deref_mut() {
+                Some(c) => {
+                    let mut rgb = c.rgb(&mut ep, &d.states[step]).map_err(FilesError::Draw)?;
+                    caption_over(&mut rgb, size, &caption(d, step))?;
+                    rgb
+                }
+                None => {
+                    let mut raw = vec![0u8; (w * h * 3) as usize];
+                    {
+                        let root = BitMapBackend::with_buffer(&mut raw, (w, h)).into_drawing_area();
+                        draw_frame(&root, &mut ep, d, step, cfg)?;
+                        root.present().map_err(e)?;
+                    }
+                    raw
+                }
+            };
             let mut f = gif::Frame::from_rgb_speed(w as u16, h as u16, &raw, 10);
             f.delay = if i + 1 == steps.len() { delay_cs + 100 } else { delay_cs };
             enc.write_frame(&f).map_err(e)?;
@@ -227,18 +290,66 @@ impl Picture {
     }
 }
 
-/// One episode as `picture`: GIF or PNG bytes.
+/// One episode as `picture`: GIF or PNG bytes, by MuJoCo's renderer where an offscreen
+/// context opens (`mujoco`), else by the snapshot renderer (and `Err` says why in `fallback`).
 pub fn draw(
     task: &'static dyn Task,
     title: &str,
     d: &Drawn<'_>,
     picture: Picture,
     cfg: &CloudConfig,
-) -> Result<Vec<u8>, FilesError> {
-    match picture {
-        Picture::Animation { every } => animation_gif(task, d, every, cfg, (480, 380), 15),
-        Picture::Strip { frames } => strip_png(task, title, std::slice::from_ref(d), frames, cfg, (240, 190)),
+    mujoco: bool,
+) -> Result<(Vec<u8>, Option<String>), FilesError> {
+    let size = match picture {
+        Picture::Animation { .. } => (480, 380),
+        Picture::Strip { .. } => (240, 190),
+    };
+    let mut camera = None;
+    let mut fallback = None;
+    if mujoco {
+        match Camera::new(&Episode::reset(task, d.seed)?, size) {
+            Ok(c) => camera = Some(c),
+            Err(why) => fallback = Some(why),
+        }
     }
+    let bytes = match (picture, camera.as_mut()) {
+        (Picture::Animation { every }, c) => animation_gif(task, d, every, cfg, size, 15, c)?,
+        (Picture::Strip { frames }, None) => strip_png(task, title, std::slice::from_ref(d), frames, cfg, size)?,
+        (Picture::Strip { frames }, Some(c)) => rendered_strip(task, title, d, frames, c, size)?,
+    };
+    Ok((bytes, fallback))
+}
+
+/// A strip of `n` frames of one episode drawn by MuJoCo's renderer.
+fn rendered_strip(
+    task: &'static dyn Task,
+    title: &str,
+    d: &Drawn<'_>,
+    n: usize,
+    camera: &mut Camera,
+    frame: (u32, u32),
+) -> Result<Vec<u8>, FilesError> {
+    let (fw, fh) = frame;
+    let steps = frame_steps(d.states.len(), n);
+    let title_h = 22u32;
+    let (w, h) = (fw * steps.len().max(1) as u32, title_h + fh);
+    let mut raw = vec![255u8; (w * h * 3) as usize];
+    {
+        crate::core::report::register_font();
+        let root = BitMapBackend::with_buffer(&mut raw, (w, h)).into_drawing_area();
+        root.draw_text(title, &("sans-serif", 15).into_font().color(&BLACK), (6, 4)).map_err(e)?;
+        root.present().map_err(e)?;
+    }
+    let mut ep = Episode::reset(task, d.seed)?;
+    for (col, &step) in steps.iter().enumerate() {
+        let mut rgb = camera.rgb(&mut ep, &d.states[step]).map_err(FilesError::Draw)?;
+        caption_over(&mut rgb, frame, &caption(d, step))?;
+        for y in 0..fh as usize {
+            let dst = (((title_h as usize + y) * w as usize) + col * fw as usize) * 3;
+            raw[dst..dst + fw as usize * 3].copy_from_slice(&rgb[y * fw as usize * 3..(y + 1) * fw as usize * 3]);
+        }
+    }
+    crate::core::report::png_bytes(&raw, w, h).map_err(FilesError::Draw)
 }
 
 /// The scripted expert's episode of `task` from `seed`, simulated with its states kept.
