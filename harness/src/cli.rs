@@ -601,10 +601,15 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
         }
         Command::Tasks { command } => tasks_command(command),
         Command::StepCost { profile, batch, steps, backend, threads } => {
+            for (flag, v) in [("--batch", batch), ("--steps", Some(steps)), ("--threads", threads)] {
+                if v == Some(0) {
+                    return Err(Failure::input(format!("{flag} must be at least 1")));
+                }
+            }
             let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-            let threads = threads.unwrap_or(cpus).max(1);
+            let threads = threads.unwrap_or(cpus);
             let compute = Compute::new(backend, threads).map_err(Failure::input)?;
-            let cost = crate::suites::panda::model::step_cost(&profile, batch, steps.max(1), &compute)
+            let cost = crate::suites::panda::model::step_cost(&profile, batch, steps, &compute)
                 .map_err(Failure::input)?;
             println!("{}", serde_json::to_string_pretty(&cost).expect("serialises"));
             Ok(ExitCode::SUCCESS)

@@ -363,6 +363,28 @@ fn task_lists_are_checked_alike_in_every_suite() {
     );
 }
 
+/// What the Panda net cannot be built from is refused when the spec is read, at the line
+/// that sets it, instead of failing each cell inside burn.
+#[test]
+fn net_constraints_and_conflicts_are_refused_at_their_line() {
+    let head = "name: b\nsuite: panda\nprofile: smoke\ntask_sets: [[close_door]]\nmethods: [naive]\nseeds: [0]\n";
+    check_rejected("horizon", &format!("{head}settings:\n  horizon: 5\n"), 8, "`horizon` must be a multiple of 4");
+    check_rejected("groups", &format!("{head}settings:\n  groups: 7\n"), 8, "`groups` (7) must divide every U-Net width");
+    check_rejected(
+        "groups against a swept width",
+        &format!("{head}grid:\n  unet_width: [16, 20]\n"),
+        8,
+        "`unet_width` 20 times 1, 2, 4",
+    );
+    check_rejected("odd time_dim", &format!("{head}grid:\n  time_dim: [16, 17]\n"), 8, "`time_dim` must be even");
+    check_rejected(
+        "set and swept",
+        &format!("name: x\n{OK_TAIL}settings:\n  lr: 0.001\ngrid:\n  lr: [0.001, 0.01]\n"),
+        7,
+        "`lr` is both set in `settings` and swept",
+    );
+}
+
 #[test]
 fn missing_file_is_bad_input() {
     let sb = Sandbox::new();
@@ -378,6 +400,11 @@ fn bad_flags_are_bad_input() {
     assert_eq!(sb.run(&["run", "spec.yaml", "--jobs", "0", "--out", "out"]).status.code(), Some(2));
     assert_eq!(sb.run(&["run", "spec.yaml", "--jobs", "many"]).status.code(), Some(2));
     assert!(!sb.path("out").exists());
+    for flag in ["--batch", "--steps", "--threads"] {
+        let o = sb.run(&["step-cost", "--profile", "smoke", flag, "0"]);
+        assert_eq!(o.status.code(), Some(2), "{flag} 0: {}", stderr(&o));
+        assert!(stderr(&o).contains(&format!("{flag} must be at least 1")), "{}", stderr(&o));
+    }
     let o = sb.run(&["report", "no-such-archive"]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("not an archive"), "{}", stderr(&o));

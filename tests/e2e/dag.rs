@@ -47,6 +47,42 @@ fn fake_sweep_child() {
     }
 }
 
+/// Not a test of its own: the child process of the quiet-panic test.
+#[test]
+#[ignore = "the child process of the panic test; run by it"]
+fn fake_panic_child() {
+    if let Ok(out) = std::env::var("FLOWDISTILL_FAKE_ARCHIVE") {
+        let text = SPEC.replace("[alpha, beta, broken]", "[alpha, panics]").replace(
+            "task_sets: [[alpha, beta], [alpha, broken]]",
+            "task_sets: [[alpha, panics]]",
+        );
+        let s = spec::parse(&text, Path::new("p.yaml"), &registry()).unwrap();
+        let p = plan::plan(&s, &registry());
+        let opts = RunOptions { out: out.into(), jobs: 1, compute: Compute::default(), reuse: Vec::new() };
+        engine::run(&s, &p, &registry(), &opts).unwrap();
+    }
+}
+
+/// A panic inside a cell (here on a rayon worker) fails that cell with the panic's message
+/// in its `failed.json`, and no backtrace reaches the terminal, even with RUST_BACKTRACE.
+#[test]
+fn a_panic_in_a_cell_is_recorded_without_a_backtrace() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("arch");
+    let o = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "dag::fake_panic_child", "--ignored", "--test-threads", "1", "--nocapture"])
+        .env("FLOWDISTILL_FAKE_ARCHIVE", &out)
+        .env("RUST_BACKTRACE", "1")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(!err.contains("stack backtrace") && !err.contains("panicked at"), "{err}");
+    let failed: Vec<_> = files_under(&out.join("cells")).into_iter().filter(|p| p.ends_with("failed.json")).collect();
+    let reasons: Vec<String> = failed.iter().map(|p| std::fs::read_to_string(p).unwrap()).collect();
+    assert!(reasons.iter().any(|r| r.contains("panicked: this expert panics")), "{reasons:?}");
+}
+
 #[test]
 fn the_fake_suite_plans_three_levels_with_typed_dependencies() {
     let (_, p) = spec_and_plan();

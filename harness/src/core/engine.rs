@@ -87,9 +87,42 @@ pub struct RunSummary {
     pub seconds: f64,
 }
 
-/// Runs `f`, turning a panic into an error that carries the panic's message.
+/// Cells inside [`isolate`] now, process-wide, and on this thread.
+static CELLS_IN_FLIGHT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+thread_local! {
+    static IN_CELL: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// A panic hook that stays quiet about a panic inside a cell (on the thread that runs it, or
+/// on a worker of a rayon pool while cells run): [`isolate`] records its message in the
+/// cell's `failed.json` and the run prints one line for it, so no backtrace reaches the
+/// terminal. Every other panic goes to the hook that was there.
+fn quiet_cell_panics() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            let in_cell = IN_CELL.with(|c| c.get() > 0)
+                || (rayon::current_thread_index().is_some()
+                    && CELLS_IN_FLIGHT.load(std::sync::atomic::Ordering::SeqCst) > 0);
+            if !in_cell {
+                previous(info);
+            }
+        }));
+    });
+}
+
+/// Runs `f`, turning a panic into an error that carries the panic's message (and printing
+/// no backtrace for it: [`quiet_cell_panics`]).
 pub fn isolate<T>(f: impl FnOnce() -> Result<T, CellError>) -> Result<T, String> {
-    match catch_unwind(AssertUnwindSafe(f)) {
+    use std::sync::atomic::Ordering::SeqCst;
+    quiet_cell_panics();
+    CELLS_IN_FLIGHT.fetch_add(1, SeqCst);
+    IN_CELL.with(|c| c.set(c.get() + 1));
+    let r = catch_unwind(AssertUnwindSafe(f));
+    IN_CELL.with(|c| c.set(c.get() - 1));
+    CELLS_IN_FLIGHT.fetch_sub(1, SeqCst);
+    match r {
         Ok(r) => r.map_err(|e| e.to_string()),
         Err(payload) => {
             let msg = payload

@@ -457,12 +457,30 @@ fn resolve(
     }
     // settings: profile, then `settings`, then the axes.
     let mut base = Settings::of_profile(table, profile);
+    let mut given = BTreeSet::new();
     for (key, v) in raw.settings.iter().flatten() {
         let def = setting_def(ctx, table, suite.name(), key, v.referenced)?;
         let value = settings::check(def, &v.value).map_err(|m| ctx.at(v.referenced, m))?;
         base.set(def.name, value);
+        given.insert(def.name);
     }
-    let (axes, variants) = expand_axes(ctx, table, suite.name(), &base, raw.grid.as_ref(), raw.zip.as_ref())?;
+    let (axes, variants) =
+        expand_axes(ctx, table, suite.name(), &base, &given, raw.grid.as_ref(), raw.zip.as_ref())?;
+    for v in &variants {
+        if let Err(c) = suite.check(&v.settings) {
+            // At the first of the settings involved that the spec sets itself.
+            let at = c.names.iter().find_map(|name| {
+                let set = |m: &BTreeMap<String, Spanned<Scalar>>| m.iter().find(|(k, _)| k == name).map(|(_, v)| v.referenced);
+                let swept = |m: &Axes| m.iter().find(|(k, _)| k == name).map(|(_, v)| v.referenced);
+                raw.settings.as_ref().and_then(set).or_else(|| raw.grid.as_ref().and_then(swept)).or_else(|| raw.zip.as_ref().and_then(swept))
+            });
+            let message = if v.axes.is_empty() { c.message } else { format!("{} (at {})", c.message, v.label()) };
+            return Err(match at.or(raw.profile.as_ref().map(|p| p.referenced)) {
+                Some(loc) => ctx.at(loc, message),
+                None => ctx.top(message),
+            });
+        }
+    }
     let sizes: Vec<usize> = task_sets.iter().map(Vec::len).collect();
     let exclude = match &raw.exclude {
         None => Vec::new(),
@@ -597,6 +615,7 @@ fn expand_axes(
     table: Table,
     suite: &str,
     base: &Settings,
+    given: &BTreeSet<&'static str>,
     grid: Option<&Axes>,
     zip: Option<&Axes>,
 ) -> Result<(Vec<&'static str>, Vec<Variant>), SpecError> {
@@ -605,6 +624,12 @@ fn expand_axes(
     let names: BTreeSet<&'static str> = grid.iter().chain(&zip).map(|a| a.0).collect();
     let mut seen = BTreeSet::new();
     for (name, loc, _) in grid.iter().chain(&zip) {
+        if given.contains(name) {
+            return Err(ctx.at(
+                *loc,
+                format!("setting `{name}` is both set in `settings` and swept here; expected it in one"),
+            ));
+        }
         if !seen.insert(*name) {
             return Err(ctx.at(
                 *loc,

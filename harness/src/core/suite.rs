@@ -210,12 +210,26 @@ pub trait Suite: Send + Sync {
     fn budget(&self, cell: &Cell) -> Option<String> {
         cell.job.method().map(|m| cell.full_settings.optim(m, cell.tasks.len()).steps.to_string())
     }
+    /// Whether one point of a spec's settings can be built, checked when the spec is read
+    /// (a constraint of the suite's nets, say); `Err` names the settings involved, the one
+    /// to blame first, so that the message points at the line that sets it.
+    fn check(&self, _settings: &super::settings::Settings) -> Result<(), SettingsConflict> {
+        Ok(())
+    }
     /// Runs one cell (a data cell or a model), given its resolved dependencies.
     fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError>;
     /// The names of the suite's own tables (each row also gets the common key columns).
     fn tables(&self) -> &'static [&'static str];
     /// The suite's pieces of a report, from the archive's tables alone.
     fn report(&self, view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError>;
+}
+
+/// Settings that do not go together ([`Suite::check`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SettingsConflict {
+    /// The settings involved, the first to blame first.
+    pub names: Vec<&'static str>,
+    pub message: String,
 }
 
 /// What a suite's report reads: the manifest, the metrics summary and the tables.

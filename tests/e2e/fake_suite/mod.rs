@@ -25,7 +25,7 @@ pub fn registry() -> Registry {
     harness::suites::registry().with(&FAKE)
 }
 
-const TASKS: [&str; 4] = ["alpha", "beta", "broken", "nan"];
+const TASKS: [&str; 5] = ["alpha", "beta", "broken", "nan", "panics"];
 
 const SETTINGS: &[SettingDef] = &[
     SettingDef {
@@ -105,6 +105,12 @@ impl Suite for Fake {
                     std::fs::read(data[0].path("demos.bin")).map_err(|e| CellError::Other(e.to_string()))?;
                 if task == "broken" {
                     return Err(CellError::Other("this expert always fails".into()));
+                }
+                if task == "panics" {
+                    // On a worker of a rayon pool, as a cell's parallel work would.
+                    rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(|| {
+                        rayon::join(|| (), || panic!("this expert panics"));
+                    });
                 }
                 if task == "nan" {
                     out.metrics.push(metric("quality", f64::NAN));
