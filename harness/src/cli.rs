@@ -950,7 +950,7 @@ fn render(
     let compute = Compute::new(backend, 1).map_err(Failure::input)?;
     let run = model::rerun_episode(cell, &trained.checkpoint, task, episode, &compute)
         .map_err(|e| Failure { code: 1, message: e.to_string() })?;
-    let recorded = rollout::recorded(&a, &m, id, task, episode).map_err(Failure::archive)?;
+    let recorded = rollout::recorded(&a, id, task, episode).map_err(Failure::archive)?;
     eprintln!(
         "{} on {task}, episode {episode}: {} (recorded: {})",
         cell.job.label(),

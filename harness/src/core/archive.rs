@@ -1274,6 +1274,22 @@ impl Archive {
         Ok(manifest)
     }
 
+    /// Finished cell `id`'s rows of one table (its `rows-<table>.parquet`), read after the
+    /// cell's record and files were checked; none when the cell wrote no such rows.
+    pub fn cell_rows(&self, id: &str, table: &str) -> Result<Option<DataFrame>, ArchiveError> {
+        let pruned = self.read_manifest().map(|m| m.pruned).unwrap_or_default();
+        let (r, _) = self
+            .check_cell(id, None, &pruned, false)
+            .map_err(|message| ArchiveError::Invalid { path: self.cell(id).result_path(), message })?;
+        let name = rows_file(table);
+        if !r.files.contains_key(&name) {
+            return Ok(None);
+        }
+        let path = self.cell(id).path(&name);
+        let f = fs::File::open(&path).map_err(io(&path))?;
+        ParquetReader::new(f).finish().map(Some).map_err(|source| ArchiveError::Polars { path, source })
+    }
+
     /// A finished cell's rows of its suite's tables: its `rows-<table>.parquet` files (read
     /// after its record was checked), or the `tables` of a result written before them.
     fn cell_tables(&self, dir: &CellDir, r: &CellResult) -> Result<BTreeMap<String, Columns>, ArchiveError> {

@@ -16,7 +16,10 @@
 //! Every episode is independent of the others in the batch (its own simulation; its cloud
 //! samples seeded from its seed and step), so N episodes in lock-step give the same records as
 //! N episodes one at a time, for any policy whose answer to a query depends on that query
-//! alone.
+//! alone. A learned policy's does only up to rounding: its net answers the batch's queries at
+//! once, and matrix products round differently at another batch size, which a long episode
+//! can amplify (a cpu-profile expert's episodes run alone ended up to eight steps away from
+//! their batched length, 3 of 8); to see an evaluated episode again, run its whole batch.
 
 use std::collections::VecDeque;
 use std::time::Instant;

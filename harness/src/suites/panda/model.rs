@@ -329,9 +329,12 @@ pub fn evaluate_on(
 }
 
 /// Episode `index` of `task` under the model cell `cell` with the trained weights
-/// `checkpoint`, simulated again alone, its states kept: the episode its evaluation ran
-/// (the evaluator's episodes do not depend on their batch; on the backend and threads the
-/// cell ran on, the same to the bit).
+/// `checkpoint`, simulated again with its states kept: the task's whole evaluation batch
+/// runs again, as the cell ran it, and that episode is picked. (Alone, an episode can take
+/// other steps: the net answers a batch of queries at once, and its matrix products round
+/// differently at another batch size; measured on a cpu-profile expert, 3 of 8 episodes
+/// alone ended a step or eight away from their recorded length.) On the backend the cell
+/// ran on it is the recorded episode, to the bit.
 pub fn rerun_episode(
     cell: &Cell,
     checkpoint: &[u8],
@@ -340,21 +343,18 @@ pub fn rerun_episode(
     compute: &crate::learn::Compute,
 ) -> Result<suite::eval::EpisodeRun, CellError> {
     let s = &cell.full_settings;
-    let k = cell
-        .tasks
-        .iter()
-        .position(|t| t.name == task)
-        .ok_or_else(|| CellError::Other(format!("the cell has no task {task}; its tasks: {}", cell.tasks.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", "))))?;
+    let k = cell.tasks.iter().position(|t| t.name == task).ok_or_else(|| {
+        let names: Vec<&str> = cell.tasks.iter().map(|t| t.name.as_str()).collect();
+        CellError::Other(format!("the cell has no task {task}; its tasks: {}", names.join(", ")))
+    })?;
     let (given, k_id) = conditioning(cell);
     let cfg = net_config(s, !cell.is_expert(), k_id);
     let net = load_checkpoint(&cfg, checkpoint, compute.plain())?;
     let t = suite::find(task).map_err(CellError::Other)?;
-    let episode = (index, suite::eval_seed(s.count("eval_seed") as u64, index));
-    let mut policy = Learned::new(&net, s.sampler(), task_row(given, k, cell.tasks.len()), compute.plain().clone(), cell.job.label())
-        .in_frame(Frame::of(s));
-    let mut runs =
-        evaluate(t, &[episode], &mut policy, &eval_config(s)).map_err(|e| CellError::Other(e.to_string()))?;
-    Ok(runs.remove(0))
+    let runs = evaluate_on(&net, s, t, task_row(given, k, cell.tasks.len()), cell.job.label(), compute.plain())?;
+    runs.into_iter()
+        .find(|r| r.record.index == index)
+        .ok_or_else(|| CellError::Other(format!("the cell evaluated no episode {index} of {task}")))
 }
 
 /// The finished folders of the cell's dependencies that `pick` names a task for, one per

@@ -359,30 +359,25 @@ pub fn scripted_episode(task: &'static dyn Task, seed: u64) -> Result<tasks::sui
     Ok(tasks::suite::eval::evaluate(task, &[(0, seed)], &mut policy, &cfg)?.remove(0))
 }
 
-/// What the archive's `episodes` table recorded of episode `index` of `task` under `cell`:
-/// (success, control steps); none when it has no such row.
+/// What the cell's own `episodes` rows recorded of episode `index` of `task` (read after
+/// its record was checked, so this works while the run that wrote it goes on): (success,
+/// control steps); none when it has no such row.
 pub fn recorded(
     archive: &crate::core::archive::Archive,
-    manifest: &crate::core::archive::Manifest,
     cell: &str,
     task: &str,
     index: u64,
 ) -> Result<Option<(bool, u64)>, ArchiveError> {
-    if !manifest.tables.contains_key("episodes") {
-        return Ok(None);
-    }
-    let df = archive.read_table("episodes")?;
-    let polars = |source| ArchiveError::Polars { path: archive.table_path("episodes"), source };
-    let [cells, tasks] = ["cell", "task"].map(|c| frame::strs(&df, c));
-    let (cells, tasks) = (cells.map_err(polars)?, tasks.map_err(polars)?);
+    let Some(df) = archive.cell_rows(cell, "episodes")? else { return Ok(None) };
+    let path = archive.cell(cell).path(&crate::core::archive::rows_file("episodes"));
+    let polars = |source| ArchiveError::Polars { path: path.clone(), source };
+    let tasks = frame::strs(&df, "task").map_err(polars)?;
     let episode = frame::uints(&df, "episode").map_err(polars)?;
     let steps = frame::uints(&df, "control_steps").map_err(polars)?;
     let success: Vec<Option<bool>> =
         df.column("success").and_then(|c| Ok(c.bool()?.iter().collect())).map_err(polars)?;
     Ok((0..df.height())
-        .find(|&i| {
-            cells[i].as_deref() == Some(cell) && tasks[i].as_deref() == Some(task) && episode[i] == Some(index)
-        })
+        .find(|&i| tasks[i].as_deref() == Some(task) && episode[i] == Some(index))
         .map(|i| (success[i] == Some(true), steps[i].unwrap_or_default())))
 }
 
