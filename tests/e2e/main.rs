@@ -5,6 +5,7 @@
 mod archive;
 mod bad_input;
 mod dag;
+mod docs;
 mod fake_suite;
 mod latex;
 mod panda;
