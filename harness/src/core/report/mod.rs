@@ -47,6 +47,22 @@ pub fn png_bytes(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>, String> {
     Ok(out)
 }
 
+/// [`png_bytes`] at the best compression with the Paeth filter: the smallest files, for
+/// pictures kept by the dozen (the README's snapshots, a report's strips).
+pub fn png_bytes_small(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>, String> {
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_compression(png::Compression::Best);
+        enc.set_filter(png::FilterType::Paeth);
+        let mut wr = enc.write_header().map_err(|e| e.to_string())?;
+        wr.write_image_data(rgb).map_err(|e| e.to_string())?;
+    }
+    Ok(out)
+}
+
 /// A figure drawn the same way onto any plotters backend (so PNG and SVG match).
 pub trait Figure {
     /// Width and height in pixels.

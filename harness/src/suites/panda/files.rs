@@ -85,18 +85,7 @@ pub fn snapshot_png(
         draw_cloud(&root, &title, &c.points, cloud)?;
         root.present().map_err(e)?;
     }
-    let mut out = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut out, w, h);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        // The README shows sixteen of these: smallest files over encoding speed.
-        enc.set_compression(png::Compression::Best);
-        enc.set_filter(png::FilterType::Paeth);
-        let mut wr = enc.write_header().map_err(e)?;
-        wr.write_image_data(&raw).map_err(e)?;
-    }
-    Ok(out)
+    crate::core::report::png_bytes_small(&raw, w, h).map_err(FilesError::Draw)
 }
 
 fn draw_cloud<DB: DrawingBackend>(

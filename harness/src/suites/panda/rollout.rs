@@ -151,18 +151,7 @@ pub fn strip_png(
         }
         root.present().map_err(e)?;
     }
-    let mut out = Vec::new();
-    {
-        // A report holds dozens of these: the smallest files over encoding speed.
-        let mut enc = png::Encoder::new(&mut out, w, h);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        enc.set_compression(png::Compression::Best);
-        enc.set_filter(png::FilterType::Paeth);
-        let mut wr = enc.write_header().map_err(e)?;
-        wr.write_image_data(&raw).map_err(e)?;
-    }
-    Ok(out)
+    crate::core::report::png_bytes_small(&raw, w, h).map_err(FilesError::Draw)
 }
 
 /// MuJoCo's renderer on an offscreen EGL context, looking at the robot and the task's scene
