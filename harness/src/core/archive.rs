@@ -154,6 +154,9 @@ impl ColumnData {
     }
 }
 
+/// A model cell's weights in its folder (what its dependents read).
+pub const CELL_WEIGHTS: &str = "model.safetensors";
+
 /// The file of a cell's rows of table `name`.
 pub fn rows_file(name: &str) -> String {
     format!("rows-{name}.parquet")
@@ -401,7 +404,7 @@ impl CellDir {
         self.0.join("result.json")
     }
     pub fn checkpoint_path(&self) -> PathBuf {
-        self.0.join("model.safetensors")
+        self.0.join(CELL_WEIGHTS)
     }
     pub fn failure_path(&self) -> PathBuf {
         self.0.join("failed.json")
@@ -486,7 +489,7 @@ impl CellDir {
         rec: Recorded,
     ) -> Result<CellResult, ArchiveError> {
         if let Some(m) = &out.trained {
-            self.put("model.safetensors", &m.checkpoint)?;
+            self.put(CELL_WEIGHTS, &m.checkpoint)?;
         }
         let ckpt = self.train_checkpoint_path();
         if ckpt.exists() {
@@ -767,6 +770,19 @@ impl Archive {
         self.check_result_needing(&format!("cells/{id}"), None, pruned, true, false)
     }
 
+    /// Whether finished cell `id` can be copied whole into another archive: its record and
+    /// every file of its folder here and intact, and each shared weights file (`models/`)
+    /// here too or, where a light archive pruned it and kept the cell's own weights (a
+    /// teacher of a run in flight), the same bytes as those ([`Archive::import_cell`] takes
+    /// them from the folder then).
+    pub fn importable(&self, id: &str, listed: Option<&str>, pruned: &BTreeMap<String, PrunedFile>) -> bool {
+        let Ok((r, _)) = self.check_result_needing(&format!("cells/{id}"), listed, pruned, true, false) else {
+            return false;
+        };
+        let own = r.files.get(CELL_WEIGHTS);
+        r.models.iter().all(|(rel, want)| self.root.join(rel).is_file() || (rel.ends_with(".safetensors") && own == Some(want)))
+    }
+
     fn check_result_needing(
         &self,
         rel: &str,
@@ -878,6 +894,9 @@ impl Archive {
         }
         let (w, m) = source.model_paths(train_id);
         let (w2, m2) = self.model_paths(train_id);
+        // A teacher a light archive kept has its own weights only ([`Archive::importable`]
+        // checked they are the shared file's bytes).
+        let w = if w.is_file() { w } else { from.join(CELL_WEIGHTS) };
         if w.is_file() && m.is_file() && !m2.is_file() {
             let dir = self.root.join("models");
             fs::create_dir_all(&dir).map_err(io(&dir))?;

@@ -367,8 +367,9 @@ pub fn import_finished(
         let intact = |(a, m): &&(Archive, Option<super::archive::Manifest>)| {
             let listed = m.as_ref().and_then(|m| m.cells.get(&cell.id)).map(String::as_str);
             let pruned = m.as_ref().map_or(&none, |m| &m.pruned);
-            // Pruned files cannot be copied: only cells whose files are all there.
-            a.cell(&cell.id).is_done() && a.check_cell(&cell.id, listed, pruned, true).is_ok()
+            // Pruned files cannot be copied: only cells whose files are all there (a kept
+            // teacher's shared weights are its own).
+            a.cell(&cell.id).is_done() && a.importable(&cell.id, listed, pruned)
         };
         if let Some((src, _)) = sources.iter().find(intact) {
             archive.import_cell(src, &cell.id, &cell.train_id)?;
