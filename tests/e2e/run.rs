@@ -80,7 +80,8 @@ fn a_run_writes_a_complete_archive_and_report_and_reruns_for_free() {
     let csv = std::fs::read_to_string(sb.path("reports/arch/metrics.csv")).unwrap();
     let line =
         csv.lines().find(|l| l.contains(",naive,naive,,w1_pooled,,")).expect("a csv line for naive w1");
-    assert!(line.ends_with(&format!(",1,{w1},,")), "{line}");
+    // (One seed: no interval, and no interval method.)
+    assert!(line.ends_with(&format!(",1,{w1},,,")), "{line}");
     // Every metric of every model is there once, with its sample count.
     assert_eq!(values.len(), table(&sb.path("arch"), "metrics").height());
     let n = harness::core::report::frame::uints(&table(&sb.path("arch"), "metrics"), "n").unwrap();
@@ -238,7 +239,7 @@ fn changing_only_evaluation_settings_trains_nothing_but_target_distillation() {
 
 #[test]
 fn a_run_killed_with_sigkill_resumes_to_the_same_archive() {
-    let spec = tiny_spec("kill", &format!("{ALL}grid:\n  steps: [150]\n"));
+    let spec = tiny_spec("kill", ALL).replace("  steps: 40\n", "  steps: 150\n");
     // The uninterrupted reference.
     let clean = Sandbox::new();
     clean.write("spec.yaml", &spec);
