@@ -346,6 +346,81 @@ mod tests {
         assert!(worst < 1e-4, "{worst}");
     }
 
+    /// Every method resumed from each of its checkpoints (with and without EMA, two tasks'
+    /// shares, the warm-up and the cosine both crossed) ends with the bits of the
+    /// uninterrupted training, and saving checkpoints changes nothing: the checkpoint holds
+    /// all of a method's training state, the encoder's BatchNorm statistics included.
+    #[test]
+    fn every_method_resumes_from_any_checkpoint_to_the_same_bits() {
+        use std::cell::RefCell;
+        let compute = crate::learn::Compute::default();
+        let (plain, ad) = (compute.plain().clone(), compute.autodiff());
+        let teachers = [net(2, 0), net(3, 0)];
+        let optim = |ema_decay| OptimConfig {
+            steps: 12,
+            batch_size: 4,
+            lr: 1e-3,
+            weight_decay: 1e-6,
+            beta1: 0.95,
+            beta2: 0.999,
+            eps: 1e-8,
+            warmup_steps: 3,
+            cosine: true,
+            ema_decay,
+            ema_power: 0.75,
+            divergence_threshold: 1e9,
+            task_steps: vec![2, 1],
+        };
+        let sampler = SamplerConfig { solver: Solver::Euler, grid: TimeGrid::Exp, steps: 2 };
+        let validation = validation_batches(&data(2), 1, 4, &mut ChaCha8Rng::seed_from_u64(5), &plain);
+        let methods = [
+            Method::Cfm,
+            Method::Target { per_state: 1 },
+            Method::Velocity { lambda: LambdaSchedule::Linear { start: 0.2, end: 0.8 } },
+            Method::Amalgamation { weight: 0.5, hidden: 8, site: FeatureSite::Condition },
+        ];
+        for (method, optim) in methods.iter().flat_map(|m| [0.0, 0.99].map(|e| (m, optim(e)))) {
+            let saved = RefCell::new(Vec::new());
+            let save = |step: usize, state: &[u8]| {
+                saved.borrow_mut().push((step, state.to_vec()));
+                Ok(())
+            };
+            let train = |resume: Option<Vec<u8>>, every: usize| {
+                let c = Checkpoints { every, resume, save: &save };
+                let run = Run {
+                    teachers: &teachers,
+                    optim: &optim,
+                    sampler: &sampler,
+                    weights: &DimWeights::Uniform,
+                    log_every: 2,
+                    plain: &plain,
+                    autodiff: &ad,
+                    validation: &validation,
+                    checkpoints: Some(&c),
+                };
+                let net = crate::learn::pfp::PfpConfig { extra_cond: 2, ..tiny() }
+                    .init(&mut ChaCha8Rng::seed_from_u64(11), &ad);
+                let mut rngs = [12, 13, 14].map(ChaCha8Rng::seed_from_u64);
+                let [init, tr, generate] = &mut rngs;
+                let t =
+                    train_method(method, net, data(2), &run, init, tr, generate, &mut Vec::new()).unwrap();
+                (crate::learn::pfp::checkpoint_bytes(&t.model).unwrap(), t.curve, t.val_curve)
+            };
+            let (whole, ema) = (train(None, 0), optim.ema_decay);
+            assert!(
+                train(None, 3).0 == whole.0,
+                "{method:?} (EMA {ema}): saving checkpoints changed the training"
+            );
+            let states = saved.take();
+            assert_eq!(states.iter().map(|s| s.0).collect::<Vec<_>>(), [3, 6, 9], "{method:?}");
+            for (step, state) in states {
+                let resumed = train(Some(state), 3);
+                assert!(resumed.0 == whole.0, "{method:?} (EMA {ema}) resumed at step {step}: other weights");
+                assert_eq!((&resumed.1, &resumed.2), (&whole.1, &whole.2), "{method:?} at step {step}");
+            }
+        }
+    }
+
     /// Amalgamation on the condition vector of PFP nets, with the task id given: the output
     /// term is the distillation error to each row's expert; the other terms are finite.
     #[test]

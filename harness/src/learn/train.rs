@@ -200,7 +200,14 @@ struct Share {
 
 impl<'a> Batcher<'a> {
     pub fn new(data: &'a TrainSet, batch_size: usize) -> Self {
-        Self { data, order: (0..data.len()).collect(), pos: data.len(), batch_size, shares: Vec::new(), drawn: 0 }
+        Self {
+            data,
+            order: (0..data.len()).collect(),
+            pos: data.len(),
+            batch_size,
+            shares: Vec::new(),
+            drawn: 0,
+        }
     }
 
     /// Draws task `k`'s examples in proportion to `weights[k]` (the steps of its expert);
@@ -233,7 +240,13 @@ impl<'a> Batcher<'a> {
         (self.order.clone(), self.pos, self.shares.iter().map(|s| s.pos).collect())
     }
     /// Back to a [`Batcher::state`] taken after `step` batches.
-    fn restore(&mut self, order: Vec<usize>, pos: usize, task_pos: Vec<usize>, step: usize) -> Result<(), String> {
+    fn restore(
+        &mut self,
+        order: Vec<usize>,
+        pos: usize,
+        task_pos: Vec<usize>,
+        step: usize,
+    ) -> Result<(), String> {
         if order.len() != self.order.len() || pos > order.len() {
             return Err(format!(
                 "the checkpoint's epoch has {} examples, this training set {}",
@@ -561,6 +574,12 @@ where
             && step + 1 < cfg.steps
         {
             let (order, pos, task_pos) = batcher.state();
+            // burn's `RunningState` (BatchNorm's running statistics) holds its last update
+            // aside until the next forward folds it in, and a record reads only the folded
+            // value: one update behind, so a training resumed from it drifted from the
+            // uninterrupted one. `valid` folds it in now (on this model's own state), which
+            // the next forward would do first anyway: the training goes on as without a save.
+            let _ = model.valid();
             let (m, o) = (record_bytes(&model).map_err(ck)?, optim.to_record().into_bytes());
             let o = o.map_err(|e| ck(format!("{e:?}")))?.to_vec();
             let e = match &ema {
@@ -829,7 +848,11 @@ mod tests {
         let seeded = || ChaCha8Rng::seed_from_u64(4);
         let plain = draws(&mut Batcher::new(&data, 7), &mut seeded(), 12);
         for w in [&[][..], &[5][..]] {
-            assert_eq!(draws(&mut Batcher::weighted(&data, 7, w).unwrap(), &mut seeded(), 12), plain, "{w:?}");
+            assert_eq!(
+                draws(&mut Batcher::weighted(&data, 7, w).unwrap(), &mut seeded(), 12),
+                plain,
+                "{w:?}"
+            );
         }
     }
 
