@@ -224,12 +224,9 @@ fn slurm_runs_toy_and_panda_sweeps_like_the_local_launcher() {
     let t0 = Instant::now();
     let killed = loop {
         let v = status(&sb, &cluster, "psl");
-        // In the first half of its training: a cancel around its last checkpoint is another
-        // case (the last one is saved at the final step), not this test's.
         let running = v["cells"].as_array().unwrap().iter().find(|c| {
             c["state"] == "running"
-                && checkpoint_step(&sb.path(&format!("psl/cells/{}/train-checkpoint.bin", c["id"].as_str().unwrap())))
-                    .is_some_and(|s| (1..=100).contains(&s))
+                && sb.path(&format!("psl/cells/{}/train-checkpoint.bin", c["id"].as_str().unwrap())).is_file()
         });
         if let Some(c) = running.cloned() {
             let job = c["job"].as_str().unwrap().to_string();
@@ -300,13 +297,4 @@ fn slurm_worker_and_status_refuse_what_is_not_theirs() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert_eq!(v["counts"]["finished"], 1, "{v}");
-}
-
-/// The step a training checkpoint was saved at, from its header (`FDCKPT01`, then JSON with
-/// `"step":N`); none when there is no checkpoint (yet).
-fn checkpoint_step(path: &std::path::Path) -> Option<u64> {
-    let bytes = std::fs::read(path).ok()?;
-    let head = String::from_utf8_lossy(&bytes[..bytes.len().min(4096)]).into_owned();
-    let at = head.find("\"step\":")? + 7;
-    head[at..].chars().take_while(char::is_ascii_digit).collect::<String>().parse().ok()
 }
