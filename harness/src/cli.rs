@@ -701,8 +701,8 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Render { archive, cell, task, episode, out, every, frames, backend, clouds } => {
-            let picture =
-                crate::suites::panda::rollout::Picture::for_path(&out, every, frames).map_err(Failure::input)?;
+            let picture = crate::suites::panda::rollout::Picture::for_path(&out, every, frames)
+                .map_err(Failure::input)?;
             render(registry, &archive, (&cell, &task, episode), &out, picture, backend, clouds)
         }
         Command::Prune { archive, keep_checkpoints } => {
@@ -914,7 +914,11 @@ fn say_fallback(why: Option<String>) {
 
 /// "success in 41 control steps", "failure after 200 control steps".
 fn outcome(success: bool, steps: usize) -> String {
-    if success { format!("success in {steps} control steps") } else { format!("failure after {steps} control steps") }
+    if success {
+        format!("success in {steps} control steps")
+    } else {
+        format!("failure after {steps} control steps")
+    }
 }
 
 /// `render`: the cell from the archive's plan, its weights (checked against their record),
@@ -932,13 +936,18 @@ fn render(
     let a = Archive::new(archive);
     let m = a.open_verified().map_err(Failure::archive)?;
     let (_, p) = slurm::replan(&slurm::Submission::of_manifest(&m), registry).map_err(Failure::slurm)?;
-    let cell = p.cell(id).ok_or_else(|| Failure::input(format!("{}: no cell {id} in its plan", archive.display())))?;
+    let cell = p
+        .cell(id)
+        .ok_or_else(|| Failure::input(format!("{}: no cell {id} in its plan", archive.display())))?;
     if cell.suite != "panda" || cell.is_data() {
         return Err(Failure::input(format!("{id} is not a Panda model cell: {}", engine::describe(cell))));
     }
     let n = cell.full_settings.count("eval_episodes") as u64;
     if episode >= n {
-        return Err(Failure::input(format!("--episode {episode}: the cell evaluated episodes 0 to {}", n - 1)));
+        return Err(Failure::input(format!(
+            "--episode {episode}: the cell evaluated episodes 0 to {}",
+            n - 1
+        )));
     }
     let trained = a.read_trained(&cell.train_id).map_err(Failure::input)?.ok_or_else(|| {
         Failure::input(format!(
@@ -957,12 +966,17 @@ fn render(
         outcome(run.record.success, run.record.steps),
         recorded.map_or("none".into(), |(ok, steps)| outcome(ok, steps as usize))
     );
-    let d = rollout::Drawn { seed: run.record.seed, index: episode, success: run.record.success, states: &run.states };
+    let d = rollout::Drawn {
+        seed: run.record.seed,
+        index: episode,
+        success: run.record.success,
+        states: &run.states,
+    };
     let title = format!("{}: {task}, episode {episode}", cell.job.label());
     let cfg = crate::suites::panda::cloud_config(&cell.full_settings);
     let t = tasks::suite::find(task).map_err(Failure::input)?;
-    let (bytes, fallback) =
-        rollout::draw(t, &title, &d, picture, &cfg, !clouds).map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    let (bytes, fallback) = rollout::draw(t, &title, &d, picture, &cfg, !clouds)
+        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
     say_fallback(fallback);
     write_out(out, &bytes)?;
     eprintln!("wrote {}", out.display());
@@ -1061,8 +1075,18 @@ fn tasks_command(command: TasksCommand) -> Result<ExitCode, Failure> {
             let drawing = || -> Result<Vec<u8>, panda::FilesError> {
                 let run = rollout::scripted_episode(t, seed)?;
                 let d = rollout::Drawn { seed, index: 0, success: run.record.success, states: &run.states };
-                eprintln!("{task} seed {seed}, scripted expert: {}", outcome(run.record.success, run.record.steps));
-                let (bytes, fallback) = rollout::draw(t, &format!("scripted expert: {task}, seed {seed}"), &d, picture, &cfg, !clouds)?;
+                eprintln!(
+                    "{task} seed {seed}, scripted expert: {}",
+                    outcome(run.record.success, run.record.steps)
+                );
+                let (bytes, fallback) = rollout::draw(
+                    t,
+                    &format!("scripted expert: {task}, seed {seed}"),
+                    &d,
+                    picture,
+                    &cfg,
+                    !clouds,
+                )?;
                 say_fallback(fallback);
                 Ok(bytes)
             };

@@ -360,10 +360,19 @@ fn demo_files_are_checked_and_a_pruned_archive_reports_what_the_full_one_did() {
     assert_eq!(metric_values(Path::new(k)), after, "the student the kept experts taught, to the bit");
     // A kept teacher is copied whole into an archive beside it (its shared weights from its
     // own); the pruned students are not, and run again.
-    sb.write("e.yaml", &crate::panda::EVERY_METHOD.replace("methods: [expert, naive, amalgamation, target, velocity], lambda: [0.5]", "methods: [expert]"));
+    sb.write(
+        "e.yaml",
+        &crate::panda::EVERY_METHOD.replace(
+            "methods: [expert, naive, amalgamation, target, velocity], lambda: [0.5]",
+            "methods: [expert]",
+        ),
+    );
     let e = sb.path("alone/e");
     let err = ok(&sb.run(&["run", "e.yaml", "--out", e.to_str().unwrap(), "--no-report"]));
-    assert!(err.contains("2 finished cells copied from") && err.contains("(2 run,"), "only the demos run: {err}");
+    assert!(
+        err.contains("2 finished cells copied from") && err.contains("(2 run,"),
+        "only the demos run: {err}"
+    );
     ok(&sb.run(&["verify", e.to_str().unwrap()]));
 }
 

@@ -367,16 +367,32 @@ fn task_lists_are_checked_alike_in_every_suite() {
 /// that sets it, instead of failing each cell inside burn.
 #[test]
 fn net_constraints_and_conflicts_are_refused_at_their_line() {
-    let head = "name: b\nsuite: panda\nprofile: smoke\ntask_sets: [[close_door]]\nmethods: [naive]\nseeds: [0]\n";
-    check_rejected("horizon", &format!("{head}settings:\n  horizon: 5\n"), 8, "`horizon` must be a multiple of 4");
-    check_rejected("groups", &format!("{head}settings:\n  groups: 7\n"), 8, "`groups` (7) must divide every U-Net width");
+    let head =
+        "name: b\nsuite: panda\nprofile: smoke\ntask_sets: [[close_door]]\nmethods: [naive]\nseeds: [0]\n";
+    check_rejected(
+        "horizon",
+        &format!("{head}settings:\n  horizon: 5\n"),
+        8,
+        "`horizon` must be a multiple of 4",
+    );
+    check_rejected(
+        "groups",
+        &format!("{head}settings:\n  groups: 7\n"),
+        8,
+        "`groups` (7) must divide every U-Net width",
+    );
     check_rejected(
         "groups against a swept width",
         &format!("{head}grid:\n  unet_width: [16, 20]\n"),
         8,
         "`unet_width` 20 times 1, 2, 4",
     );
-    check_rejected("odd time_dim", &format!("{head}grid:\n  time_dim: [16, 17]\n"), 8, "`time_dim` must be even");
+    check_rejected(
+        "odd time_dim",
+        &format!("{head}grid:\n  time_dim: [16, 17]\n"),
+        8,
+        "`time_dim` must be even",
+    );
     check_rejected(
         "set and swept",
         &format!("name: x\n{OK_TAIL}settings:\n  lr: 0.001\ngrid:\n  lr: [0.001, 0.01]\n"),

@@ -52,10 +52,9 @@ fn fake_sweep_child() {
 #[ignore = "the child process of the panic test; run by it"]
 fn fake_panic_child() {
     if let Ok(out) = std::env::var("FLOWDISTILL_FAKE_ARCHIVE") {
-        let text = SPEC.replace("[alpha, beta, broken]", "[alpha, panics]").replace(
-            "task_sets: [[alpha, beta], [alpha, broken]]",
-            "task_sets: [[alpha, panics]]",
-        );
+        let text = SPEC
+            .replace("[alpha, beta, broken]", "[alpha, panics]")
+            .replace("task_sets: [[alpha, beta], [alpha, broken]]", "task_sets: [[alpha, panics]]");
         let s = spec::parse(&text, Path::new("p.yaml"), &registry()).unwrap();
         let p = plan::plan(&s, &registry());
         let opts = RunOptions { out: out.into(), jobs: 1, compute: Compute::default(), reuse: Vec::new() };
@@ -78,7 +77,8 @@ fn a_panic_in_a_cell_is_recorded_without_a_backtrace() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(!err.contains("stack backtrace") && !err.contains("panicked at"), "{err}");
-    let failed: Vec<_> = files_under(&out.join("cells")).into_iter().filter(|p| p.ends_with("failed.json")).collect();
+    let failed: Vec<_> =
+        files_under(&out.join("cells")).into_iter().filter(|p| p.ends_with("failed.json")).collect();
     let reasons: Vec<String> = failed.iter().map(|p| std::fs::read_to_string(p).unwrap()).collect();
     assert!(reasons.iter().any(|r| r.contains("panicked: this expert panics")), "{reasons:?}");
 }

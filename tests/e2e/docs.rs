@@ -10,7 +10,12 @@ fn root() -> PathBuf {
 /// The Markdown files a reader follows links in.
 fn documents() -> Vec<PathBuf> {
     let r = root();
-    let mut out = vec![r.join("README.md"), r.join("ARCHITECTURE.md"), r.join("reports/README.md"), r.join("results/README.md")];
+    let mut out = vec![
+        r.join("README.md"),
+        r.join("ARCHITECTURE.md"),
+        r.join("reports/README.md"),
+        r.join("results/README.md"),
+    ];
     let mut dirs = vec![r.join("docs")];
     while let Some(d) = dirs.pop() {
         for e in std::fs::read_dir(&d).unwrap().flatten() {

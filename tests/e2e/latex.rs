@@ -59,7 +59,8 @@ fn every_latex_table_compiles() {
         assert_eq!(o.status.code(), Some(0), "{spec}: {}", stderr(&o));
     }
     let made = tex_files(&sb.path("reports"));
-    let names: Vec<String> = made.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into()).collect();
+    let names: Vec<String> =
+        made.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy().into()).collect();
     for want in ["success_table.tex", "lambda_table.tex", "scalability.tex", "budget.tex", "metrics.tex"] {
         assert!(names.iter().any(|n| n == want), "the smoke runs write {want}: {names:?}");
     }

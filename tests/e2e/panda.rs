@@ -330,7 +330,9 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
         let steps = uints(&eps, "control_steps").unwrap();
         let epi = uints(&eps, "episode").unwrap();
         (0..eps.height())
-            .find(|&i| ecell[i].as_deref() == Some(cell) && etask[i].as_deref() == Some(task) && epi[i] == Some(ep))
+            .find(|&i| {
+                ecell[i].as_deref() == Some(cell) && etask[i].as_deref() == Some(task) && epi[i] == Some(ep)
+            })
             .map(|i| steps[i].unwrap())
             .unwrap()
     };
@@ -355,7 +357,20 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     let (cell, task, ep) = traced.iter().next().unwrap().clone();
     let steps = steps_of(&cell, &task, ep);
     let ep_arg = ep.to_string();
-    let r = sb.run(&["render", "a", "--cell", &cell, "--task", &task, "--episode", &ep_arg, "--out", "r.gif", "--every", "3"]);
+    let r = sb.run(&[
+        "render",
+        "a",
+        "--cell",
+        &cell,
+        "--task",
+        &task,
+        "--episode",
+        &ep_arg,
+        "--out",
+        "r.gif",
+        "--every",
+        "3",
+    ]);
     assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
     let said = stderr(&r);
     let outcome = said.lines().find(|l| l.contains("(recorded: ")).unwrap_or_else(|| panic!("{said}"));
@@ -369,7 +384,20 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     }
     let states = steps as usize + 1;
     assert_eq!(frames, states.div_ceil(3) + usize::from((states - 1) % 3 != 0), "{steps} control steps");
-    let r = sb.run(&["render", "a", "--cell", &cell, "--task", &task, "--episode", &ep_arg, "--out", "r.png", "--frames", "4"]);
+    let r = sb.run(&[
+        "render",
+        "a",
+        "--cell",
+        &cell,
+        "--task",
+        &task,
+        "--episode",
+        &ep_arg,
+        "--out",
+        "r.png",
+        "--frames",
+        "4",
+    ]);
     assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
     assert_eq!(&std::fs::read(sb.path("r.png")).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
     for bad in [
@@ -501,7 +529,10 @@ fn plan_gives_each_student_the_summed_budget_of_its_experts() {
     check(plan("two.yaml"), "5000", "10000");
     sb.write("fixed.yaml", &format!("{two}, settings: {{student_steps: 1234}}}}\n"));
     check(plan("fixed.yaml"), "5000", "1234");
-    sb.write("eighth.yaml", "{name: e, suite: panda, k: [8], methods: [expert, naive], seeds: [0], settings: {budget: 0.125}}\n");
+    sb.write(
+        "eighth.yaml",
+        "{name: e, suite: panda, k: [8], methods: [expert, naive], seeds: [0], settings: {budget: 0.125}}\n",
+    );
     check(plan("eighth.yaml"), "5000", "5000");
 }
 

@@ -776,11 +776,14 @@ impl Archive {
     /// teacher of a run in flight), the same bytes as those ([`Archive::import_cell`] takes
     /// them from the folder then).
     pub fn importable(&self, id: &str, listed: Option<&str>, pruned: &BTreeMap<String, PrunedFile>) -> bool {
-        let Ok((r, _)) = self.check_result_needing(&format!("cells/{id}"), listed, pruned, true, false) else {
+        let Ok((r, _)) = self.check_result_needing(&format!("cells/{id}"), listed, pruned, true, false)
+        else {
             return false;
         };
         let own = r.files.get(CELL_WEIGHTS);
-        r.models.iter().all(|(rel, want)| self.root.join(rel).is_file() || (rel.ends_with(".safetensors") && own == Some(want)))
+        r.models.iter().all(|(rel, want)| {
+            self.root.join(rel).is_file() || (rel.ends_with(".safetensors") && own == Some(want))
+        })
     }
 
     fn check_result_needing(

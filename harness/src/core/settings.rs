@@ -163,7 +163,10 @@ pub fn reference(registry: &super::suite::Registry) -> String {
         Scope::Methods(ms) => ms.iter().map(|m| m.as_str()).collect::<Vec<_>>().join(", "),
         Scope::Eval { trains: [] } => "evaluation".to_string(),
         Scope::Eval { trains } => {
-            format!("evaluation; training of {}", trains.iter().map(|m| m.as_str()).collect::<Vec<_>>().join(", "))
+            format!(
+                "evaluation; training of {}",
+                trains.iter().map(|m| m.as_str()).collect::<Vec<_>>().join(", ")
+            )
         }
         Scope::Data => "data cells".to_string(),
         Scope::Run => "none".to_string(),
@@ -213,7 +216,10 @@ pub fn reference(registry: &super::suite::Registry) -> String {
     };
     for suite in registry.all() {
         let t = Table { learning: !suite.methods().is_empty(), suite: suite.settings() };
-        out.push_str(&format!("\n## Suite `{}`\n\nProfiles (`profile:` in a spec; the first is the default):\n\n", suite.name()));
+        out.push_str(&format!(
+            "\n## Suite `{}`\n\nProfiles (`profile:` in a spec; the first is the default):\n\n",
+            suite.name()
+        ));
         for p in suite.profiles() {
             out.push_str(&format!("- `{}`: {}\n", p.name, p.doc));
         }

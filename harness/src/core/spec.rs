@@ -71,7 +71,8 @@ impl Spec {
     pub fn excludes(&self, variant: usize, k: usize) -> bool {
         let Some(v) = self.variants.get(variant) else { return false };
         self.exclude.iter().any(|x| {
-            x.k.as_ref().is_none_or(|ks| ks.contains(&k)) && x.axes.iter().all(|(a, val)| v.axes.get(a) == Some(val))
+            x.k.as_ref().is_none_or(|ks| ks.contains(&k))
+                && x.axes.iter().all(|(a, val)| v.axes.get(a) == Some(val))
         })
     }
 }
@@ -216,7 +217,10 @@ pub fn parse_with_profile(
         let loc = e.location().unwrap_or(Location::UNKNOWN);
         let msg = e.without_snippet().to_string();
         let msg = msg.trim().lines().next().unwrap_or("not a valid spec").to_string();
-        ctx.at(loc, format!("{msg} (expected a spec mapping: name, suite, methods, seeds, ...; see docs/sweeps.md)"))
+        ctx.at(
+            loc,
+            format!("{msg} (expected a spec mapping: name, suite, methods, seeds, ...; see docs/sweeps.md)"),
+        )
     })?;
     resolve(raw, text, &ctx, registry, profile)
 }
@@ -470,11 +474,18 @@ fn resolve(
         if let Err(c) = suite.check(&v.settings) {
             // At the first of the settings involved that the spec sets itself.
             let at = c.names.iter().find_map(|name| {
-                let set = |m: &BTreeMap<String, Spanned<Scalar>>| m.iter().find(|(k, _)| k == name).map(|(_, v)| v.referenced);
+                let set = |m: &BTreeMap<String, Spanned<Scalar>>| {
+                    m.iter().find(|(k, _)| k == name).map(|(_, v)| v.referenced)
+                };
                 let swept = |m: &Axes| m.iter().find(|(k, _)| k == name).map(|(_, v)| v.referenced);
-                raw.settings.as_ref().and_then(set).or_else(|| raw.grid.as_ref().and_then(swept)).or_else(|| raw.zip.as_ref().and_then(swept))
+                raw.settings
+                    .as_ref()
+                    .and_then(set)
+                    .or_else(|| raw.grid.as_ref().and_then(swept))
+                    .or_else(|| raw.zip.as_ref().and_then(swept))
             });
-            let message = if v.axes.is_empty() { c.message } else { format!("{} (at {})", c.message, v.label()) };
+            let message =
+                if v.axes.is_empty() { c.message } else { format!("{} (at {})", c.message, v.label()) };
             return Err(match at.or(raw.profile.as_ref().map(|p| p.referenced)) {
                 Some(loc) => ctx.at(loc, message),
                 None => ctx.top(message),
@@ -535,7 +546,10 @@ fn parse_exclude(
     let mut out = Vec::new();
     for entry in &list.value {
         if entry.value.is_empty() {
-            return Err(ctx.at(entry.referenced, "an empty `exclude` entry; expected `k` or swept settings with a value"));
+            return Err(ctx.at(
+                entry.referenced,
+                "an empty `exclude` entry; expected `k` or swept settings with a value",
+            ));
         }
         let mut x = Exclude { axes: BTreeMap::new(), k: None };
         for (key, v) in &entry.value {
@@ -546,7 +560,10 @@ fn parse_exclude(
                         if k.value < 1 || !sizes.contains(&(k.value as usize)) {
                             return Err(ctx.at(
                                 entry.referenced,
-                                format!("no task set of {} tasks in this spec; expected one of {sizes:?}", k.value),
+                                format!(
+                                    "no task set of {} tasks in this spec; expected one of {sizes:?}",
+                                    k.value
+                                ),
                             ));
                         }
                         got.push(k.value as usize);
@@ -554,24 +571,32 @@ fn parse_exclude(
                     x.k = Some(got);
                 }
                 ("k", ExcludeValue::One(_)) => {
-                    return Err(ctx.at(entry.referenced, "`k` in `exclude` is a list of task set sizes, e.g. [2, 4]"));
+                    return Err(
+                        ctx.at(entry.referenced, "`k` in `exclude` is a list of task set sizes, e.g. [2, 4]")
+                    );
                 }
                 (name, ExcludeValue::One(raw)) => {
                     let Some(&axis) = axes.iter().find(|a| **a == name) else {
                         return Err(ctx.at(
                             entry.referenced,
-                            format!("`{name}` is not swept by `grid` or `zip`; expected `k` or one of {axes:?}"),
+                            format!(
+                                "`{name}` is not swept by `grid` or `zip`; expected `k` or one of {axes:?}"
+                            ),
                         ));
                     };
                     let def = table.def(axis).expect("an axis is a row");
                     let value = settings::check(def, raw).map_err(|m| ctx.at(entry.referenced, m))?;
                     if !variants.iter().any(|var| var.axes.get(axis) == Some(&value)) {
-                        return Err(ctx.at(entry.referenced, format!("`{name}` never takes the value {raw} in this spec")));
+                        return Err(ctx.at(
+                            entry.referenced,
+                            format!("`{name}` never takes the value {raw} in this spec"),
+                        ));
                     }
                     x.axes.insert(axis, value);
                 }
                 (name, ExcludeValue::Sizes(_)) => {
-                    return Err(ctx.at(entry.referenced, format!("`{name}` in `exclude` takes one value, not a list")));
+                    return Err(ctx
+                        .at(entry.referenced, format!("`{name}` in `exclude` takes one value, not a list")));
                 }
             }
         }
@@ -737,7 +762,8 @@ mod tests {
         let wide = s.variants.iter().position(|v| v.axes.get("hidden") == Some(&Value::Int(64))).unwrap();
         assert!(s.excludes(wide, 2) && !s.excludes(wide, 3) && !s.excludes(1 - wide, 2));
         let p = crate::core::plan::plan(&s, &registry());
-        let naive: Vec<_> = p.cells.iter().filter(|c| c.job.method().is_some()).map(|c| (c.tasks.len(), c.variant)).collect();
+        let naive: Vec<_> =
+            p.cells.iter().filter(|c| c.job.method().is_some()).map(|c| (c.tasks.len(), c.variant)).collect();
         assert_eq!(naive.len(), 3, "{naive:?}: 2 sizes x 2 widths less one");
         assert!(!naive.contains(&(2, wide)));
         // Without k: that variant everywhere.

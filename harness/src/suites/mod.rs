@@ -25,7 +25,9 @@ mod tests {
             "docs/settings.md differs from the settings tables: regenerate it with \
              `./flowdistill settings > docs/settings.md`"
         );
-        for d in crate::core::settings::LEARNING.iter().chain(registry().all().iter().flat_map(|s| s.settings())) {
+        for d in
+            crate::core::settings::LEARNING.iter().chain(registry().all().iter().flat_map(|s| s.settings()))
+        {
             assert!(generated.contains(&format!("| `{}` |", d.name)), "the reference lacks `{}`", d.name);
         }
     }

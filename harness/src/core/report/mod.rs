@@ -267,7 +267,11 @@ pub fn latex_text(s: &str) -> String {
             Some(j) if j > 0 => {
                 out.push_str(&latex_escape(&rest[..i]));
                 let inner = latex_escape(&rest[i + 1..i + 1 + j]);
-                out.push_str(&if mark == "*" { format!("\\emph{{{inner}}}") } else { format!("\\texttt{{{inner}}}") });
+                out.push_str(&if mark == "*" {
+                    format!("\\emph{{{inner}}}")
+                } else {
+                    format!("\\texttt{{{inner}}}")
+                });
                 rest = &rest[i + 2 + j..];
             }
             _ => {
@@ -327,9 +331,8 @@ fn pooled_rate(metric: &str, vals: &[f64], counts: Option<&Vec<u64>>) -> Option<
 /// (`*_rate`) has its 95% Wilson interval over the pooled episodes (never outside [0, 1]);
 /// any other metric a Student-t interval over seeds; the `interval` column says which.
 fn csv(s: &Summary) -> String {
-    let mut out = String::from(
-        "task_set,variant,method,label,lambda,metric,task,n,mean,ci95_low,ci95_high,interval\n",
-    );
+    let mut out =
+        String::from("task_set,variant,method,label,lambda,metric,task,n,mean,ci95_low,ci95_high,interval\n");
     for m in &s.models {
         for (key, vals) in s.values.range((m.clone(), String::new(), None)..) {
             let (mk, metric, task) = key;
@@ -603,9 +606,16 @@ mod tests {
             n,
         };
         // Two seeds at 100% and 85%: a t interval over 2 seeds runs far past 1.
-        let rows = [row("success_rate", 0, 1.0, 100), row("success_rate", 1, 0.85, 100), row("w1", 0, 0.2, 50), row("w1", 1, 0.3, 50)];
+        let rows = [
+            row("success_rate", 0, 1.0, 100),
+            row("success_rate", 1, 0.85, 100),
+            row("w1", 0, 0.2, 50),
+            row("w1", 1, 0.3, 50),
+        ];
         let text = super::csv(&super::summarize(&rows));
-        let line = |m: &str| text.lines().find(|l| l.contains(m)).unwrap().split(',').map(str::to_string).collect::<Vec<_>>();
+        let line = |m: &str| {
+            text.lines().find(|l| l.contains(m)).unwrap().split(',').map(str::to_string).collect::<Vec<_>>()
+        };
         let rate = line("success_rate");
         let (lo, hi) = super::wilson(185, 200, 0.95);
         assert_eq!(rate[9..], [lo.to_string(), hi.to_string(), "wilson".to_string()]);

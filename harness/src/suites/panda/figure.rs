@@ -231,7 +231,8 @@ impl Figure for Bars {
             // A rate of 0 has no height: an outlined sliver on the axis shows it is there.
             c.draw_series(vals.iter().enumerate().filter_map(|(i, v)| {
                 let (p, _, _) = (*v)?;
-                (p == 0.0).then(|| Rectangle::new([(x0(i), 0.0), (x0(i) + w * 0.9, 1.2)], col.stroke_width(2)))
+                (p == 0.0)
+                    .then(|| Rectangle::new([(x0(i), 0.0), (x0(i) + w * 0.9, 1.2)], col.stroke_width(2)))
             }))
             .map_err(e)?;
             for (i, v) in vals.iter().enumerate() {
@@ -327,8 +328,7 @@ impl Figure for Lines {
             } else if l.dashed {
                 c.draw_series(DashedLineSeries::new(pts.clone(), 8, 6, col.stroke_width(2))).map_err(e)?
             } else if l.published {
-                c.draw_series(pts.iter().map(|&p| Circle::new(p, 6, col.stroke_width(2))))
-                    .map_err(e)?
+                c.draw_series(pts.iter().map(|&p| Circle::new(p, 6, col.stroke_width(2)))).map_err(e)?
             } else {
                 c.draw_series(LineSeries::new(pts.clone(), col.stroke_width(2))).map_err(e)?
             };

@@ -138,21 +138,31 @@ impl Suite for Panda {
     /// The PointFlowMatch net's own constraints, so that a spec the net cannot be built from
     /// is refused at its line instead of failing cell by cell inside burn.
     fn check(&self, s: &Settings) -> Result<(), SettingsConflict> {
-        let no = |names: &[&'static str], message: String| Err(SettingsConflict { names: names.to_vec(), message });
+        let no = |names: &[&'static str], message: String| {
+            Err(SettingsConflict { names: names.to_vec(), message })
+        };
         let horizon = s.count("horizon");
         if horizon % 4 != 0 {
-            return no(&["horizon"], format!("`horizon` must be a multiple of 4 (the U-Net halves it twice), got {horizon}"));
+            return no(
+                &["horizon"],
+                format!("`horizon` must be a multiple of 4 (the U-Net halves it twice), got {horizon}"),
+            );
         }
         let t = s.count("time_dim");
         if t % 2 != 0 {
-            return no(&["time_dim"], format!("`time_dim` must be even (its sines and cosines take half each), got {t}"));
+            return no(
+                &["time_dim"],
+                format!("`time_dim` must be even (its sines and cosines take half each), got {t}"),
+            );
         }
         // (A wider student's widths are multiples of these.)
         let (g, w) = (s.count("groups"), s.count("unet_width"));
         if let Some(bad) = [w, 2 * w, 4 * w].into_iter().find(|c| c % g != 0) {
             return no(
                 &["groups", "unet_width"],
-                format!("`groups` ({g}) must divide every U-Net width (`unet_width` {w} times 1, 2, 4); {bad} is not a multiple of it"),
+                format!(
+                    "`groups` ({g}) must divide every U-Net width (`unet_width` {w} times 1, 2, 4); {bad} is not a multiple of it"
+                ),
             );
         }
         Ok(())

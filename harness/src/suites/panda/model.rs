@@ -351,7 +351,8 @@ pub fn rerun_episode(
     let cfg = net_config(s, !cell.is_expert(), k_id);
     let net = load_checkpoint(&cfg, checkpoint, compute.plain())?;
     let t = suite::find(task).map_err(CellError::Other)?;
-    let runs = evaluate_on(&net, s, t, task_row(given, k, cell.tasks.len()), cell.job.label(), compute.plain())?;
+    let runs =
+        evaluate_on(&net, s, t, task_row(given, k, cell.tasks.len()), cell.job.label(), compute.plain())?;
     runs.into_iter()
         .find(|r| r.record.index == index)
         .ok_or_else(|| CellError::Other(format!("the cell evaluated no episode {index} of {task}")))
@@ -542,12 +543,14 @@ pub fn trace_variables(nq: usize) -> Vec<String> {
 impl Traces {
     fn add(&mut self, runs: &[suite::eval::EpisodeRun]) {
         for outcome in [true, false] {
-            let Some(r) = runs.iter().filter(|r| r.record.success == outcome).min_by_key(|r| r.record.index) else {
+            let Some(r) = runs.iter().filter(|r| r.record.success == outcome).min_by_key(|r| r.record.index)
+            else {
                 continue;
             };
             let names = trace_variables(r.states.first().map_or(0, |s| s.qpos.len()));
             for (step, st) in r.states.iter().enumerate() {
-                let values = st.tcp.iter().copied().chain([st.gripper, st.command]).chain(st.qpos.iter().copied());
+                let values =
+                    st.tcp.iter().copied().chain([st.gripper, st.command]).chain(st.qpos.iter().copied());
                 for (name, v) in names.iter().zip(values) {
                     self.task.push(Some(r.record.task.clone()));
                     self.episode.push(Some(r.record.index));
@@ -693,7 +696,13 @@ pub fn random_windows(cfg: &PfpConfig, n: usize, rng: &mut ChaCha8Rng) -> TrainS
 /// A model's optimiser: each task's expert trains `steps`, or with `epochs` > 0 that many
 /// epochs of the task's training windows (PFP's recipe); a student trains the sum over its
 /// tasks ([`Settings::optim_over`]), so by epochs it trains as many epochs of their union.
-fn optim_of(s: &Settings, method: MethodName, data: &TrainSet, k: usize, log: &mut Vec<String>) -> OptimConfig {
+fn optim_of(
+    s: &Settings,
+    method: MethodName,
+    data: &TrainSet,
+    k: usize,
+    log: &mut Vec<String>,
+) -> OptimConfig {
     let epochs = s.count("epochs");
     if epochs == 0 {
         return s.optim(method, k);

@@ -295,7 +295,8 @@ pub type Sizes = BTreeMap<ModelKey, training::Size>;
 /// A row's parameters and multiply-adds per decision: an expert row's experts are one per
 /// task (`8 x 1.41 M` parameters in all, one expert's multiply-adds per decision).
 fn size_cells(r: &Row<'_>, sizes: &Sizes) -> [String; 2] {
-    let of: Vec<Option<training::Size>> = r.per_task.iter().map(|m| m.and_then(|m| sizes.get(&m.key).copied())).collect();
+    let of: Vec<Option<training::Size>> =
+        r.per_task.iter().map(|m| m.and_then(|m| sizes.get(&m.key).copied())).collect();
     let Some(first) = of.first().copied().flatten() else { return ["–".into(), "–".into()] };
     if of.iter().any(|s| *s != Some(first)) {
         return ["–".into(), "–".into()];
@@ -605,8 +606,13 @@ pub fn budget_panels<'a>(groups: &'a [Group<'a>]) -> Vec<BudgetPanel<'a>> {
                 if !rest.is_empty() {
                     title.push_str(&format!(" ({rest})"));
                 }
-                let experts = g.rows.first().filter(|r| r.complete()).and_then(|r| average(&r.runs(&g.tasks)));
-                panels.push((g.set.clone(), rest.clone(), BudgetPanel { title, experts, methods: Vec::new() }));
+                let experts =
+                    g.rows.first().filter(|r| r.complete()).and_then(|r| average(&r.runs(&g.tasks)));
+                panels.push((
+                    g.set.clone(),
+                    rest.clone(),
+                    BudgetPanel { title, experts, methods: Vec::new() },
+                ));
                 panels.len() - 1
             }
         };
@@ -650,7 +656,9 @@ fn budget_tables(panels: &[BudgetPanel<'_>], style: Style) -> Vec<TableData> {
         for (name, _, at) in &p.methods {
             let mut r = vec![name.clone()];
             r.extend(budgets.iter().map(|b| {
-                at.iter().find(|x| x.0 == *b).map_or("–".into(), |(_, g, row)| avg(average(&row.runs(&g.tasks))))
+                at.iter()
+                    .find(|x| x.0 == *b)
+                    .map_or("–".into(), |(_, g, row)| avg(average(&row.runs(&g.tasks))))
             }));
             rows.push(r);
         }
@@ -818,7 +826,9 @@ pub fn tables(view: &ReportView<'_>, models: &[Model], trained: &[training::Trai
         groups
             .iter()
             .flat_map(|g| {
-                [Some(table1(g, &published, sizes, st)), Some(per_seed(g)), paired_table(g)].into_iter().flatten()
+                [Some(table1(g, &published, sizes, st)), Some(per_seed(g)), paired_table(g)]
+                    .into_iter()
+                    .flatten()
             })
             .collect()
     });
@@ -838,7 +848,10 @@ pub fn tables(view: &ReportView<'_>, models: &[Model], trained: &[training::Trai
     let panels = budget_panels(&groups);
     if !panels.is_empty() {
         let title = format!("{}: success by training budget", view.manifest.spec_name);
-        out.push(("budget.md".to_string(), markdown(&title, &budget_tables(&panels, Style::Markdown)).into_bytes()));
+        out.push((
+            "budget.md".to_string(),
+            markdown(&title, &budget_tables(&panels, Style::Markdown)).into_bytes(),
+        ));
         out.push(("budget.tex".to_string(), latex(&budget_tables(&panels, Style::Latex)).into_bytes()));
     }
     let mut ks: Vec<usize> = groups.iter().map(|g| g.tasks.len()).collect();
@@ -1015,13 +1028,20 @@ mod tests {
         assert_eq!(budgets, vec![vec![0.25, 0.5, 1.0]; 2], "smallest first, per method");
         let t = budget_tables(&panels, Style::Markdown);
         assert_eq!(t[0].header, ["Method", "budget 1/4", "budget 1/2", "budget 1"]);
-        assert!(t[0].rows[1][1].starts_with("10.0 [") && t[0].rows[2][1].starts_with("40.0 ["), "{:?}", t[0].rows);
+        assert!(
+            t[0].rows[1][1].starts_with("10.0 [") && t[0].rows[2][1].starts_with("40.0 ["),
+            "{:?}",
+            t[0].rows
+        );
         // Velocity against naive of the same budget: +30, +20, 0 points.
         assert_eq!(t[1].rows.len(), 1);
         let d: Vec<&str> = t[1].rows[0][1..].iter().map(|c| c.split(' ').next().unwrap()).collect();
         assert_eq!(d, ["+30.0", "+20.0", "+0.0"]);
         // No budget axis, no study.
         assert!(budget_panels(&groups(&fixture())).is_empty());
-        assert_eq!([fraction(0.125), fraction(0.5), fraction(1.0), fraction(1.5)], ["1/8", "1/2", "1", "1.5"]);
+        assert_eq!(
+            [fraction(0.125), fraction(0.5), fraction(1.0), fraction(1.5)],
+            ["1/8", "1/2", "1", "1.5"]
+        );
     }
 }

@@ -73,7 +73,8 @@ where
         )));
     }
     // The cloud's down-sampling seed: the evaluation's for that episode and step.
-    let pts = CameraRig::default().cloud(&mut ep.sim, cfg, tasks::suite::obs::cloud_seed(d.seed, step)).points;
+    let pts =
+        CameraRig::default().cloud(&mut ep.sim, cfg, tasks::suite::obs::cloud_seed(d.seed, step)).points;
     area.fill(&WHITE).map_err(e)?;
     let gripper = if st.gripper > tasks::sim::env::GRIPPER_OPEN_AMOUNT { "open" } else { "closed" };
     let caption = caption(d, step);
@@ -141,7 +142,8 @@ pub fn strip_png(
             let mut ep = Episode::reset(task, d.seed)?;
             let label = ("sans-serif", 12).into_font().color(&BLACK);
             let outcome = if d.success { "success" } else { "failure" };
-            root.draw_text(&format!("episode {}", d.index), &label, (6, y + fh as i32 / 2 - 14)).map_err(e)?;
+            root.draw_text(&format!("episode {}", d.index), &label, (6, y + fh as i32 / 2 - 14))
+                .map_err(e)?;
             root.draw_text(outcome, &label, (6, y + fh as i32 / 2 + 2)).map_err(e)?;
             for (col, step) in frame_steps(d.states.len(), n).into_iter().enumerate() {
                 let x = (label_w + fw * col as u32) as i32;
@@ -274,7 +276,10 @@ impl Picture {
             Some("png") if frames >= 1 => Ok(Picture::Strip { frames }),
             Some("gif") => Err("--every must be at least 1".into()),
             Some("png") => Err("--frames must be at least 1".into()),
-            _ => Err(format!("{}: the output must end in .gif (an animation) or .png (a strip)", path.display())),
+            _ => Err(format!(
+                "{}: the output must end in .gif (an animation) or .png (a strip)",
+                path.display()
+            )),
         }
     }
 }
@@ -303,7 +308,9 @@ pub fn draw(
     }
     let bytes = match (picture, camera.as_mut()) {
         (Picture::Animation { every }, c) => animation_gif(task, d, every, cfg, size, 15, c)?,
-        (Picture::Strip { frames }, None) => strip_png(task, title, std::slice::from_ref(d), frames, cfg, size)?,
+        (Picture::Strip { frames }, None) => {
+            strip_png(task, title, std::slice::from_ref(d), frames, cfg, size)?
+        }
         (Picture::Strip { frames }, Some(c)) => rendered_strip(task, title, d, frames, c, size)?,
     };
     Ok((bytes, fallback))
@@ -335,14 +342,18 @@ fn rendered_strip(
         caption_over(&mut rgb, frame, &caption(d, step))?;
         for y in 0..fh as usize {
             let dst = (((title_h as usize + y) * w as usize) + col * fw as usize) * 3;
-            raw[dst..dst + fw as usize * 3].copy_from_slice(&rgb[y * fw as usize * 3..(y + 1) * fw as usize * 3]);
+            raw[dst..dst + fw as usize * 3]
+                .copy_from_slice(&rgb[y * fw as usize * 3..(y + 1) * fw as usize * 3]);
         }
     }
     crate::core::report::png_bytes(&raw, w, h).map_err(FilesError::Draw)
 }
 
 /// The scripted expert's episode of `task` from `seed`, simulated with its states kept.
-pub fn scripted_episode(task: &'static dyn Task, seed: u64) -> Result<tasks::suite::eval::EpisodeRun, FilesError> {
+pub fn scripted_episode(
+    task: &'static dyn Task,
+    seed: u64,
+) -> Result<tasks::suite::eval::EpisodeRun, FilesError> {
     let mut policy = tasks::suite::policy::Expert::default();
     let cfg = tasks::suite::eval::EvalConfig { states: true, ..Default::default() };
     Ok(tasks::suite::eval::evaluate(task, &[(0, seed)], &mut policy, &cfg)?.remove(0))
@@ -404,9 +415,10 @@ pub fn strips(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
             order.push(key);
             (t.model[i].clone(), t.seed[i], BTreeMap::new())
         });
-        let ep = entry.2.entry(episode[i].unwrap_or_default()).or_insert_with(|| {
-            (seed[i].unwrap_or_default(), success[i] == Some(true), BTreeMap::new())
-        });
+        let ep = entry
+            .2
+            .entry(episode[i].unwrap_or_default())
+            .or_insert_with(|| (seed[i].unwrap_or_default(), success[i] == Some(true), BTreeMap::new()));
         ep.2.entry(step[i].unwrap_or_default())
             .or_default()
             .push((variable[i].clone().unwrap_or_default(), value[i].unwrap_or(f64::NAN)));
@@ -429,18 +441,27 @@ pub fn strips(view: &ReportView<'_>) -> Result<Vec<ReportFile>, ArchiveError> {
         let cfg = super::cloud_config(&settings);
         let states: Vec<(u64, u64, bool, Vec<StepState>)> = eps
             .iter()
-            .map(|(&index, (seed, ok, steps))| Ok((index, *seed, *ok, to_states(steps).map_err(|m| invalid(view, m))?)))
+            .map(|(&index, (seed, ok, steps))| {
+                Ok((index, *seed, *ok, to_states(steps).map_err(|m| invalid(view, m))?))
+            })
             .collect::<Result<_, ArchiveError>>()?;
         let drawn: Vec<Drawn<'_>> = states
             .iter()
-            .map(|(index, seed, success, st)| Drawn { seed: *seed, index: *index, success: *success, states: st })
+            .map(|(index, seed, success, st)| Drawn {
+                seed: *seed,
+                index: *index,
+                success: *success,
+                states: st,
+            })
             .collect();
         let name = display_name(model);
         let title = format!("{name}, seed {train_seed}: {task_name}");
         let png = strip_png(task, &title, &drawn, STRIP_FRAMES, &cfg, STRIP_FRAME)
             .map_err(|err| invalid(view, format!("{cell} {task_name}: {err}")))?;
         let file = format!("strips/{cell}-{task_name}.png");
-        md.push_str(&format!("## {name}, seed {train_seed}: {task_name}\n\n![{name} on {task_name}]({file})\n\n"));
+        md.push_str(&format!(
+            "## {name}, seed {train_seed}: {task_name}\n\n![{name} on {task_name}]({file})\n\n"
+        ));
         files.push((file, png));
     }
     files.push(("strips.md".to_string(), md.into_bytes()));

@@ -158,7 +158,8 @@ pub fn trained(view: &ReportView<'_>, models: &[super::report::Model]) -> Result
     let mut by_cell: BTreeMap<&str, (usize, Curves)> = BTreeMap::new();
     for i in 0..t.cell.len() {
         let (_, c) = by_cell.entry(t.cell[i].as_str()).or_insert((i, Curves::default()));
-        let side = if split[i].as_deref() == Some("validation") { &mut c.validation } else { &mut c.training };
+        let side =
+            if split[i].as_deref() == Some("validation") { &mut c.validation } else { &mut c.training };
         side.push((step[i], loss[i]));
     }
     let mut cache = BTreeMap::new();
@@ -230,7 +231,8 @@ pub fn files(view: &ReportView<'_>, trained: &[Trained]) -> Vec<ReportFile> {
     );
     for t in trained {
         let c = t.curves.convergence();
-        let (params, macs) = t.size.map_or(("–".into(), "–".into()), |s| (millions(s.parameters), millions(s.macs)));
+        let (params, macs) =
+            t.size.map_or(("–".into(), "–".into()), |s| (millions(s.parameters), millions(s.macs)));
         md.push_str(&format!(
             "| {} | {} | {} | {} | {params} | {macs} | {} | {} | {} | {} |\n",
             name(t),
@@ -293,15 +295,18 @@ pub fn improving_note(trained: &[Trained]) -> Option<String> {
     if marked.is_empty() {
         return None;
     }
-    let list: Vec<String> =
-        marked.iter().map(|(t, c)| format!("{} (seed {}, {} loss {} lower)", name(t), t.seed, c.split, pct_drop(c))).collect();
+    let list: Vec<String> = marked
+        .iter()
+        .map(|(t, c)| format!("{} (seed {}, {} loss {} lower)", name(t), t.seed, c.split, pct_drop(c)))
+        .collect();
     let mut note = format!(
         "Still improving when training stopped (loss down by more than {:.0}% over the last fifth \
          of training; training.md): {}. Their rates are those of models not yet converged.",
         100.0 * STILL_IMPROVING,
         list.join("; ")
     );
-    let experts: Vec<&(&Trained, Convergence)> = marked.iter().filter(|(t, _)| t.key.is(MethodName::Expert)).collect();
+    let experts: Vec<&(&Trained, Convergence)> =
+        marked.iter().filter(|(t, _)| t.key.is(MethodName::Expert)).collect();
     if !experts.is_empty() {
         let steps: u64 = experts.iter().map(|(_, c)| c.steps).sum();
         let who = match experts.len() {
@@ -333,8 +338,21 @@ mod tests {
         let falling = Curves { training: curve(0.1, 1.0, 5000.0), validation: curve(0.2, 1.0, 5000.0) };
         let c = falling.convergence().unwrap();
         assert_eq!((c.steps, c.split), (5000, "validation"));
-        let want = 1.0 - (0.2 + (-4900.0f64 / 5000.0).exp() + 0.2 + (-4800.0f64 / 5000.0).exp() + 0.2 + (-4999.0f64 / 5000.0).exp()) / 3.0
-            / ((0.2 + (-3900.0f64 / 5000.0).exp() + 0.2 + (-4000.0f64 / 5000.0).exp() + 0.2 + (-4100.0f64 / 5000.0).exp()) / 3.0);
+        let want = 1.0
+            - (0.2
+                + (-4900.0f64 / 5000.0).exp()
+                + 0.2
+                + (-4800.0f64 / 5000.0).exp()
+                + 0.2
+                + (-4999.0f64 / 5000.0).exp())
+                / 3.0
+                / ((0.2
+                    + (-3900.0f64 / 5000.0).exp()
+                    + 0.2
+                    + (-4000.0f64 / 5000.0).exp()
+                    + 0.2
+                    + (-4100.0f64 / 5000.0).exp())
+                    / 3.0);
         assert!((c.drop.unwrap() - want).abs() < 1e-12, "{:?} vs {want}", c.drop);
         assert!(c.improving(), "an 11% drop: {:?}", c.drop);
         // Converged: tau a tenth of the training, the last fifth flat to well under 5%.
@@ -342,7 +360,8 @@ mod tests {
         let c = flat.convergence().unwrap();
         assert!(c.drop.unwrap() < 0.005 && !c.improving(), "{:?}", c.drop);
         // Rising (over-fitting) is a negative drop, not improving.
-        let rising: Vec<(f64, f64)> = curve(0.2, 1.0, 500.0).into_iter().map(|(s, l)| (s, l + s / 1e4)).collect();
+        let rising: Vec<(f64, f64)> =
+            curve(0.2, 1.0, 500.0).into_iter().map(|(s, l)| (s, l + s / 1e4)).collect();
         let c = Curves { training: rising.clone(), validation: rising }.convergence().unwrap();
         assert!(c.drop.unwrap() < 0.0 && !c.improving());
         // Without validation the training loss is judged; too few logs judge nothing.
@@ -371,11 +390,15 @@ mod tests {
             curves: Curves { training: curve(0.1, 1.0, tau), validation: curve(0.2, 1.0, tau) },
         };
         assert_eq!(improving_note(&[t("expert", "a", 500.0), t("naive", "a,b", 500.0)]), None);
-        let note = improving_note(&[t("expert", "a", 5000.0), t("naive", "a,b", 5000.0), t("expert", "b", 500.0)])
-            .unwrap();
+        let note =
+            improving_note(&[t("expert", "a", 5000.0), t("naive", "a,b", 5000.0), t("expert", "b", 500.0)])
+                .unwrap();
         assert!(note.contains("Naive multi-task (seed 0, validation loss 11.4% lower)"), "{note}");
         assert!(note.contains("Expert (a) (seed 0") && !note.contains("Expert (b)"), "{note}");
-        assert!(note.contains("One of them is an expert: twice their budget costs 5000 more expert steps"), "{note}");
+        assert!(
+            note.contains("One of them is an expert: twice their budget costs 5000 more expert steps"),
+            "{note}"
+        );
     }
 
     #[test]
