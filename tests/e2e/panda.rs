@@ -622,3 +622,31 @@ fn paper_profile_reduced_run_goes_end_to_end() {
     methods.sort();
     assert_eq!(methods, ["demos", "demos", "expert", "expert", "velocity"]);
 }
+
+/// A batch no machine can hold fails its cell before it trains, with the estimate and the
+/// memory it was held to in `failed.json`, instead of aborting the process (exit 134) with
+/// a lock and a half-written cell: in both suites, and the run goes on to its end.
+#[test]
+fn an_unfittable_batch_fails_its_cell_cleanly() {
+    let sb = Sandbox::new();
+    let panda = "{name: m, suite: panda, profile: smoke, task_sets: [[close_door]], methods: [expert], seeds: [0], settings: {batch_size: 1000000000}}\n";
+    let toy =
+        tiny_spec("t", "methods: [naive]\nseeds: [0]\n").replace("batch_size: 64", "batch_size: 1000000000");
+    for (name, text) in [("panda", panda.to_string()), ("toy", toy)] {
+        sb.write(&format!("{name}.yaml"), &text);
+        let o = sb.run(&["run", &format!("{name}.yaml"), "--out", name, "--no-report"]);
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(1), "{name}: a failed cell, not an abort: {err}");
+        assert!(!err.contains("panicked") && !err.contains("backtrace"), "{name}: {err}");
+        let failed: Vec<_> =
+            files_under(&sb.path(name)).into_iter().filter(|p| p.ends_with("failed.json")).collect();
+        assert_eq!(failed.len(), 1, "{name}: {failed:?}");
+        let why = std::fs::read_to_string(&failed[0]).unwrap();
+        assert!(
+            why.contains("training at batch 1000000000 is estimated to need") && why.contains("GiB"),
+            "{name}: {why}"
+        );
+        assert!(!files_under(&sb.path(name)).iter().any(|p| p.ends_with(".lock")), "{name}: a lock is left");
+        assert!(sb.run(&["verify", name]).status.code() != Some(2), "{name}: the archive reads back");
+    }
+}

@@ -7,6 +7,7 @@
 pub mod archive;
 pub mod compare;
 pub mod engine;
+pub mod memory;
 pub mod plan;
 pub mod provenance;
 pub mod report;

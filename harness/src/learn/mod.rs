@@ -184,6 +184,10 @@ impl Compute {
     pub fn autodiff(&self) -> Device {
         self.device.clone().autodiff()
     }
+    /// Whether the network runs on a GPU (its memory is the device's, not the machine's).
+    pub fn on_gpu(&self) -> bool {
+        self.backend == Backend::LibtorchCuda
+    }
     /// The threads one cell's network may use (libtorch's intra-op pool).
     pub fn threads(&self) -> usize {
         self.threads

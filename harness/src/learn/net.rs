@@ -115,6 +115,16 @@ impl ToyMlpConfig {
         let out = seeded_linear(rng, self.hidden, self.d_action, device);
         ToyMlp { hidden, out, time_dim: self.time_dim, time_scale: self.time_scale, width: self.hidden }
     }
+
+    /// Bytes a training step of a net of `params` parameters at `batch` may hold at its
+    /// peak, with `frozen` parameters of teachers beside it: five copies of the weights
+    /// (gradients, AdamW's moments, the EMA) and the teachers', and per example twice its
+    /// input and every hidden layer's output before and after SiLU.
+    pub fn training_peak_bytes(&self, params: usize, frozen: usize, batch: usize) -> u64 {
+        let per_example =
+            2 * (self.d_action + self.time_dim + self.d_cond + 2 * self.hidden * self.layers) + 8;
+        4 * (5 * params as u64 + frozen as u64 + (batch as u64).saturating_mul(per_example as u64))
+    }
 }
 
 /// The toy's velocity net: an MLP on `(z, sinusoidal(t)[, cond])` with SiLU activations.

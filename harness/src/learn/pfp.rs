@@ -139,6 +139,48 @@ impl PfpConfig {
         (encoder, unet)
     }
 
+    /// Floats one example's forward pass leaves behind for its backward (each layer's
+    /// output, as autodiff keeps them): the encoder's two per point and channel of each
+    /// shared layer (linear, then BatchNorm-ReLU), for every observation step, and about
+    /// nine per channel and position of each U-Net residual block (two conv, norm and Mish
+    /// triples, the FiLM, the residual and the sum).
+    pub fn activations_per_example(&self) -> u64 {
+        let [c1, c2, c3] = self.pointnet.map(|c| c as u64);
+        let [h0, h1] = self.head.map(|c| c as u64);
+        let s = self.obs_steps as u64;
+        let encoder = s * (2 * self.points as u64 * (c1 + c2 + c3) + 2 * (h0 + h1));
+        let mut dims = vec![self.action_dim as u64];
+        dims.extend(self.down_dims.iter().map(|&d| d as u64));
+        let (mut unet, mut l) = (0u64, self.horizon as u64);
+        for w in dims.windows(2) {
+            // Two blocks on the way down and two on the way up (at twice the width in).
+            unet += 9 * 4 * w[1] * l + 2 * w[1] * l;
+            l = (l / 2).max(1);
+        }
+        let mid = *dims.last().expect("down dims");
+        unet += 9 * 2 * mid * l;
+        encoder + unet + (self.flow_width() * 4) as u64
+    }
+
+    /// Bytes a training step of a net of `params` parameters at `batch` may hold at its
+    /// peak beyond its data, with `frozen` parameters of teachers beside it: the weights,
+    /// their gradients, AdamW's two moments and the EMA copy (five of each), the teachers',
+    /// and 1.25 times [`Self::activations_per_example`] per example, the teachers' forward
+    /// included. Calibrated on `step-cost` (docs/backends.md, "Memory"): above the measured
+    /// peak by 17% at the paper's size and 47% at the cpu profile's.
+    pub fn training_peak_bytes(&self, params: usize, frozen: usize, batch: usize) -> u64 {
+        let per_example = self.activations_per_example() * 5 / 4
+            + if frozen > 0 { self.activations_per_example() / 2 } else { 0 };
+        4 * (5 * params as u64 + frozen as u64 + (batch as u64).saturating_mul(per_example))
+    }
+
+    /// Bytes an evaluation batch of `episodes` (one query each, no autodiff) may hold at its
+    /// peak beyond its data: the weights and half the activations per episode (a forward
+    /// keeps about two layers' outputs at once). Not calibrated separately.
+    pub fn inference_peak_bytes(&self, params: usize, episodes: usize) -> u64 {
+        4 * (params as u64 + (episodes as u64).saturating_mul(self.activations_per_example() / 2))
+    }
+
     /// A net with PyTorch's default initialisation (uniform in `+-1/sqrt(fan_in)` for conv
     /// and linear weights and biases; norms at 1 and 0), drawn from `rng`.
     pub fn init<R: Rng + ?Sized>(&self, rng: &mut R, device: &Device) -> PfpNet {

@@ -13,6 +13,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -429,7 +430,12 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
                 "weights reused from training {} (trained in {:.1} s)",
                 cell.train_id, m.train_seconds
             ));
-            (load_checkpoint(&cfg, &m.checkpoint, plain)?, m.clone())
+            let net = load_checkpoint(&cfg, &m.checkpoint, plain)?;
+            let episodes = s.count("eval_episodes");
+            let need = cfg.inference_peak_bytes(net.num_params(), episodes);
+            let what = format!("evaluation of {episodes} episodes at once");
+            crate::core::memory::check_cell(cx.compute.on_gpu(), &what, need).map_err(CellError::Other)?;
+            (net, m.clone())
         }
         None => {
             let started = Instant::now();
@@ -620,6 +626,13 @@ fn train_model(
     let mut init = seeded(seed, &format!("init/{label}"));
     let mut train = seeded(seed, &format!("train/{label}"));
     let mut generate = seeded(seed, "target/noise");
+    let net = cfg.init(&mut init, &ad);
+    let frozen: usize = teachers.iter().map(|t| t.num_params()).sum();
+    let need = cfg
+        .training_peak_bytes(net.num_params(), frozen, optim.batch_size)
+        .max(cfg.inference_peak_bytes(net.num_params(), s.count("eval_episodes")));
+    let what = format!("training at batch {}", optim.batch_size);
+    crate::core::memory::check_cell(cx.compute.on_gpu(), &what, need).map_err(CellError::Other)?;
     let validation = validation_batches(
         &val,
         VALIDATION_BATCHES,
@@ -641,7 +654,6 @@ fn train_model(
         validation: &validation,
         checkpoints: None,
     };
-    let net = cfg.init(&mut init, &ad);
     let trained = cx.checkpoints.with(|checkpoints| {
         let run = Run { checkpoints, ..run };
         train_method(&method, net, data, &run, &mut init, &mut train, &mut generate, log)
@@ -668,6 +680,9 @@ pub struct StepCost {
     pub seconds_per_step: f64,
     /// The process's peak resident memory (Linux `VmHWM`), GiB; none elsewhere.
     pub peak_rss_gib: Option<f64>,
+    /// What a cell checks before it trains at this batch ([`PfpConfig::training_peak_bytes`],
+    /// beyond the data), GiB: an upper bound of `peak_rss_gib` less the process's own.
+    pub estimated_peak_gib: f64,
 }
 
 /// A Panda profile's settings, by name (the error lists the names).
@@ -758,7 +773,6 @@ pub fn step_cost(
     steps: usize,
     compute: &crate::learn::Compute,
 ) -> Result<StepCost, String> {
-    use burn::module::Module;
     let s = profile_settings(profile)?;
     let cfg = net_config(&s, false, 0);
     let batch = batch.unwrap_or(s.count("batch_size")).max(1);
@@ -791,6 +805,7 @@ pub fn step_cost(
         steps_timed: steps,
         seconds_per_step,
         peak_rss_gib,
+        estimated_peak_gib: crate::core::memory::gib(cfg.training_peak_bytes(parameters, 0, batch)),
     })
 }
 

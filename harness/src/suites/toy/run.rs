@@ -327,7 +327,12 @@ fn train_cell(
     let mut init_rng = rng(seed, &format!("init/{}", cell.job.label()));
     let mut train_rng = rng(seed, &format!("train/{}", cell.job.label()));
     let mut gen_rng = rng(seed, "target/noise");
-    let net = net_config(s, d_cond).init(&mut init_rng, &ad);
+    let cfg = net_config(s, d_cond);
+    let net = cfg.init(&mut init_rng, &ad);
+    let frozen: usize = teachers.iter().map(|t| t.num_params()).sum();
+    let need = cfg.training_peak_bytes(net.num_params(), frozen, optim.batch_size);
+    let what = format!("training at batch {}", optim.batch_size);
+    crate::core::memory::check_cell(compute.on_gpu(), &what, need).map_err(CellError::Other)?;
     let method = s
         .method(&cell.job, FeatureSite::Hidden)
         .ok_or_else(|| CellError::Other("the toy has no data cells".into()))?;
