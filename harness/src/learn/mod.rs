@@ -401,7 +401,7 @@ mod backend_tests {
             task_steps: Vec::new(),
         };
         let sampler = SamplerConfig { solver: Solver::Euler, grid: TimeGrid::Exp, steps: 4 };
-        let weights = crate::suites::panda::model::pfp_weights(cfg.horizon);
+        let weights = crate::learn::pfp::pfp_weights(cfg.horizon);
         let run = Run {
             teachers: &teachers,
             optim: &optim,

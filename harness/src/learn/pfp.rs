@@ -568,6 +568,17 @@ fn keep_for_torch(path: &str, _container: &str) -> bool {
     !path.ends_with(".training")
 }
 
+/// PFP's loss weights (`xyz` 10, `rot6d` 10, `grip` 1 on the means of their dimensions),
+/// as weights of the mean over the flattened pose sequence: each xyz dimension weighs
+/// 10 x 10 / 3, each rot6d one 10 x 10 / 6, the gripper 10 x 1, so the mean over 10
+/// dimensions equals PFP's `10 mse_xyz + 10 mse_rot6d + mse_grip`.
+pub fn pfp_weights(horizon: usize) -> crate::learn::loss::DimWeights {
+    let mut per = vec![100.0 / 3.0; 3];
+    per.extend([100.0 / 6.0; 6]);
+    per.push(10.0);
+    crate::learn::loss::DimWeights::PerDim((0..horizon).flat_map(|_| per.iter().copied()).collect())
+}
+
 /// A PFP net's weights as safetensors under PFP's PyTorch names and layouts.
 pub fn checkpoint_bytes(net: &PfpNet) -> Result<Vec<u8>, NetError> {
     let mut store = checkpoint_store().with_predicate(keep_for_torch).with_to_adapter(BurnToPyTorchAdapter);

@@ -30,10 +30,9 @@ use crate::core::plan::{Cell, Job, MethodName};
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
 use crate::learn::amalgam::FeatureSite;
-use crate::learn::loss::DimWeights;
 use crate::learn::methods::{Run, train_method, validation_batches};
 use crate::learn::net::NetError;
-use crate::learn::pfp::{PfpConfig, PfpNet, checkpoint_bytes, load_checkpoint};
+use crate::learn::pfp::{PfpConfig, PfpNet, checkpoint_bytes, load_checkpoint, pfp_weights};
 use crate::learn::sampler::SamplerConfig;
 use crate::learn::train::{OptimConfig, TrainSet, Trained};
 use crate::learn::{sample_flow, seeded};
@@ -47,17 +46,6 @@ pub const VALIDATION_BATCHES: usize = 4;
 
 /// A Panda action has PFP's 10 dimensions.
 const A: usize = 10;
-
-/// PFP's loss weights (`xyz` 10, `rot6d` 10, `grip` 1 on the means of their dimensions),
-/// as weights of the mean over the flattened pose sequence: each xyz dimension weighs
-/// 10 x 10 / 3, each rot6d one 10 x 10 / 6, the gripper 10 x 1, so the mean over 10
-/// dimensions equals PFP's `10 mse_xyz + 10 mse_rot6d + mse_grip`.
-pub fn pfp_weights(horizon: usize) -> DimWeights {
-    let mut per = vec![100.0 / 3.0; 3];
-    per.extend([100.0 / 6.0; 6]);
-    per.push(10.0);
-    DimWeights::PerDim((0..horizon).flat_map(|_| per.iter().copied()).collect())
-}
 
 /// The network of a model cell: the profile's widths (a student's U-Net `student_scale`
 /// times wider), the demo clouds' points, and `extra_cond` (a student's task id).
