@@ -91,6 +91,17 @@ pub enum SlurmError {
     Input(String),
 }
 
+impl super::suite::CommandFailure {
+    /// A Slurm error: its archive error as [`Self::archive`], bad input, or Slurm failing.
+    pub fn slurm(e: SlurmError) -> Self {
+        match e {
+            SlurmError::Archive(e) => Self::archive(e),
+            SlurmError::Input(m) => Self::input(m),
+            SlurmError::Slurm(m) => Self::failed(m),
+        }
+    }
+}
+
 fn dir(archive: &Archive) -> PathBuf {
     archive.root.join("slurm")
 }

@@ -264,3 +264,29 @@ impl Registry {
         &self.suites
     }
 }
+
+/// A command's failure for the user, with the exit code it maps to (2: bad input, 1: it
+/// failed): what the command line's commands return, a suite's own commands included.
+#[derive(Debug)]
+pub struct CommandFailure {
+    pub code: u8,
+    pub message: String,
+}
+
+impl CommandFailure {
+    /// Bad input (exit 2): a flag, a name, a path that is not what it should be.
+    pub fn input(message: impl fmt::Display) -> Self {
+        Self { code: 2, message: message.to_string() }
+    }
+    /// The command failed (exit 1): a simulation, a disk, a damaged file.
+    pub fn failed(message: impl fmt::Display) -> Self {
+        Self { code: 1, message: message.to_string() }
+    }
+    /// An archive error: bad input when the path is not an archive or the write was
+    /// refused, else a failure (a damaged archive, a full disk, a permission).
+    pub fn archive(e: ArchiveError) -> Self {
+        let code =
+            if matches!(e, ArchiveError::NotAnArchive { .. } | ArchiveError::Refused { .. }) { 2 } else { 1 };
+        Self { code, message: e.to_string() }
+    }
+}

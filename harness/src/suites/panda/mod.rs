@@ -10,6 +10,7 @@
 //! failed episode per task, which the report's strips are drawn from), and a
 //! `success_rate` metric per task.
 
+pub mod cli;
 pub mod figure;
 pub mod files;
 pub mod model;
