@@ -855,8 +855,8 @@ fn train_checkpoints<'a>(
     inputs: &BTreeMap<String, String>,
     compute: &Compute,
 ) -> Result<TrainCheckpoints<'a>, ArchiveError> {
-    let every = match cell.full_settings.values().get("checkpoint_every") {
-        Some(super::settings::Value::Int(n)) if !cell.is_data() => *n as usize,
+    let every = match cell.full_settings.lookup(super::settings::key::CHECKPOINT_EVERY) {
+        Some(n) if !cell.is_data() => n,
         _ => 0,
     };
     let mut tag = blake3::Hasher::new();

@@ -115,6 +115,111 @@ const SAMPLER: Scope = Eval { trains: &[Target] };
 const ALL_STUDENTS: Scope = Methods(&[Naive, Amalgamation, Target, Velocity]);
 use Value::{Bool as B, Float as F, Int as I, Str as S};
 
+/// A setting as code names it: its row's name and the type its kind reads as
+/// ([`Settings::get`]). Code reads settings only through keys, declared once beside their
+/// table ([`key`] for [`LEARNING`], each suite's `key` module for its rows), so a misspelt
+/// name does not compile; `suites/tests/settings.rs` checks every declared key against its
+/// row (the name is one, the type fits the kind).
+pub struct Key<T> {
+    pub name: &'static str,
+    kind: std::marker::PhantomData<fn() -> T>,
+}
+
+impl<T> Key<T> {
+    pub const fn new(name: &'static str) -> Self {
+        Key { name, kind: std::marker::PhantomData }
+    }
+}
+
+impl<T> Clone for Key<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Key<T> {}
+
+/// A type a setting's value reads as: `usize` (counts), `f64` (numbers, counts too),
+/// `bool` (flags), `&'static str` (choices).
+pub trait Read: Sized {
+    /// Which kinds read as this type.
+    fn fits(kind: Kind) -> bool;
+    fn read(v: Value) -> Option<Self>;
+}
+
+impl Read for usize {
+    fn fits(kind: Kind) -> bool {
+        matches!(kind, Kind::Count { .. } | Kind::CountIn { .. })
+    }
+    fn read(v: Value) -> Option<Self> {
+        match v {
+            Value::Int(i) => usize::try_from(i).ok(),
+            _ => None,
+        }
+    }
+}
+impl Read for f64 {
+    fn fits(kind: Kind) -> bool {
+        matches!(kind, Kind::Number { .. } | Kind::Count { .. } | Kind::CountIn { .. })
+    }
+    fn read(v: Value) -> Option<Self> {
+        match v {
+            Value::Float(x) => Some(x),
+            Value::Int(i) => Some(i as f64),
+            _ => None,
+        }
+    }
+}
+impl Read for bool {
+    fn fits(kind: Kind) -> bool {
+        matches!(kind, Kind::Flag)
+    }
+    fn read(v: Value) -> Option<Self> {
+        match v {
+            Value::Bool(b) => Some(b),
+            _ => None,
+        }
+    }
+}
+impl Read for &'static str {
+    fn fits(kind: Kind) -> bool {
+        matches!(kind, Kind::Choice(_))
+    }
+    fn read(v: Value) -> Option<Self> {
+        match v {
+            Value::Str(s) => Some(s),
+            _ => None,
+        }
+    }
+}
+
+/// The keys of the [`LEARNING`] rows.
+pub mod key {
+    use super::Key;
+    pub const STEPS: Key<usize> = Key::new("steps");
+    pub const STUDENT_STEPS: Key<usize> = Key::new("student_steps");
+    pub const BUDGET: Key<f64> = Key::new("budget");
+    pub const BATCH_SIZE: Key<usize> = Key::new("batch_size");
+    pub const LR: Key<f64> = Key::new("lr");
+    pub const WEIGHT_DECAY: Key<f64> = Key::new("weight_decay");
+    pub const BETA1: Key<f64> = Key::new("beta1");
+    pub const BETA2: Key<f64> = Key::new("beta2");
+    pub const EPS: Key<f64> = Key::new("eps");
+    pub const WARMUP_STEPS: Key<usize> = Key::new("warmup_steps");
+    pub const COSINE: Key<bool> = Key::new("cosine");
+    pub const EMA_DECAY: Key<f64> = Key::new("ema_decay");
+    pub const EMA_POWER: Key<f64> = Key::new("ema_power");
+    pub const TIME_SCALE: Key<f64> = Key::new("time_scale");
+    pub const SOLVER: Key<&'static str> = Key::new("solver");
+    pub const TIME_GRID: Key<&'static str> = Key::new("time_grid");
+    pub const SAMPLE_STEPS: Key<usize> = Key::new("sample_steps");
+    pub const DIVERGENCE_THRESHOLD: Key<f64> = Key::new("divergence_threshold");
+    pub const CONDITION: Key<&'static str> = Key::new("condition");
+    pub const TARGET_SAMPLES_PER_STATE: Key<usize> = Key::new("target_samples_per_state");
+    pub const KA_WEIGHT: Key<f64> = Key::new("ka_weight");
+    pub const KA_HIDDEN: Key<usize> = Key::new("ka_hidden");
+    pub const CHECKPOINT_EVERY: Key<usize> = Key::new("checkpoint_every");
+}
+
 /// The settings of training and sampling that every suite with methods shares (a spec may
 /// name them under `settings:`, `grid:` or `zip:`).
 #[rustfmt::skip] // a table: one setting a line
@@ -203,7 +308,7 @@ pub fn reference(registry: &super::suite::Registry) -> String {
             "---|".repeat(profiles.len())
         ));
         for d in rows {
-            let vals: Vec<String> = settings.iter().map(|s| value(&s.get(d.name))).collect();
+            let vals: Vec<String> = settings.iter().map(|s| value(&s.values[d.name])).collect();
             out.push_str(&format!(
                 "| `{}` | {} | {} | {} | {} |\n",
                 d.name,
@@ -408,39 +513,24 @@ impl Settings {
         self.table.rows().filter(|d| keep(d.scope)).map(|d| (d.name, self.values[d.name])).collect()
     }
 
-    fn get(&self, name: &str) -> Value {
-        *self.values.get(name).unwrap_or_else(|| panic!("setting {name} is a row of this spec's table"))
+    /// The value of `key`'s setting. Every key names a row of its table and reads as its
+    /// kind (checked by a test over every declared key), and a cell's settings hold every
+    /// row of its table, so this does not fail on a cell's settings.
+    pub fn get<T: Read>(&self, key: Key<T>) -> T {
+        self.lookup(key).unwrap_or_else(|| {
+            panic!("setting {} is a row of this table, of the kind its key reads", key.name)
+        })
     }
-    pub fn count(&self, name: &str) -> usize {
-        match self.get(name) {
-            Value::Int(i) => i as usize,
-            v => panic!("setting {name} is a count, found {v:?}"),
-        }
-    }
-    pub fn number(&self, name: &str) -> f64 {
-        match self.get(name) {
-            Value::Float(x) => x,
-            Value::Int(i) => i as f64,
-            v => panic!("setting {name} is a number, found {v:?}"),
-        }
-    }
-    pub fn flag(&self, name: &str) -> bool {
-        match self.get(name) {
-            Value::Bool(b) => b,
-            v => panic!("setting {name} is a flag, found {v:?}"),
-        }
-    }
-    pub fn choice(&self, name: &str) -> &'static str {
-        match self.get(name) {
-            Value::Str(s) => s,
-            v => panic!("setting {name} is a choice, found {v:?}"),
-        }
+    /// The value of `key`'s setting when these settings' table has its row (a data cell's
+    /// settings lack the models' rows).
+    pub fn lookup<T: Read>(&self, key: Key<T>) -> Option<T> {
+        self.values.get(key.name).copied().and_then(T::read)
     }
 
     /// The optimiser of a model of `method` on `tasks` tasks, each with the budget `steps`
     /// ([`Settings::optim_over`]).
     pub fn optim(&self, method: MethodName, tasks: usize) -> OptimConfig {
-        self.optim_over(method, &vec![self.count("steps"); tasks.max(1)])
+        self.optim_over(method, &vec![self.get(key::STEPS); tasks.max(1)])
     }
 
     /// The optimiser of a model of `method` whose tasks' experts train `per_task` steps each
@@ -451,15 +541,15 @@ impl Settings {
     /// proportion to that task's budget (`task_steps`), so that it sees each task's examples
     /// as often as the task's expert does.
     pub fn optim_over(&self, method: MethodName, per_task: &[usize]) -> OptimConfig {
-        let warmup = self.count("warmup_steps");
+        let warmup = self.get(key::WARMUP_STEPS);
         let (steps, warmup_steps, task_steps) = if method == MethodName::Expert {
             let steps = per_task.first().copied().unwrap_or(1).max(1);
             (steps, warmup.min(steps), Vec::new())
         } else {
             let matched: usize = per_task.iter().sum::<usize>().max(1);
-            let fixed = self.count("student_steps");
+            let fixed = self.get(key::STUDENT_STEPS);
             let base = if fixed > 0 { fixed } else { matched };
-            let steps = ((base as f64 * self.number("budget")).round() as usize).max(1);
+            let steps = ((base as f64 * self.get(key::BUDGET)).round() as usize).max(1);
             // One expert's budget is matched / K: the warm-up keeps its fraction of it.
             let stretch = steps as f64 * per_task.len() as f64 / matched as f64;
             let warmup_steps = ((warmup as f64 * stretch).round() as usize).min(steps);
@@ -467,17 +557,17 @@ impl Settings {
         };
         OptimConfig {
             steps,
-            batch_size: self.count("batch_size"),
-            lr: self.number("lr"),
-            weight_decay: self.number("weight_decay"),
-            beta1: self.number("beta1"),
-            beta2: self.number("beta2"),
-            eps: self.number("eps"),
+            batch_size: self.get(key::BATCH_SIZE),
+            lr: self.get(key::LR),
+            weight_decay: self.get(key::WEIGHT_DECAY),
+            beta1: self.get(key::BETA1),
+            beta2: self.get(key::BETA2),
+            eps: self.get(key::EPS),
             warmup_steps,
-            cosine: self.flag("cosine"),
-            ema_decay: self.number("ema_decay"),
-            ema_power: self.number("ema_power"),
-            divergence_threshold: self.number("divergence_threshold"),
+            cosine: self.get(key::COSINE),
+            ema_decay: self.get(key::EMA_DECAY),
+            ema_power: self.get(key::EMA_POWER),
+            divergence_threshold: self.get(key::DIVERGENCE_THRESHOLD),
             task_steps,
         }
     }
@@ -492,10 +582,10 @@ impl Settings {
             Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
             // Eq. 7: per training example of task k, `target_samples_per_state` expert
             // samples from fresh noise, added to task k's data.
-            Job::Target => Method::Target { per_state: self.count("target_samples_per_state") },
+            Job::Target => Method::Target { per_state: self.get(key::TARGET_SAMPLES_PER_STATE) },
             Job::Amalgamation => Method::Amalgamation {
-                weight: self.number("ka_weight"),
-                hidden: self.count("ka_hidden"),
+                weight: self.get(key::KA_WEIGHT),
+                hidden: self.get(key::KA_HIDDEN),
                 site,
             },
         })
@@ -503,16 +593,19 @@ impl Settings {
 
     pub fn sampler(&self) -> SamplerConfig {
         SamplerConfig {
-            solver: match self.choice("solver") {
+            // The rows' choices: a spec with any other is refused where it is read.
+            solver: match self.get(key::SOLVER) {
                 "euler" => Solver::Euler,
                 "midpoint" => Solver::Midpoint,
-                _ => Solver::Rk4,
+                "rk4" => Solver::Rk4,
+                other => unreachable!("solver {other:?} is not one of the row's choices"),
             },
-            grid: match self.choice("time_grid") {
+            grid: match self.get(key::TIME_GRID) {
                 "uniform" => TimeGrid::Uniform,
-                _ => TimeGrid::Exp,
+                "exp" => TimeGrid::Exp,
+                other => unreachable!("time_grid {other:?} is not one of the row's choices"),
             },
-            steps: self.count("sample_steps"),
+            steps: self.get(key::SAMPLE_STEPS),
         }
     }
 }

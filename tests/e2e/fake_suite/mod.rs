@@ -27,6 +27,12 @@ pub fn registry() -> Registry {
 
 const TASKS: [&str; 5] = ["alpha", "beta", "broken", "nan", "panics"];
 
+mod key {
+    use harness::core::settings::Key;
+    pub const DEMO_BYTES: Key<usize> = Key::new("demo_bytes");
+    pub const DELAY_MS: Key<usize> = Key::new("delay_ms");
+}
+
 const SETTINGS: &[SettingDef] = &[
     SettingDef {
         name: "demo_bytes",
@@ -84,11 +90,11 @@ impl Suite for Fake {
     fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
         let started = now_ns();
         let s = &cx.cell.full_settings;
-        let delay = Duration::from_millis(s.count("delay_ms") as u64);
+        let delay = Duration::from_millis(s.get(key::DELAY_MS) as u64);
         let mut out = CellOutput::default();
         match &cx.cell.job {
             Job::Data { task, .. } => {
-                let bytes = vec![task.as_bytes()[0]; s.count("demo_bytes")];
+                let bytes = vec![task.as_bytes()[0]; s.get(key::DEMO_BYTES)];
                 cx.dir.put("demos.bin", &bytes)?;
                 out.tables.insert(
                     "fake_demos".into(),

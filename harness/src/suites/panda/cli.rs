@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::Subcommand;
 
 use super::files as panda;
+use super::key;
 use crate::core::archive::Archive;
 use crate::core::suite::{CommandFailure as Failure, Registry};
 use crate::core::{engine, slurm};
@@ -429,7 +430,7 @@ fn render(
     if cell.suite != "panda" || cell.is_data() {
         return Err(Failure::input(format!("{id} is not a Panda model cell: {}", engine::describe(cell))));
     }
-    let n = cell.full_settings.count("eval_episodes") as u64;
+    let n = cell.full_settings.get(key::EVAL_EPISODES) as u64;
     if episode >= n {
         return Err(Failure::input(format!(
             "--episode {episode}: the cell evaluated episodes 0 to {}",

@@ -41,6 +41,34 @@ pub static PANDA: Panda = Panda;
 /// Bumped when demo collection changes what it records.
 pub const VERSION: &str = "panda-demos-3";
 
+/// The keys of the Panda suite's rows, and of the learning rows ([`crate::core::settings::key`]).
+pub mod key {
+    use crate::core::settings::Key;
+    pub use crate::core::settings::key::*;
+    pub const DEMOS: Key<usize> = Key::new("demos");
+    pub const VALIDATION_DEMOS: Key<usize> = Key::new("validation_demos");
+    pub const DEMO_SEED: Key<usize> = Key::new("demo_seed");
+    pub const CLOUD_POINTS: Key<usize> = Key::new("cloud_points");
+    pub const CAMERA_RESOLUTION: Key<usize> = Key::new("camera_resolution");
+    pub const CROP_FLOOR: Key<f64> = Key::new("crop_floor");
+    pub const POINTNET_WIDTH: Key<usize> = Key::new("pointnet_width");
+    pub const POINTNET_OUT: Key<usize> = Key::new("pointnet_out");
+    pub const FEATURE_DIM: Key<usize> = Key::new("feature_dim");
+    pub const UNET_WIDTH: Key<usize> = Key::new("unet_width");
+    pub const TIME_DIM: Key<usize> = Key::new("time_dim");
+    pub const GROUPS: Key<usize> = Key::new("groups");
+    pub const OBS_STEPS: Key<usize> = Key::new("obs_steps");
+    pub const HORIZON: Key<usize> = Key::new("horizon");
+    pub const STRIDE: Key<usize> = Key::new("stride");
+    pub const EPOCHS: Key<usize> = Key::new("epochs");
+    pub const XYZ_SCALE: Key<f64> = Key::new("xyz_scale");
+    pub const STUDENT_SCALE: Key<usize> = Key::new("student_scale");
+    pub const EVAL_EPISODES: Key<usize> = Key::new("eval_episodes");
+    pub const EVAL_SEED: Key<usize> = Key::new("eval_seed");
+    pub const EVAL_MAX_STEPS: Key<usize> = Key::new("eval_max_steps");
+    pub const ACTION_HORIZON: Key<usize> = Key::new("action_horizon");
+}
+
 use Value::{Float as F, Int as I};
 const EVAL: Scope = Scope::Eval { trains: &[] };
 const STUDENTS: Scope =
@@ -98,9 +126,9 @@ const PROFILES: &[Profile] = &[
 /// The demo settings of a cell.
 pub fn demo_config(s: &Settings) -> DemoConfig {
     DemoConfig {
-        n: s.count("demos"),
-        validation: s.count("validation_demos"),
-        seed: s.count("demo_seed") as u64,
+        n: s.get(key::DEMOS),
+        validation: s.get(key::VALIDATION_DEMOS),
+        seed: s.get(key::DEMO_SEED) as u64,
         cloud: cloud_config(s),
     }
 }
@@ -109,11 +137,11 @@ pub fn demo_config(s: &Settings) -> DemoConfig {
 /// camera resolution and the workspace floor; PFP's crop and voxel otherwise.
 pub fn cloud_config(s: &Settings) -> CloudConfig {
     let mut c = CloudConfig {
-        points: s.count("cloud_points"),
-        resolution: s.count("camera_resolution"),
+        points: s.get(key::CLOUD_POINTS),
+        resolution: s.get(key::CAMERA_RESOLUTION),
         ..Default::default()
     };
-    c.crop_min[2] = s.number("crop_floor");
+    c.crop_min[2] = s.get(key::CROP_FLOOR);
     c
 }
 
@@ -142,14 +170,14 @@ impl Suite for Panda {
         let no = |names: &[&'static str], message: String| {
             Err(SettingsConflict { names: names.to_vec(), message })
         };
-        let horizon = s.count("horizon");
+        let horizon = s.get(key::HORIZON);
         if horizon % 4 != 0 {
             return no(
                 &["horizon"],
                 format!("`horizon` must be a multiple of 4 (the U-Net halves it twice), got {horizon}"),
             );
         }
-        let t = s.count("time_dim");
+        let t = s.get(key::TIME_DIM);
         if t % 2 != 0 {
             return no(
                 &["time_dim"],
@@ -157,7 +185,7 @@ impl Suite for Panda {
             );
         }
         // (A wider student's widths are multiples of these.)
-        let (g, w) = (s.count("groups"), s.count("unet_width"));
+        let (g, w) = (s.get(key::GROUPS), s.get(key::UNET_WIDTH));
         if let Some(bad) = [w, 2 * w, 4 * w].into_iter().find(|c| c % g != 0) {
             return no(
                 &["groups", "unet_width"],
@@ -198,7 +226,7 @@ impl Suite for Panda {
     fn budget(&self, cell: &Cell) -> Option<String> {
         let method = cell.job.method()?;
         let s = &cell.full_settings;
-        let epochs = s.count("epochs");
+        let epochs = s.get(key::EPOCHS);
         if epochs == 0 {
             return Some(s.optim(method, cell.tasks.len()).steps.to_string());
         }
@@ -206,7 +234,7 @@ impl Suite for Panda {
         if method == MethodName::Expert {
             return Some(format!("{epochs} epochs"));
         }
-        let (fixed, budget) = (s.count("student_steps"), s.number("budget"));
+        let (fixed, budget) = (s.get(key::STUDENT_STEPS), s.get(key::BUDGET));
         Some(match fixed {
             0 if budget == 1.0 => format!("{epochs} epochs of each task"),
             0 => format!("{budget} x {epochs} epochs of each task"),

@@ -25,6 +25,7 @@ use tasks::suite::policy::{Policy, Query, proprio_pose};
 use tasks::suite::{self, Episode};
 
 use super::files::{DemoRows, read_demos};
+use super::key;
 use crate::core::archive::{CellDir, ColumnData, Columns, TrainedModel};
 use crate::core::plan::{Cell, Job, MethodName};
 use crate::core::settings::Settings;
@@ -50,23 +51,23 @@ const A: usize = 10;
 /// The network of a model cell: the profile's widths (a student's U-Net `student_scale`
 /// times wider), the demo clouds' points, and `extra_cond` (a student's task id).
 pub fn net_config(s: &Settings, student: bool, extra_cond: usize) -> PfpConfig {
-    let scale = if student { s.count("student_scale") } else { 1 };
-    let w = s.count("unet_width") * scale;
-    let c1 = s.count("pointnet_width");
-    let f = s.count("feature_dim");
+    let scale = if student { s.get(key::STUDENT_SCALE) } else { 1 };
+    let w = s.get(key::UNET_WIDTH) * scale;
+    let c1 = s.get(key::POINTNET_WIDTH);
+    let f = s.get(key::FEATURE_DIM);
     PfpConfig {
-        points: s.count("cloud_points"),
-        obs_steps: s.count("obs_steps"),
+        points: s.get(key::CLOUD_POINTS),
+        obs_steps: s.get(key::OBS_STEPS),
         proprio_dim: 10,
-        horizon: s.count("horizon"),
+        horizon: s.get(key::HORIZON),
         action_dim: A,
-        pointnet: [c1, 2 * c1, s.count("pointnet_out")],
+        pointnet: [c1, 2 * c1, s.get(key::POINTNET_OUT)],
         head: [2 * f, f],
         down_dims: vec![w, 2 * w, 4 * w],
         kernel: 5,
-        groups: s.count("groups"),
-        time_dim: s.count("time_dim"),
-        time_scale: s.number("time_scale") as f32,
+        groups: s.get(key::GROUPS),
+        time_dim: s.get(key::TIME_DIM),
+        time_scale: s.get(key::TIME_SCALE) as f32,
         extra_cond,
     }
 }
@@ -87,7 +88,7 @@ impl Default for Frame {
 
 impl Frame {
     pub fn of(s: &Settings) -> Self {
-        Frame { xyz_scale: s.number("xyz_scale") as f32 }
+        Frame { xyz_scale: s.get(key::XYZ_SCALE) as f32 }
     }
 
     fn xyz(&self, v: &mut [f32]) {
@@ -141,9 +142,9 @@ pub struct WindowShape {
 impl WindowShape {
     pub fn of(s: &Settings) -> Self {
         WindowShape {
-            obs_steps: s.count("obs_steps"),
-            horizon: s.count("horizon"),
-            stride: s.count("stride"),
+            obs_steps: s.get(key::OBS_STEPS),
+            horizon: s.get(key::HORIZON),
+            stride: s.get(key::STRIDE),
         }
     }
     /// The frames a window at current step `c` of an `len`-step demo observes and predicts.
@@ -186,7 +187,7 @@ fn task_row(given: bool, k: usize, n: usize) -> Vec<f32> {
 
 /// Whether the cell's model is given the task id, and its width.
 fn conditioning(cell: &Cell) -> (bool, usize) {
-    let given = !cell.is_expert() && cell.full_settings.choice("condition") == "task_id";
+    let given = !cell.is_expert() && cell.full_settings.get(key::CONDITION) == "task_id";
     (given, if given { cell.tasks.len() } else { 0 })
 }
 
@@ -290,13 +291,13 @@ fn flatten(cloud: &[[f32; 3]]) -> &[f32] {
 /// query, the first pose of each answer executed (PFP), each in `stride` control steps.
 pub fn eval_config(s: &Settings) -> EvalConfig {
     EvalConfig {
-        obs_horizon: s.count("obs_steps"),
-        action_horizon: s.count("action_horizon"),
-        pose_steps: s.count("stride"),
+        obs_horizon: s.get(key::OBS_STEPS),
+        action_horizon: s.get(key::ACTION_HORIZON),
+        pose_steps: s.get(key::STRIDE),
         cloud: super::cloud_config(s),
         record: false,
         states: true,
-        max_steps: s.count("eval_max_steps"),
+        max_steps: s.get(key::EVAL_MAX_STEPS),
     }
 }
 
@@ -310,9 +311,9 @@ pub fn evaluate_on(
     name: String,
     device: &Device,
 ) -> Result<Vec<suite::eval::EpisodeRun>, CellError> {
-    let seed = s.count("eval_seed") as u64;
+    let seed = s.get(key::EVAL_SEED) as u64;
     let episodes: Vec<(u64, u64)> =
-        (0..s.count("eval_episodes") as u64).map(|i| (i, suite::eval_seed(seed, i))).collect();
+        (0..s.get(key::EVAL_EPISODES) as u64).map(|i| (i, suite::eval_seed(seed, i))).collect();
     let mut policy = Learned::new(net, s.sampler(), task_id, device.clone(), name).in_frame(Frame::of(s));
     evaluate(task, &episodes, &mut policy, &eval_config(s)).map_err(|e| CellError::Other(e.to_string()))
 }
@@ -419,7 +420,7 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
                 cell.train_id, m.train_seconds
             ));
             let net = load_checkpoint(&cfg, &m.checkpoint, plain)?;
-            let episodes = s.count("eval_episodes");
+            let episodes = s.get(key::EVAL_EPISODES);
             let need = cfg.inference_peak_bytes(net.num_params(), episodes);
             let what = format!("evaluation of {episodes} episodes at once");
             crate::core::memory::check_cell(cx.compute.on_gpu(), &what, need).map_err(CellError::Other)?;
@@ -618,7 +619,7 @@ fn train_model(
     let frozen: usize = teachers.iter().map(|t| t.num_params()).sum();
     let need = cfg
         .training_peak_bytes(net.num_params(), frozen, optim.batch_size)
-        .max(cfg.inference_peak_bytes(net.num_params(), s.count("eval_episodes")));
+        .max(cfg.inference_peak_bytes(net.num_params(), s.get(key::EVAL_EPISODES)));
     let what = format!("training at batch {}", optim.batch_size);
     crate::core::memory::check_cell(cx.compute.on_gpu(), &what, need).map_err(CellError::Other)?;
     let validation = validation_batches(
@@ -706,11 +707,11 @@ fn optim_of(
     k: usize,
     log: &mut Vec<String>,
 ) -> OptimConfig {
-    let epochs = s.count("epochs");
+    let epochs = s.get(key::EPOCHS);
     if epochs == 0 {
         return s.optim(method, k);
     }
-    let batch = s.count("batch_size");
+    let batch = s.get(key::BATCH_SIZE);
     let per_task: Vec<usize> = (0..k)
         .map(|t| (epochs * data.task.iter().filter(|&&x| x == t).count()).div_ceil(batch).max(1))
         .collect();
@@ -763,7 +764,7 @@ pub fn step_cost(
 ) -> Result<StepCost, String> {
     let s = profile_settings(profile)?;
     let cfg = net_config(&s, false, 0);
-    let batch = batch.unwrap_or(s.count("batch_size")).max(1);
+    let batch = batch.unwrap_or(s.get(key::BATCH_SIZE)).max(1);
     let data = random_windows(&cfg, batch, &mut seeded(0, "step cost data"));
     let optim = crate::learn::train::OptimConfig {
         batch_size: batch,
@@ -856,7 +857,7 @@ mod tests {
         for p in ["cpu", "paper", "smoke"] {
             let s = profile_settings(p).unwrap();
             assert_eq!(eval_config(&s).cloud, super::super::demo_config(&s).cloud, "profile {p}");
-            assert_eq!(eval_config(&s).cloud.crop_min[2], s.number("crop_floor"));
+            assert_eq!(eval_config(&s).cloud.crop_min[2], s.get(key::CROP_FLOOR));
         }
     }
 

@@ -15,12 +15,13 @@
 
 use std::collections::BTreeMap;
 
+use super::key;
 use super::model::net_config;
 use crate::core::archive::ArchiveError;
 use crate::core::plan::MethodName;
 use crate::core::report::frame::{self, ModelKey};
 use crate::core::report::{ReportFile, csv_field, display_name};
-use crate::core::settings::{Scalar, Settings, Value, check};
+use crate::core::settings::{Scalar, Settings, check};
 use crate::core::suite::ReportView;
 
 /// A model whose loss fell by more than this fraction over the last fifth of its training
@@ -126,22 +127,19 @@ pub(super) fn plan_settings(view: &ReportView<'_>, cell: &str) -> Option<Setting
 fn size_of(s: &Settings, method: MethodName, k: usize, cache: &mut BTreeMap<String, u64>) -> Size {
     use burn::module::Module;
     let student = method != MethodName::Expert;
-    let given = student && s.values().get("condition") == Some(&Value::Str("task_id"));
+    let given = student && s.lookup(key::CONDITION) == Some("task_id");
     let cfg = net_config(s, student, if given { k } else { 0 });
     let parameters = *cache.entry(format!("{cfg:?}")).or_insert_with(|| {
         cfg.init(&mut crate::learn::seeded(0, "parameter count"), &burn::tensor::Device::flex()).num_params()
             as u64
     });
     let (encoder, unet) = cfg.forward_macs();
-    let passes = match s.values().get("solver") {
-        Some(Value::Str("midpoint")) => 2,
-        Some(Value::Str("rk4")) => 4,
+    let passes = match s.lookup(key::SOLVER) {
+        Some("midpoint") => 2,
+        Some("rk4") => 4,
         _ => 1,
     };
-    let steps = match s.values().get("sample_steps") {
-        Some(Value::Int(n)) => *n as u64,
-        _ => 1,
-    };
+    let steps = s.lookup(key::SAMPLE_STEPS).map_or(1, |n| n as u64);
     Size { parameters, macs: encoder + steps * passes * unet }
 }
 

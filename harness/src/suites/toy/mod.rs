@@ -26,6 +26,17 @@ pub static TOY: Toy = Toy;
 /// Bumped when a toy cell would give other numbers for the same settings.
 pub const VERSION: &str = "toy-2";
 
+/// The keys of the toy suite's rows, and of the learning rows ([`crate::core::settings::key`]).
+pub mod key {
+    use crate::core::settings::Key;
+    pub use crate::core::settings::key::*;
+    pub const HIDDEN: Key<usize> = Key::new("hidden");
+    pub const LAYERS: Key<usize> = Key::new("layers");
+    pub const TIME_DIM: Key<usize> = Key::new("time_dim");
+    pub const N_DATA: Key<usize> = Key::new("n_data");
+    pub const N_EVAL: Key<usize> = Key::new("n_eval");
+}
+
 use Value::Int as I;
 #[rustfmt::skip] // a table: one setting a line
 const SETTINGS: &[SettingDef] = &[

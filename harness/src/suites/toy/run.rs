@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use tasks::ToyTask;
 
+use super::key;
 use crate::core::archive::{ColumnData, Columns, TrainedModel};
 use crate::core::plan::{Cell, Job};
 use crate::core::settings::Settings;
@@ -98,10 +99,10 @@ fn net_config(s: &Settings, d_cond: usize) -> ToyMlpConfig {
     ToyMlpConfig {
         d_action: 1,
         d_cond,
-        hidden: s.count("hidden"),
-        layers: s.count("layers"),
-        time_dim: s.count("time_dim"),
-        time_scale: s.number("time_scale") as f32,
+        hidden: s.get(key::HIDDEN),
+        layers: s.get(key::LAYERS),
+        time_dim: s.get(key::TIME_DIM),
+        time_scale: s.get(key::TIME_SCALE) as f32,
     }
 }
 
@@ -164,7 +165,7 @@ pub fn velocity_objective(
 
 /// Whether `cell`'s students see the task id, and the conditioning width.
 fn conditioning(cell: &Cell) -> (bool, usize) {
-    let conditioned = !cell.is_expert() && cell.full_settings.choice("condition") == "task_id";
+    let conditioned = !cell.is_expert() && cell.full_settings.get(key::CONDITION) == "task_id";
     (conditioned, if conditioned { cell.tasks.len() } else { 0 })
 }
 
@@ -179,7 +180,7 @@ pub fn run_cell(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let experts = if cx.reuse.is_some() { Vec::new() } else { cx.deps.checkpoints()? };
     let (result, trained, log) =
         cx.checkpoints.with(|ck| evaluate_cell(cx.cell, &experts, cx.reuse.as_ref(), cx.compute, ck))?;
-    let n = cx.cell.full_settings.count("n_eval") as u64;
+    let n = cx.cell.full_settings.get(key::N_EVAL) as u64;
     let metrics = result
         .metrics
         .iter()
@@ -309,7 +310,7 @@ fn train_cell(
     let seed = cell.seed.ok_or_else(|| CellError::Other("a toy model needs a training seed".into()))?;
     let mut data = TrainSet::new(1, 0, d_cond);
     for (i, t) in tasks.iter().enumerate() {
-        let xs = t.sample(s.count("n_data"), &mut rng(seed, &format!("data/{}", t.name)));
+        let xs = t.sample(s.get(key::N_DATA), &mut rng(seed, &format!("data/{}", t.name)));
         let c = cond_row(conditioned, i, k);
         for x in xs {
             data.push(i, &[x], &[], &c);
@@ -361,7 +362,7 @@ fn evaluate(
 ) -> Result<ToyResult, CellError> {
     let s = &cell.full_settings;
     let tasks = cell_tasks(cell)?;
-    let n = s.count("n_eval");
+    let n = s.get(key::N_EVAL);
     let k = tasks.len();
     let seed = cell.seed.unwrap_or_default();
     // The same noise for every model of a seed: differences between methods are not noise.
