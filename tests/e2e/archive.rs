@@ -566,3 +566,19 @@ mod fake {
         assert!(a.verify().unwrap().is_empty());
     }
 }
+
+/// A light archive whose tables are written again (`run --tables-only`, as the end of a
+/// sitting does) and that is pruned again still verifies: its `pruned_from` is the manifest
+/// without its pruning record.
+#[test]
+fn a_light_archive_retabled_and_pruned_again_verifies() {
+    let sb = Sandbox::new();
+    sb.write("spec.yaml", &tiny_spec("light", "methods: [naive]\nseeds: [0]\n"));
+    ok(&sb.run(&["run", "spec.yaml", "--out", "a", "--no-report"]));
+    ok(&sb.run(&["prune", "a"]));
+    ok(&sb.run(&["verify", "a"]));
+    ok(&sb.run(&["run", "spec.yaml", "--out", "a", "--tables-only", "--no-report"]));
+    ok(&sb.run(&["verify", "a"]));
+    ok(&sb.run(&["prune", "a"]));
+    ok(&sb.run(&["verify", "a"]));
+}

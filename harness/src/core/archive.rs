@@ -1028,7 +1028,14 @@ impl Archive {
     pub fn prune(&self, keep_checkpoints: bool) -> Result<Pruned, ArchiveError> {
         let _lock = self.lock()?;
         let m = self.open_verified()?;
-        let identity = self.identity()?;
+        // A light archive whose tables were written again (`run --tables-only`, or a run
+        // that rebuilt its pruned demos) carries its pruning record and no `pruned_from`:
+        // the archive it stands for is that manifest without the record, which is what
+        // `verify` recomputes.
+        let identity = match (&m.pruned_from, m.pruned.is_empty()) {
+            (None, false) => blake3::hash(&m.unpruned().to_bytes()).to_hex().to_string(),
+            _ => self.identity()?,
+        };
         let kinds = self.read_table("cells")?;
         let polars = |source| ArchiveError::Polars { path: self.table_path("cells"), source };
         let ids = super::report::frame::strs(&kinds, "cell").map_err(polars)?;
