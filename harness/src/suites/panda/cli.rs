@@ -245,7 +245,7 @@ fn list(json: bool) -> Result<ExitCode, Failure> {
 
 fn show(task: &str, seed: u64, out: &Path) -> Result<ExitCode, Failure> {
     let t = find_task(task)?;
-    let xml = panda::scene_xml(t, seed).map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    let xml = panda::scene_xml(t, seed).map_err(|e| Failure::failed(e))?;
     write_out(out, xml.as_bytes())?;
     eprintln!("wrote {}", out.display());
     Ok(ExitCode::SUCCESS)
@@ -301,8 +301,7 @@ fn check(
 fn snapshot(task: &str, seed: u64, out: &Path, cloud: &CloudArgs) -> Result<ExitCode, Failure> {
     let t = find_task(task)?;
     let cfg = cloud_config(cloud)?;
-    let png = panda::snapshot_png(t, seed, &cfg, (480, 380))
-        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    let png = panda::snapshot_png(t, seed, &cfg, (480, 380)).map_err(|e| Failure::failed(e))?;
     write_out(out, &png)?;
     eprintln!("wrote {}", out.display());
     Ok(ExitCode::SUCCESS)
@@ -329,7 +328,7 @@ fn render_scripted(
         say_fallback(fallback);
         Ok(bytes)
     };
-    let bytes = drawing().map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    let bytes = drawing().map_err(|e| Failure::failed(e))?;
     write_out(out, &bytes)?;
     eprintln!("wrote {}", out.display());
     Ok(ExitCode::SUCCESS)
@@ -353,9 +352,9 @@ fn demos(
     let t0 = std::time::Instant::now();
     let set = pool
         .install(|| tasks::suite::demos::collect(t, &cfg, &|k| bar.inc(k)))
-        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
+        .map_err(|e| Failure::failed(e))?;
     bar.finish_and_clear();
-    panda::write_demos(&out, &set).map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    panda::write_demos(&out, &set).map_err(|e| Failure::failed(e))?;
     let steps: usize = set.episodes.iter().map(|e| e.steps.len()).sum();
     eprintln!(
         "{}: kept {} demos ({steps} steps), {} failed attempts, {:.1} s -> {}",
@@ -446,7 +445,7 @@ fn render(
     })?;
     let compute = Compute::new(backend, 1).map_err(Failure::input)?;
     let run = model::rerun_episode(cell, &trained.checkpoint, task, episode, &compute)
-        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
+        .map_err(|e| Failure::failed(e))?;
     let recorded = rollout::recorded(&a, id, task, episode).map_err(Failure::archive)?;
     eprintln!(
         "{} on {task}, episode {episode}: {} (recorded: {})",
@@ -463,8 +462,8 @@ fn render(
     let title = format!("{}: {task}, episode {episode}", cell.job.label());
     let cfg = crate::suites::panda::cloud_config(&cell.full_settings);
     let t = tasks::suite::find(task).map_err(Failure::input)?;
-    let (bytes, fallback) = rollout::draw(t, &title, &d, picture, &cfg, !clouds)
-        .map_err(|e| Failure { code: 1, message: e.to_string() })?;
+    let (bytes, fallback) =
+        rollout::draw(t, &title, &d, picture, &cfg, !clouds).map_err(|e| Failure::failed(e))?;
     say_fallback(fallback);
     write_out(out, &bytes)?;
     eprintln!("wrote {}", out.display());
