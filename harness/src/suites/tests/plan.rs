@@ -157,3 +157,35 @@ fn panda_plans_one_data_cell_per_task_across_sets() {
         assert_ne!(a, ids(other), "{other}");
     }
 }
+
+/// Every sweep under `sweeps/`, planned as `plan --json` plans it: each cell's id, training
+/// id and label, and the blake3 of the whole `plan --json` text. A change of any cell id, or
+/// of anything else `plan --json` prints, shows here (issue 35: refactors leave every plan
+/// as it was; a change that means to move ids updates this snapshot in its own commit).
+#[test]
+fn every_sweep_plans_the_ids_it_planned() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sweeps");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .expect("sweeps/ is readable")
+        .map(|e| e.expect("sweeps/ entry").path())
+        .filter(|p| p.extension().is_some_and(|x| x == "yaml"))
+        .collect();
+    files.sort();
+    assert!(files.len() >= 10, "expected the sweeps of sweeps/, found {}", files.len());
+    let mut out = String::new();
+    for f in &files {
+        let s = spec::load(f, &registry()).unwrap_or_else(|e| panic!("{e}"));
+        let p = plan(&s, &registry());
+        let json = serde_json::to_string_pretty(&p).expect("plans serialise");
+        let name = f.file_name().unwrap().to_string_lossy();
+        out.push_str(&format!(
+            "{name}: {} cells, plan --json blake3 {}\n",
+            p.cells.len(),
+            blake3::hash(json.as_bytes())
+        ));
+        for c in &p.cells {
+            out.push_str(&format!("  {} train {} {}\n", c.id, c.train_id, c.job.label()));
+        }
+    }
+    insta::assert_snapshot!(out);
+}
