@@ -150,7 +150,7 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
     let n = threads();
     let mut g = c.benchmark_group("pfp_train_step");
     g.sample_size(10);
-    let optim = OptimConfig { batch_size: batch, ..s.optim(harness::core::plan::MethodName::Naive) };
+    let optim = OptimConfig { batch_size: batch, ..s.optim(harness::core::method::MethodName::Naive, 1) };
     let (encoder, unet) = cfg.forward_macs();
     FLOPS.lock().unwrap().insert(size.to_string(), 2.0 * 3.0 * batch as f64 * (encoder + unet) as f64);
     let data = random_set(cfg, 2 * batch);

@@ -39,7 +39,7 @@ fn training(c: &mut Criterion) {
     let ad = plain.clone().autodiff();
     let data = data();
     let optim = Settings::profile(Table { learning: true, suite: &[] }, false)
-        .optim(harness::core::plan::MethodName::Naive);
+        .optim(harness::core::method::MethodName::Naive, 1);
     let steps = 50;
     let mut g = c.benchmark_group("toy_train");
     g.throughput(Throughput::Elements(steps as u64));
@@ -115,13 +115,13 @@ fn sampling(c: &mut Criterion) {
 
 fn whole_cell(c: &mut Criterion) {
     let registry = harness::suites::registry();
-    let spec = harness::core::spec::parse(
+    let spec = harness::core::specfile::parse(
         "name: bench\nmethods: [expert]\nseeds: [0]\n",
         Path::new("bench.yaml"),
         &registry,
     )
     .unwrap();
-    let plan = harness::core::plan::plan(&spec, &registry);
+    let plan = registry.plan(&spec);
     let cell = plan.cells[0].clone();
     let compute = harness::learn::Compute::default();
     let mut g = c.benchmark_group("toy_cell");

@@ -494,14 +494,14 @@ mod fake {
 
     use harness::core::archive::Archive;
     use harness::core::engine::{self, RunOptions, RunSummary};
-    use harness::core::{plan, spec};
+    use harness::core::specfile;
     use harness::learn::Compute;
 
     use crate::fake_suite::registry;
 
     fn run(text: &str, out: &Path) -> RunSummary {
-        let s = spec::parse(text, Path::new("f.yaml"), &registry()).expect("a valid fake spec");
-        let p = plan::plan(&s, &registry());
+        let s = specfile::parse(text, Path::new("f.yaml"), &registry()).expect("a valid fake spec");
+        let p = registry().plan(&s);
         let opts =
             RunOptions { out: out.to_path_buf(), jobs: 1, compute: Compute::default(), reuse: Vec::new() };
         engine::run(&s, &p, &registry(), &opts).expect("the run writes its archive")

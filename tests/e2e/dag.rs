@@ -7,9 +7,10 @@ use std::time::{Duration, Instant};
 
 use harness::core::archive::Archive;
 use harness::core::engine::{self, RunOptions, RunSummary};
-use harness::core::plan::{self, DepKind, Plan};
+use harness::core::plan::{DepKind, Plan};
 use harness::core::report::frame::{floats, strs};
-use harness::core::spec::{self, Spec};
+use harness::core::spec::Spec;
+use harness::core::specfile;
 use harness::learn::Compute;
 
 use crate::fake_suite::registry;
@@ -27,8 +28,8 @@ settings: {delay_ms: 150}
 ";
 
 fn spec_and_plan() -> (Spec, Plan) {
-    let s = spec::parse(SPEC, Path::new("dag.yaml"), &registry()).expect("the fake spec is valid");
-    let p = plan::plan(&s, &registry());
+    let s = specfile::parse(SPEC, Path::new("dag.yaml"), &registry()).expect("the fake spec is valid");
+    let p = registry().plan(&s);
     (s, p)
 }
 
@@ -55,8 +56,8 @@ fn fake_panic_child() {
         let text = SPEC
             .replace("[alpha, beta, broken]", "[alpha, panics]")
             .replace("task_sets: [[alpha, beta], [alpha, broken]]", "task_sets: [[alpha, panics]]");
-        let s = spec::parse(&text, Path::new("p.yaml"), &registry()).unwrap();
-        let p = plan::plan(&s, &registry());
+        let s = specfile::parse(&text, Path::new("p.yaml"), &registry()).unwrap();
+        let p = registry().plan(&s);
         let opts = RunOptions { out: out.into(), jobs: 1, compute: Compute::default(), reuse: Vec::new() };
         engine::run(&s, &p, &registry(), &opts).unwrap();
     }

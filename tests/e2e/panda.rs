@@ -196,8 +196,8 @@ fn panda_demo_cells_run_at_most_jobs_at_once() {
     let registry = harness::suites::registry();
     let text =
         "name: p\nsuite: panda\nk: [8]\nsettings: {demos: 6, cloud_points: 128, camera_resolution: 24}\n";
-    let spec = harness::core::spec::parse(text, std::path::Path::new("p.yaml"), &registry).unwrap();
-    let plan = harness::core::plan::plan(&spec, &registry);
+    let spec = harness::core::specfile::parse(text, std::path::Path::new("p.yaml"), &registry).unwrap();
+    let plan = registry.plan(&spec);
     assert_eq!(plan.cells.len(), 8);
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("a");

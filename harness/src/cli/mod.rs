@@ -16,7 +16,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use crate::core::spec;
+use crate::core::specfile;
 use crate::core::suite::Registry;
 
 pub use sweep::render_plan;
@@ -174,8 +174,12 @@ fn dispatch(cli: Cli, registry: &Registry) -> Result<ExitCode, Failure> {
     }
 }
 
-fn load_spec(path: &Path, registry: &Registry, profile: Option<&str>) -> Result<spec::Spec, Failure> {
-    spec::load_with_profile(path, registry, profile).map_err(Failure::input)
+fn load_spec(
+    path: &Path,
+    registry: &Registry,
+    profile: Option<&str>,
+) -> Result<crate::core::spec::Spec, Failure> {
+    specfile::load_with_profile(path, registry, profile).map_err(Failure::input)
 }
 
 /// Where an archive's report goes by default: `reports/NAME` beside the `results/` folder

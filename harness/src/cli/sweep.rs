@@ -58,13 +58,13 @@ pub struct RunArgs {
 
 pub(super) fn validate(spec: &Path, registry: &Registry) -> Result<ExitCode, Failure> {
     let s = load_spec(spec, registry, None)?;
-    let p = plan::plan(&s, registry);
+    let p = registry.plan(&s);
     println!("{}: ok ({} cells)", spec.display(), p.cells.len());
     Ok(ExitCode::SUCCESS)
 }
 
 pub(super) fn settings(registry: &Registry) -> Result<ExitCode, Failure> {
-    print!("{}", crate::core::settings::reference(registry));
+    print!("{}", registry.settings_reference());
     Ok(ExitCode::SUCCESS)
 }
 
@@ -76,7 +76,7 @@ pub(super) fn plan(
     registry: &Registry,
 ) -> Result<ExitCode, Failure> {
     let s = load_spec(spec, registry, profile)?;
-    let p = plan::plan(&s, registry);
+    let p = registry.plan(&s);
     if json {
         println!("{}", serde_json::to_string_pretty(&p).expect("plans serialise"));
     } else {
@@ -115,7 +115,7 @@ fn prepare(a: &RunArgs, registry: &Registry) -> Result<Prepared, Failure> {
     // The revision every cell of this run records is the one it starts from.
     let _ = crate::core::provenance::revision();
     let s = load_spec(&a.spec, registry, a.profile.as_deref())?;
-    let p = plan::plan(&s, registry);
+    let p = registry.plan(&s);
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from("results").join(&s.name));
     // Refused before anything runs: another spec's archive in --out, another archive's
     // report where this one's would go.

@@ -15,10 +15,8 @@ use std::path::{Path, PathBuf};
 use polars::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::plan::{Cell, Plan};
+use super::plan::Cell;
 use super::settings::Value;
-use super::spec::Spec;
-use super::suite::{CellOutput, Metric, Suite};
 
 /// The file name of a model cell's latest training checkpoint.
 pub const TRAIN_CHECKPOINT: &str = "train-checkpoint.bin";
@@ -111,7 +109,7 @@ impl ColumnData {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
-    fn column(&self, name: &str) -> Column {
+    pub(crate) fn column(&self, name: &str) -> Column {
         match self {
             ColumnData::F64(v) => Column::new(name.into(), v),
             ColumnData::U64(v) => Column::new(name.into(), v),
@@ -121,7 +119,7 @@ impl ColumnData {
         }
     }
     /// `n` nulls of this column's type.
-    fn nulls_like(&self, n: usize) -> ColumnData {
+    pub(crate) fn nulls_like(&self, n: usize) -> ColumnData {
         match self {
             ColumnData::F64(_) => ColumnData::F64(vec![None; n]),
             ColumnData::U64(_) => ColumnData::U64(vec![None; n]),
@@ -131,7 +129,7 @@ impl ColumnData {
         }
     }
     /// A setting's value `n` times, in a column of this one's type (nulls when it has none).
-    fn repeat_like(&self, v: Option<&Value>, n: usize) -> ColumnData {
+    pub(crate) fn repeat_like(&self, v: Option<&Value>, n: usize) -> ColumnData {
         match (self, v) {
             (ColumnData::I64(_), Some(Value::Int(i))) => ColumnData::I64(vec![Some(*i); n]),
             (ColumnData::F64(_), Some(Value::Float(x))) => ColumnData::F64(vec![Some(*x); n]),
@@ -141,7 +139,7 @@ impl ColumnData {
             (like, _) => like.nulls_like(n),
         }
     }
-    fn append(&mut self, other: &ColumnData) -> bool {
+    pub(crate) fn append(&mut self, other: &ColumnData) -> bool {
         match (self, other) {
             (ColumnData::F64(a), ColumnData::F64(b)) => a.extend_from_slice(b),
             (ColumnData::U64(a), ColumnData::U64(b)) => a.extend_from_slice(b),
@@ -152,6 +150,33 @@ impl ColumnData {
         }
         true
     }
+}
+
+/// A metric of a cell: `value` measured on `n` samples or episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metric {
+    pub task: Option<String>,
+    pub metric: String,
+    pub value: f64,
+    pub n: u64,
+}
+
+/// What a cell returns; the engine writes it.
+#[derive(Debug, Default)]
+pub struct CellOutput {
+    pub metrics: Vec<Metric>,
+    /// Rows for the suite's own tables ([`crate::core::suite::Suite::tables`]), by table name.
+    pub tables: BTreeMap<String, Columns>,
+    /// The trained model (model cells), kept under the cell's training id.
+    pub trained: Option<TrainedModel>,
+    pub train_seconds: f64,
+    pub eval_seconds: f64,
+    pub log: Vec<String>,
+}
+
+/// Column `name` of `df` as strings (the reports read tables through `report::frame`).
+fn str_column(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<String>>> {
+    Ok(df.column(name)?.as_materialized_series().str()?.iter().map(|s| s.map(str::to_string)).collect())
 }
 
 /// A model cell's weights in its folder (what its dependents read).
@@ -470,7 +495,11 @@ impl CellDir {
         }
         write_json(
             &self.0.join("cell.json"),
-            &CellFile { learn_version: super::plan::LEARN_VERSION, cell, full_settings: &cell.full_settings },
+            &CellFile {
+                learn_version: crate::learn::LEARN_VERSION,
+                cell,
+                full_settings: &cell.full_settings,
+            },
         )
     }
     /// Writes one of the cell's own files (a suite's data, a checkpoint), atomically.
@@ -1038,8 +1067,8 @@ impl Archive {
         };
         let kinds = self.read_table("cells")?;
         let polars = |source| ArchiveError::Polars { path: self.table_path("cells"), source };
-        let ids = super::report::frame::strs(&kinds, "cell").map_err(polars)?;
-        let kind = super::report::frame::strs(&kinds, "kind").map_err(polars)?;
+        let ids = str_column(&kinds, "cell").map_err(polars)?;
+        let kind = str_column(&kinds, "kind").map_err(polars)?;
         let data: std::collections::BTreeSet<String> = ids
             .into_iter()
             .zip(kind)
@@ -1139,170 +1168,6 @@ impl Archive {
         ParquetReader::new(f).finish().map_err(|source| ArchiveError::Polars { path, source })
     }
 
-    /// Builds the tables from the cell folders of `plan` and writes them and the manifest.
-    pub fn write_tables(
-        &self,
-        spec: &Spec,
-        plan: &Plan,
-        suite: &dyn Suite,
-    ) -> Result<Manifest, ArchiveError> {
-        let s = |n: &str| (n.to_string(), ColumnData::Str(vec![]));
-        let f = |n: &str| (n.to_string(), ColumnData::F64(vec![]));
-        let u = |n: &str| (n.to_string(), ColumnData::U64(vec![]));
-        let cells_schema = vec![
-            s("kind"),
-            u("k"),
-            s("status"),
-            s("reason"),
-            f("train_seconds"),
-            f("eval_seconds"),
-            s("backend"),
-            u("threads"),
-            f("final_loss"),
-            s("deps"),
-            s("aliases"),
-            s("train_id"),
-        ];
-        let mut cells = TableBuilder::new(spec, cells_schema);
-        let mut metrics = TableBuilder::new(spec, vec![s("task"), s("metric"), f("value"), u("n")]);
-        let mut extra: BTreeMap<String, TableBuilder> =
-            suite.tables().iter().map(|t| (t.to_string(), TableBuilder::new(spec, Vec::new()))).collect();
-        let (mut failed, mut skipped) = (Vec::new(), Vec::new());
-        // A light archive's record of what was pruned stays for the files still absent.
-        let mut pruned = self.read_manifest().map(|m| m.pruned).unwrap_or_default();
-        pruned.retain(|rel, _| !self.root.join(rel).exists());
-        let pruned_now = pruned.clone();
-        let mut digests = BTreeMap::new();
-        for cell in &plan.cells {
-            let dir = self.cell(&cell.id);
-            let checked = dir.is_done().then(|| self.check_cell(&cell.id, None, &pruned, false));
-            let (status, reason, result) = match checked {
-                Some(Ok((r, digest))) => {
-                    digests.insert(cell.id.clone(), digest);
-                    ("ok".to_string(), None, Some(r))
-                }
-                Some(Err(why)) => {
-                    failed.push(cell.id.clone());
-                    ("failed".to_string(), Some(format!("its record does not check: {why}")), None)
-                }
-                None => {
-                    let f = dir
-                        .read_failure()
-                        .unwrap_or(Failure { status: "failed".into(), reason: "not run".into() });
-                    if f.status == "skipped" { &mut skipped } else { &mut failed }.push(cell.id.clone());
-                    (f.status, Some(f.reason), None)
-                }
-            };
-            let r = result.as_ref();
-            cells
-                .push(
-                    cell,
-                    &Columns::default()
-                        .with(
-                            "kind",
-                            ColumnData::Str(vec![Some(if cell.is_data() { "data" } else { "model" }.into())]),
-                        )
-                        .with("k", ColumnData::U64(vec![Some(cell.tasks.len() as u64)]))
-                        .with("status", ColumnData::Str(vec![Some(status)]))
-                        .with("reason", ColumnData::Str(vec![reason]))
-                        .with("train_seconds", ColumnData::F64(vec![r.map(|r| r.train_seconds)]))
-                        .with("eval_seconds", ColumnData::F64(vec![r.map(|r| r.eval_seconds)]))
-                        .with("backend", ColumnData::Str(vec![r.map(|r| r.backend.clone())]))
-                        .with("threads", ColumnData::U64(vec![r.and_then(|r| r.threads.map(|t| t as u64))]))
-                        .with(
-                            "final_loss",
-                            ColumnData::F64(vec![r.and_then(|r| r.curve.last().map(|c| c.1))]),
-                        )
-                        .with("deps", ColumnData::Str(vec![Some(cell.deps().join(","))]))
-                        .with("aliases", ColumnData::Str(vec![Some(cell.aliases.join(","))]))
-                        .with("train_id", ColumnData::Str(vec![Some(cell.train_id.clone())])),
-                )
-                .map_err(|m| self.invalid("cells", m))?;
-            let Some(r) = r else { continue };
-            metrics
-                .push(
-                    cell,
-                    &Columns::default()
-                        .with("task", ColumnData::Str(r.metrics.iter().map(|m| m.task.clone()).collect()))
-                        .with(
-                            "metric",
-                            ColumnData::Str(r.metrics.iter().map(|m| Some(m.metric.clone())).collect()),
-                        )
-                        .with("value", ColumnData::F64(r.metrics.iter().map(|m| Some(m.value)).collect()))
-                        .with("n", ColumnData::U64(r.metrics.iter().map(|m| Some(m.n)).collect())),
-                )
-                .map_err(|m| self.invalid("metrics", m))?;
-            for (name, cols) in &self.cell_tables(&dir, &r)? {
-                let Some(b) = extra.get_mut(name) else {
-                    return Err(self.invalid(
-                        name,
-                        format!("cell {} wrote a table its suite does not register", cell.id),
-                    ));
-                };
-                b.push(cell, cols).map_err(|m| self.invalid(name, m))?;
-            }
-        }
-        let mut tables = BTreeMap::new();
-        let all = [("cells".to_string(), cells), ("metrics".to_string(), metrics)].into_iter().chain(extra);
-        for (name, builder) in all {
-            if builder.rows == 0 && !COMMON_TABLES.contains(&name.as_str()) {
-                continue; // a suite table no finished cell filled
-            }
-            let path = self.table_path(&name);
-            let mut df =
-                builder.frame().map_err(|source| ArchiveError::Polars { path: path.clone(), source })?;
-            let mut buf = Cursor::new(Vec::new());
-            ParquetWriter::new(&mut buf)
-                .finish(&mut df)
-                .map_err(|source| ArchiveError::Polars { path: path.clone(), source })?;
-            let bytes = buf.into_inner();
-            atomic_write(&path, &bytes)?;
-            tables.insert(
-                name.clone(),
-                TableEntry {
-                    file: format!("{name}.parquet"),
-                    rows: df.height(),
-                    blake3: blake3::hash(&bytes).to_hex().to_string(),
-                },
-            );
-        }
-        let manifest = Manifest {
-            format: FORMAT,
-            suite: spec.suite.to_string(),
-            spec_name: spec.name.clone(),
-            spec_path: spec.path.display().to_string(),
-            spec_source: spec.source.clone(),
-            resolved: serde_json::to_value(spec).expect("spec serialises"),
-            plan: serde_json::to_value(plan).expect("plan serialises"),
-            seeds: spec.seeds.clone(),
-            axes: spec.axes.iter().map(|a| a.to_string()).collect(),
-            revision: super::provenance::revision(),
-            versions: super::provenance::versions(suite),
-            machine: super::provenance::machine(),
-            created_unix: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_secs())
-                .unwrap_or(0),
-            failed,
-            skipped,
-            tables,
-            cells: digests,
-            pruned,
-            pruned_from: None,
-            rebuilt: self
-                .rebuilt_ids()
-                .into_iter()
-                .filter_map(|id| {
-                    let (_, digest) =
-                        self.check_result_at(&format!("rebuilt/{id}"), None, &pruned_now, false).ok()?;
-                    Some((id, digest))
-                })
-                .collect(),
-        };
-        atomic_write(&self.manifest_path(), &manifest.to_bytes())?;
-        Ok(manifest)
-    }
-
     /// Finished cell `id`'s rows of one table (its `rows-<table>.parquet`), read after the
     /// cell's record and files were checked; none when the cell wrote no such rows.
     pub fn cell_rows(&self, id: &str, table: &str) -> Result<Option<DataFrame>, ArchiveError> {
@@ -1321,7 +1186,11 @@ impl Archive {
 
     /// A finished cell's rows of its suite's tables: its `rows-<table>.parquet` files (read
     /// after its record was checked), or the `tables` of a result written before them.
-    fn cell_tables(&self, dir: &CellDir, r: &CellResult) -> Result<BTreeMap<String, Columns>, ArchiveError> {
+    pub(crate) fn cell_tables(
+        &self,
+        dir: &CellDir,
+        r: &CellResult,
+    ) -> Result<BTreeMap<String, Columns>, ArchiveError> {
         let mut out = r.tables.clone();
         for name in r.files.keys() {
             let Some(table) = name.strip_prefix("rows-").and_then(|n| n.strip_suffix(".parquet")) else {
@@ -1336,7 +1205,7 @@ impl Archive {
         Ok(out)
     }
 
-    fn invalid(&self, table: &str, message: String) -> ArchiveError {
+    pub(crate) fn invalid(&self, table: &str, message: String) -> ArchiveError {
         ArchiveError::Invalid { path: self.table_path(table), message }
     }
 
@@ -1521,107 +1390,5 @@ pub struct ArchiveLock(PathBuf);
 impl Drop for ArchiveLock {
     fn drop(&mut self) {
         let _ = fs::remove_file(&self.0);
-    }
-}
-
-/// The columns that say which cell a row is about, in front of every table's own.
-pub const KEY_COLUMNS: [&str; 9] =
-    ["cell", "suite", "method", "label", "task_set", "lambda", "schedule", "seed", "variant"];
-
-/// A table under construction: the key columns, one column per swept setting, then the
-/// table's own columns as its cells give them.
-struct TableBuilder {
-    axes: Vec<&'static str>,
-    rows: usize,
-    key: Vec<(String, ColumnData)>,
-    /// One column per swept setting, typed by the setting's values.
-    axis_cols: Vec<ColumnData>,
-    own: Vec<(String, ColumnData)>,
-}
-
-impl TableBuilder {
-    /// A table of `spec`'s archive; `own` fixes its own columns' names and types up front
-    /// (empty: the first cell's rows decide them).
-    fn new(spec: &Spec, own: Vec<(String, ColumnData)>) -> Self {
-        let first = spec.variants.first().map(|v| v.axes.clone()).unwrap_or_default();
-        let axis_cols = spec
-            .axes
-            .iter()
-            .map(|a| match first.get(a) {
-                Some(Value::Int(_)) => ColumnData::I64(vec![]),
-                Some(Value::Bool(_)) => ColumnData::Bool(vec![]),
-                Some(Value::Str(_)) => ColumnData::Str(vec![]),
-                _ => ColumnData::F64(vec![]),
-            })
-            .collect();
-        let key = vec![
-            ("cell".into(), ColumnData::Str(vec![])),
-            ("suite".into(), ColumnData::Str(vec![])),
-            ("method".into(), ColumnData::Str(vec![])),
-            ("label".into(), ColumnData::Str(vec![])),
-            ("task_set".into(), ColumnData::Str(vec![])),
-            ("lambda".into(), ColumnData::F64(vec![])),
-            ("schedule".into(), ColumnData::Str(vec![])),
-            ("seed".into(), ColumnData::U64(vec![])),
-            ("variant".into(), ColumnData::U64(vec![])),
-        ];
-        Self { axes: spec.axes.clone(), rows: 0, key, axis_cols, own }
-    }
-
-    fn push(&mut self, cell: &Cell, cols: &Columns) -> Result<(), String> {
-        let n = cols.rows();
-        if cols.columns.iter().any(|(_, c)| c.len() != n) {
-            return Err(format!("cell {}: columns of unequal length", cell.id));
-        }
-        if n == 0 {
-            return Ok(());
-        }
-        if self.own.is_empty() && self.rows == 0 {
-            for (name, c) in &cols.columns {
-                if KEY_COLUMNS.contains(&name.as_str()) || self.axes.contains(&name.as_str()) {
-                    return Err(format!("column `{name}` collides with a key column"));
-                }
-                self.own.push((name.clone(), c.nulls_like(0)));
-            }
-        }
-        let names: Vec<&str> = cols.columns.iter().map(|c| c.0.as_str()).collect();
-        let want: Vec<&str> = self.own.iter().map(|c| c.0.as_str()).collect();
-        if names != want {
-            return Err(format!("cell {}: columns {names:?}, expected {want:?}", cell.id));
-        }
-        let lambda = cell.job.lambda();
-        let rep = |s: Option<String>| ColumnData::Str(vec![s; n]);
-        let key = [
-            rep(Some(cell.id.clone())),
-            rep(Some(cell.suite.to_string())),
-            rep(Some(cell.job.name().to_string())),
-            rep(Some(cell.job.label())),
-            rep(Some(cell.task_names())),
-            ColumnData::F64(vec![lambda.and_then(|l| l.constant()); n]),
-            rep(lambda.map(|l| l.label())),
-            ColumnData::U64(vec![cell.seed; n]),
-            ColumnData::U64(vec![Some(cell.variant as u64); n]),
-        ];
-        for ((_, col), add) in self.key.iter_mut().zip(&key) {
-            col.append(add);
-        }
-        for (a, col) in self.axes.iter().zip(&mut self.axis_cols) {
-            let add = col.repeat_like(cell.axes.get(a), n);
-            col.append(&add);
-        }
-        for ((name, col), (_, add)) in self.own.iter_mut().zip(&cols.columns) {
-            if !col.append(add) {
-                return Err(format!("cell {}: column `{name}` changed its type", cell.id));
-            }
-        }
-        self.rows += n;
-        Ok(())
-    }
-
-    fn frame(self) -> PolarsResult<DataFrame> {
-        let mut cols: Vec<Column> = self.key.iter().map(|(n, c)| c.column(n)).collect();
-        cols.extend(self.axes.iter().zip(&self.axis_cols).map(|(a, c)| c.column(a)));
-        cols.extend(self.own.iter().map(|(n, c)| c.column(n)));
-        DataFrame::new_infer_height(cols)
     }
 }

@@ -4,7 +4,7 @@
 //! model to train and evaluate. Its id is a content hash of everything its result depends
 //! on (suite and its version, what it does, its tasks' definitions, seed, the settings its
 //! kind reads (`Scope` in the settings table), its dependencies' ids and, for models,
-//! [`LEARN_VERSION`]),
+//! [`LEARN_VERSION`](crate::learn::LEARN_VERSION)),
 //! so a cell is computed once: a demo set is shared by every model of its task, an expert by
 //! every student of the same seed and settings, and a finished cell is never run again.
 
@@ -12,124 +12,21 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use super::method::{Job, MethodName};
 use super::settings::{Reader, Settings, Value};
-use super::spec::Spec;
-use super::suite::{DataKind, Registry, Suite, TaskDef};
-use crate::learn::lambda::LambdaSchedule;
+use super::spec::{Spec, TaskDef};
 
-/// Bumped whenever the learning core (losses, training loop, samplers, networks) would give
-/// other numbers for the same settings: part of every cell's hash.
-pub const LEARN_VERSION: &str = "learn-7";
-
-/// The method names a spec may list.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MethodName {
-    Expert,
-    Naive,
-    Amalgamation,
-    Target,
-    Velocity,
+/// A data cell a suite asks for on behalf of a task's models (the Panda's demos): the core
+/// plans one per task and settings, and makes every model of the task depend on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DataKind {
+    /// What the data is called in labels and tables (`demos`).
+    pub name: &'static str,
 }
 
-impl MethodName {
-    pub const ALL: [MethodName; 5] = [
-        MethodName::Expert,
-        MethodName::Naive,
-        MethodName::Amalgamation,
-        MethodName::Target,
-        MethodName::Velocity,
-    ];
-    pub fn as_str(self) -> &'static str {
-        match self {
-            MethodName::Expert => "expert",
-            MethodName::Naive => "naive",
-            MethodName::Amalgamation => "amalgamation",
-            MethodName::Target => "target",
-            MethodName::Velocity => "velocity",
-        }
-    }
-    /// Whether its students learn from the task experts (lambda = 0 velocity is planned as
-    /// the naive cell, so it never asks).
-    pub fn needs_experts(self) -> bool {
-        match self {
-            MethodName::Expert | MethodName::Amalgamation | MethodName::Target | MethodName::Velocity => true,
-            MethodName::Naive => false,
-        }
-    }
-}
-
-/// What a cell does. One variant per kind of work; `match`es on it are exhaustive. It
-/// serialises as `{"kind": "data" | "model", "method": NAME, ...its fields}`, `NAME` being
-/// the method or, for a data cell, the data's name (`demos`).
-#[derive(Debug, Clone, PartialEq)]
-pub enum Job {
-    /// A suite's data for one task (`data` names it: `demos`); no training seed.
-    Data { task: String, data: &'static str },
-    /// A single-task CFM expert (Eq. 4 on one task's data).
-    Expert { task: String },
-    /// Naive multi-task: Eq. 4 on the pooled data (also Eq. 6 with lambda = 0).
-    Naive,
-    /// Knowledge amalgamation (common feature learning) from the experts.
-    Amalgamation,
-    /// Target-distribution distillation (Eq. 7): experts' samples added to the data.
-    Target,
-    /// Velocity-field distillation, Eq. 6 with `lambda` (lambda = 1: Eq. 5 alone).
-    Velocity { lambda: LambdaSchedule },
-}
-
-impl Serialize for Job {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        use serde::ser::SerializeMap;
-        let mut m = s.serialize_map(None)?;
-        m.serialize_entry("kind", if self.method().is_some() { "model" } else { "data" })?;
-        m.serialize_entry("method", self.name())?;
-        match self {
-            Job::Data { task, .. } | Job::Expert { task } => m.serialize_entry("task", task)?,
-            Job::Velocity { lambda } => m.serialize_entry("lambda", lambda)?,
-            Job::Naive | Job::Amalgamation | Job::Target => {}
-        }
-        m.end()
-    }
-}
-
-impl Job {
-    /// The method of a model cell; `None` for a data cell.
-    pub fn method(&self) -> Option<MethodName> {
-        match self {
-            Job::Data { .. } => None,
-            Job::Expert { .. } => Some(MethodName::Expert),
-            Job::Naive => Some(MethodName::Naive),
-            Job::Amalgamation => Some(MethodName::Amalgamation),
-            Job::Target => Some(MethodName::Target),
-            Job::Velocity { .. } => Some(MethodName::Velocity),
-        }
-    }
-    /// The `method` column: a method's name, or the data's (`demos`).
-    pub fn name(&self) -> &'static str {
-        match self {
-            Job::Data { data, .. } => data,
-            other => other.method().map(MethodName::as_str).unwrap_or_default(),
-        }
-    }
-    pub fn lambda(&self) -> Option<&LambdaSchedule> {
-        match self {
-            Job::Velocity { lambda } => Some(lambda),
-            _ => None,
-        }
-    }
-    /// `expert[a]`, `naive`, `velocity[0.5]`, `demos[close_door]`.
-    pub fn label(&self) -> String {
-        match self {
-            Job::Data { task, data } => format!("{data}[{task}]"),
-            Job::Expert { task } => format!("expert[{task}]"),
-            Job::Velocity { lambda } => format!("velocity[{}]", lambda.label()),
-            other => other.name().to_string(),
-        }
-    }
-    fn reader(&self) -> Reader {
-        self.method().map(Reader::Model).unwrap_or(Reader::Data)
-    }
+/// Which settings a cell of `job` reads (`Scope` in the settings table).
+fn reader(job: &Job) -> Reader {
+    job.method().map(Reader::Model).unwrap_or(Reader::Data)
 }
 
 /// What a dependency is.
@@ -271,16 +168,35 @@ fn cell_id(key: &HashKey<'_>) -> String {
 }
 
 /// Builds a plan: cells added after their dependencies; equal ids are one cell. Suites that
-/// plan their own shape ([`Suite::plan`]) add cells through it.
+/// plan their own shape ([`crate::core::suite::Suite::plan`]) add cells through it.
 pub struct PlanBuilder<'s> {
     spec: &'s Spec,
-    suite: &'static dyn Suite,
+    /// The suite's name and version ([`crate::core::suite::Suite::version`]), in every id.
+    suite: &'static str,
+    suite_version: &'static str,
     cells: Vec<Cell>,
     index: BTreeMap<String, usize>,
     notes: Vec<String>,
 }
 
-impl PlanBuilder<'_> {
+impl<'s> PlanBuilder<'s> {
+    /// An empty plan of `spec`, whose suite is `suite` at `suite_version`.
+    pub fn new(spec: &'s Spec, suite: &'static str, suite_version: &'static str) -> Self {
+        Self { spec, suite, suite_version, cells: Vec::new(), index: BTreeMap::new(), notes: Vec::new() }
+    }
+
+    /// The plan built.
+    pub fn finish(self) -> Plan {
+        Plan {
+            spec: self.spec.name.clone(),
+            suite: self.suite,
+            learn_version: crate::learn::LEARN_VERSION,
+            suite_version: self.suite_version,
+            cells: self.cells,
+            notes: self.notes,
+        }
+    }
+
     /// Adds a cell (or finds the equal one already planned) and returns its id. Every
     /// dependency must have been added before.
     pub fn add(
@@ -292,8 +208,8 @@ impl PlanBuilder<'_> {
         deps: Vec<Dep>,
     ) -> String {
         let v = &self.spec.variants[variant];
-        let settings = v.settings.relevant_to(job.reader());
-        let train_settings = v.settings.training_of(job.reader());
+        let settings = v.settings.relevant_to(reader(&job));
+        let train_settings = v.settings.training_of(reader(&job));
         let dep_ids: Vec<String> = deps.iter().map(|d| d.id.clone()).collect();
         let dep_trains: Vec<String> = deps
             .iter()
@@ -303,13 +219,13 @@ impl PlanBuilder<'_> {
             .collect();
         // A data cell (demos) is made by the suite alone: the learning core's version is not
         // part of it, so a change there retrains models without collecting demos again.
-        let version = if job.method().is_none() { "data" } else { LEARN_VERSION };
+        let version = if job.method().is_none() { "data" } else { crate::learn::LEARN_VERSION };
         let key = |purpose, settings, deps| {
             cell_id(&HashKey {
                 version,
-                suite_version: self.suite.version(),
+                suite_version: self.suite_version,
                 purpose,
-                suite: self.suite.name(),
+                suite: self.suite,
                 job: &job,
                 tasks: &tasks,
                 seed,
@@ -323,7 +239,7 @@ impl PlanBuilder<'_> {
             self.index.insert(id.clone(), self.cells.len());
             self.cells.push(Cell {
                 id: id.clone(),
-                suite: self.suite.name(),
+                suite: self.suite,
                 job,
                 tasks,
                 seed,
@@ -354,22 +270,6 @@ impl PlanBuilder<'_> {
         if !self.notes.contains(&text) {
             self.notes.push(text);
         }
-    }
-}
-
-/// Expands `spec` into its cells, the way its suite plans them ([`Suite::plan`]; most use
-/// [`standard`]). The spec was validated against `registry`, so its suite is there.
-pub fn plan(spec: &Spec, registry: &Registry) -> Plan {
-    let suite = registry.get(spec.suite).expect("a validated spec names a registered suite");
-    let mut b = PlanBuilder { spec, suite, cells: Vec::new(), index: BTreeMap::new(), notes: Vec::new() };
-    suite.plan(spec, &mut b);
-    Plan {
-        spec: spec.name.clone(),
-        suite: suite.name(),
-        learn_version: LEARN_VERSION,
-        suite_version: suite.version(),
-        cells: b.cells,
-        notes: b.notes,
     }
 }
 

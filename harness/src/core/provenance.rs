@@ -34,11 +34,13 @@ fn read_revision() -> String {
     }
 }
 
-pub fn versions(suite: &dyn super::suite::Suite) -> BTreeMap<String, String> {
+/// The versions an archive records: this build's, the learning core's and its suite's
+/// (`suite_version`, [`crate::core::suite::Suite::version`]).
+pub fn versions(suite_version: &str) -> BTreeMap<String, String> {
     [
         ("flowdistill", env!("CARGO_PKG_VERSION")),
-        ("learn_version", super::plan::LEARN_VERSION),
-        ("suite_version", suite.version()),
+        ("learn_version", crate::learn::LEARN_VERSION),
+        ("suite_version", suite_version),
         // Which backends this binary has; each cell's own is in the `cells` table.
         ("backends", if cfg!(feature = "libtorch") { "flex, libtorch (torch 2.9.0)" } else { "flex" }),
         ("rustc", env!("FLOWDISTILL_RUSTC")),

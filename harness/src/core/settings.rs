@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use super::plan::MethodName;
+use super::method::{Job, MethodName};
 use crate::learn::amalgam::FeatureSite;
 use crate::learn::methods::Method;
 use crate::learn::sampler::{SamplerConfig, Solver, TimeGrid};
@@ -249,10 +249,18 @@ pub const LEARNING: &[SettingDef] = &[
     SettingDef { name: "checkpoint_every", kind: NONNEG, scope: Scope::Run, smoke: I(0), default: I(0), doc: "a model saves its whole training state every this many steps (0: never), and a killed cell resumes from the last one; in no id" },
 ];
 
+/// One suite as the settings reference shows it: its name, its table and its profiles.
+pub struct SuiteSettings {
+    pub name: &'static str,
+    pub table: Table,
+    pub profiles: &'static [Profile],
+}
+
 /// The settings reference (`docs/settings.md`, `flowdistill settings --markdown`): every
-/// row of every suite in `registry`, with its kind, scope (which cells' ids it enters),
-/// values at each profile and meaning. A test keeps the committed file equal to it.
-pub fn reference(registry: &super::suite::Registry) -> String {
+/// row of every suite given (a registry's, [`crate::core::suite::Registry::settings_reference`]),
+/// with its kind, scope (which cells' ids it enters), values at each profile and meaning. A
+/// test keeps the committed file equal to it.
+pub fn reference(suites: &[SuiteSettings]) -> String {
     let mut out = String::from(
         "# Settings\n\nGenerated from the settings tables (`harness/src/core/settings.rs`, \
          `harness/src/suites/*/mod.rs`) by `./flowdistill settings > docs/settings.md`; \
@@ -319,22 +327,22 @@ pub fn reference(registry: &super::suite::Registry) -> String {
             ));
         }
     };
-    for suite in registry.all() {
-        let t = Table { learning: !suite.methods().is_empty(), suite: suite.settings() };
+    for suite in suites {
+        let t = suite.table;
         out.push_str(&format!(
             "\n## Suite `{}`\n\nProfiles (`profile:` in a spec; the first is the default):\n\n",
-            suite.name()
+            suite.name
         ));
-        for p in suite.profiles() {
+        for p in suite.profiles {
             out.push_str(&format!("- `{}`: {}\n", p.name, p.doc));
         }
         if t.learning {
             out.push_str("\nTraining and sampling (every suite that trains models):\n");
-            table(&mut out, LEARNING, suite.profiles(), t);
+            table(&mut out, LEARNING, suite.profiles, t);
         }
-        if !suite.settings().is_empty() {
-            out.push_str(&format!("\nThe `{}` suite's own:\n", suite.name()));
-            table(&mut out, suite.settings(), suite.profiles(), t);
+        if !t.suite.is_empty() {
+            out.push_str(&format!("\nThe `{}` suite's own:\n", suite.name));
+            table(&mut out, t.suite, suite.profiles, t);
         }
     }
     out
@@ -574,8 +582,7 @@ impl Settings {
 
     /// What a model cell's job trains by, with amalgamation's block on `site`; none for a
     /// data cell.
-    pub fn method(&self, job: &super::plan::Job, site: FeatureSite) -> Option<Method> {
-        use super::plan::Job;
+    pub fn method(&self, job: &Job, site: FeatureSite) -> Option<Method> {
         Some(match job {
             Job::Data { .. } => return None,
             Job::Expert { .. } | Job::Naive => Method::Cfm,

@@ -23,8 +23,9 @@ use serde::{Deserialize, Serialize};
 
 use super::archive::{Archive, ArchiveError, atomic_write, read_json, write_json};
 use super::engine;
-use super::plan::{self, Plan};
-use super::spec::{self, Spec};
+use super::plan::Plan;
+use super::spec::Spec;
+use super::specfile;
 use super::suite::Registry;
 
 /// `sbatch` options of a submission.
@@ -140,14 +141,14 @@ impl Submission {
 }
 
 pub fn replan(sub: &Submission, registry: &Registry) -> Result<(Spec, Plan), SlurmError> {
-    let s = spec::parse_with_profile(
+    let s = specfile::parse_with_profile(
         &sub.spec_source,
         Path::new(&sub.spec_path),
         registry,
         sub.profile.as_deref(),
     )
     .map_err(|e| SlurmError::Input(e.to_string()))?;
-    let p = plan::plan(&s, registry);
+    let p = registry.plan(&s);
     Ok((s, p))
 }
 

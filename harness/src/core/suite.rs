@@ -5,67 +5,21 @@
 //! archive, report, compare, verify) reaches suites only through this trait and a
 //! [`Registry`]; it never names one (a test in `core/mod.rs` keeps it so).
 
-use std::collections::BTreeMap;
 use std::fmt;
 
-use serde::de::{self, Deserializer, MapAccess, Visitor};
-use serde::{Deserialize, Serialize};
 use serde_saphyr::Spanned;
 
-use super::archive::{ArchiveError, CellDir, CheckpointHeader, Columns, Manifest, Segment, TrainedModel};
-use super::plan::{self, Cell, MethodName, PlanBuilder};
-use super::report::{ReportFile, Summary};
-use super::settings::{PROFILES, Profile, Scalar, SettingDef};
-use super::spec::{Ctx, SpecError};
+use super::archive::{ArchiveError, CellDir, CheckpointHeader, Segment, TrainedModel};
+pub use super::archive::{CellOutput, Metric};
+use super::method::MethodName;
+pub use super::plan::DataKind;
+use super::plan::{self, Cell, Plan, PlanBuilder};
+pub use super::report::ReportView;
+use super::report::{self, ReportFile};
+use super::settings::{PROFILES, Profile, SettingDef, SuiteSettings, Table};
+use super::spec::Spec;
+pub use super::spec::{Ctx, SpecError, TaskDef, TaskEntry};
 use crate::learn::Compute;
-
-/// A task as the core sees it: a name, and the definition its cells' ids hash (the toy's
-/// `mu` and `sigma`, a Panda scene's digest).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TaskDef {
-    pub name: String,
-    pub definition: serde_json::Value,
-}
-
-/// One entry of a spec's `tasks:` list, before its suite reads it: a bare name
-/// (`close_door`) or a mapping of scalars (`{name: a, mu: -5, sigma: 0.2}`), every key and
-/// value with its location.
-#[derive(Debug, Clone)]
-pub enum TaskEntry {
-    Name(String),
-    Fields(Vec<(Spanned<String>, Spanned<Scalar>)>),
-}
-
-impl<'de> Deserialize<'de> for TaskEntry {
-    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        struct V;
-        impl<'de> Visitor<'de> for V {
-            type Value = TaskEntry;
-            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
-                f.write_str("a task name or a mapping that defines a task")
-            }
-            fn visit_str<E: de::Error>(self, v: &str) -> Result<TaskEntry, E> {
-                Ok(TaskEntry::Name(v.to_string()))
-            }
-            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<TaskEntry, A::Error> {
-                let mut fields = Vec::new();
-                while let Some(k) = map.next_key::<Spanned<String>>()? {
-                    fields.push((k, map.next_value::<Spanned<Scalar>>()?));
-                }
-                Ok(TaskEntry::Fields(fields))
-            }
-        }
-        d.deserialize_any(V)
-    }
-}
-
-/// A data cell a suite asks for on behalf of a task's models (the Panda's demos): the core
-/// plans one per task and settings, and makes every model of the task depend on it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct DataKind {
-    /// What the data is called in labels and tables (`demos`).
-    pub name: &'static str,
-}
 
 /// What a cell's dependencies resolved to, in the order of `cell.dependencies`.
 pub struct Resolved<'a> {
@@ -142,28 +96,6 @@ impl TrainCheckpoints<'_> {
     }
 }
 
-/// A metric of a cell: `value` measured on `n` samples or episodes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Metric {
-    pub task: Option<String>,
-    pub metric: String,
-    pub value: f64,
-    pub n: u64,
-}
-
-/// What a cell returns; the engine writes it.
-#[derive(Debug, Default)]
-pub struct CellOutput {
-    pub metrics: Vec<Metric>,
-    /// Rows for the suite's own tables ([`Suite::tables`]), by table name.
-    pub tables: BTreeMap<String, Columns>,
-    /// The trained model (model cells), kept under the cell's training id.
-    pub trained: Option<TrainedModel>,
-    pub train_seconds: f64,
-    pub eval_seconds: f64,
-    pub log: Vec<String>,
-}
-
 /// Why a cell failed.
 #[derive(Debug, thiserror::Error)]
 pub enum CellError {
@@ -202,7 +134,7 @@ pub trait Suite: Send + Sync {
     /// How a spec's cells are planned from the common axes (tasks / task_sets / k, methods,
     /// lambdas, seeds, grid, zip). The default is the paper's shape, [`plan::standard`]:
     /// data cells, experts, students.
-    fn plan(&self, spec: &super::spec::Spec, b: &mut PlanBuilder<'_>) {
+    fn plan(&self, spec: &Spec, b: &mut PlanBuilder<'_>) {
         plan::standard(spec, self.data(), b)
     }
     /// What a model cell trains for, as `plan` shows it (none for a data cell): by default
@@ -232,13 +164,6 @@ pub struct SettingsConflict {
     pub message: String,
 }
 
-/// What a suite's report reads: the manifest, the metrics summary and the tables.
-pub struct ReportView<'a> {
-    pub archive: &'a super::archive::Archive,
-    pub manifest: &'a Manifest,
-    pub summary: &'a Summary,
-}
-
 /// The suites a binary (or a test) knows.
 #[derive(Clone)]
 pub struct Registry {
@@ -262,6 +187,28 @@ impl Registry {
     }
     pub fn all(&self) -> &[&'static dyn Suite] {
         &self.suites
+    }
+    /// Expands `spec` into its cells, the way its suite plans them ([`Suite::plan`]; most
+    /// use [`plan::standard`]). The spec was validated against this registry, so its suite
+    /// is here.
+    pub fn plan(&self, spec: &Spec) -> Plan {
+        let suite = self.get(spec.suite).expect("a validated spec names a registered suite");
+        let mut b = PlanBuilder::new(spec, suite.name(), suite.version());
+        suite.plan(spec, &mut b);
+        b.finish()
+    }
+    /// The settings reference of these suites ([`super::settings::reference`]).
+    pub fn settings_reference(&self) -> String {
+        let suites: Vec<SuiteSettings> = self
+            .suites
+            .iter()
+            .map(|s| SuiteSettings {
+                name: s.name(),
+                table: Table { learning: !s.methods().is_empty(), suite: s.settings() },
+                profiles: s.profiles(),
+            })
+            .collect();
+        super::settings::reference(&suites)
     }
 }
 
@@ -288,5 +235,15 @@ impl CommandFailure {
         let code =
             if matches!(e, ArchiveError::NotAnArchive { .. } | ArchiveError::Refused { .. }) { 2 } else { 1 };
         Self { code, message: e.to_string() }
+    }
+}
+
+/// A report draws its suite's pieces through the registry ([`report::write`]).
+impl report::SuiteReports for Registry {
+    fn names(&self) -> Vec<&'static str> {
+        Registry::names(self)
+    }
+    fn report(&self, suite: &str, view: &ReportView<'_>) -> Option<Result<Vec<ReportFile>, ArchiveError>> {
+        self.get(suite).map(|s| s.report(view))
     }
 }

@@ -24,6 +24,10 @@ use self::train::Batch;
 
 pub use self::net::NetError;
 
+/// Bumped whenever the learning core (losses, training loop, samplers, networks) would give
+/// other numbers for the same settings: part of every cell's hash.
+pub const LEARN_VERSION: &str = "learn-7";
+
 /// A seed for one purpose, derived from a cell's seed: every random stream of a cell is a
 /// function of `(seed, purpose)`, so the same data reaches an expert and its students.
 pub fn derive_seed(seed: u64, purpose: &str) -> u64 {

@@ -8,7 +8,7 @@
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use harness::core::archive::{ArchiveError, ColumnData, Columns, TrainedModel};
-use harness::core::plan::{Job, MethodName};
+use harness::core::method::{Job, MethodName};
 use harness::core::report::ReportFile;
 use harness::core::settings::{Kind, Scope, SettingDef, Value};
 use harness::core::spec::{Ctx, SpecError};

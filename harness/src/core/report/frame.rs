@@ -3,7 +3,7 @@
 use polars::prelude::*;
 
 use super::super::archive::{Archive, ArchiveError, Manifest};
-use super::super::plan::MethodName;
+use super::super::method::MethodName;
 
 fn col<'a>(df: &'a DataFrame, name: &str) -> PolarsResult<&'a Series> {
     Ok(df.column(name)?.as_materialized_series())

@@ -16,9 +16,8 @@ use std::sync::Once;
 use plotters::style::FontStyle;
 use statrs::distribution::{ContinuousCDF, StudentsT};
 
-use super::archive::{Archive, ArchiveError, atomic_write};
-use super::plan::MethodName;
-use super::suite::{Registry, ReportView};
+use super::archive::{Archive, ArchiveError, Manifest, atomic_write};
+use super::method::MethodName;
 use frame::{MetricRow, ModelKey};
 
 /// A report file: its name in the report folder and its bytes.
@@ -416,6 +415,21 @@ pub fn check_target(out: &Path, suite: &str, spec_name: &str, force: bool) -> Re
     Ok(())
 }
 
+/// What a suite's report reads: the manifest, the metrics summary and the tables.
+pub struct ReportView<'a> {
+    pub archive: &'a Archive,
+    pub manifest: &'a Manifest,
+    pub summary: &'a Summary,
+}
+
+/// The suites whose pieces a report draws: [`crate::core::suite::Registry`] is one.
+pub trait SuiteReports {
+    /// The names of the suites there are.
+    fn names(&self) -> Vec<&'static str>;
+    /// Suite `suite`'s pieces of the report of `view`; none when there is no such suite.
+    fn report(&self, suite: &str, view: &ReportView<'_>) -> Option<Result<Vec<ReportFile>, ArchiveError>>;
+}
+
 /// Writes the whole report for `archive` into `out` after verifying it: `metrics.csv`, then
 /// its suite's pieces, then `archive.json` naming the archive ([`Source`]). A folder that
 /// holds another archive's report is refused unless `force` ([`check_target`]). Returns the
@@ -423,7 +437,7 @@ pub fn check_target(out: &Path, suite: &str, spec_name: &str, force: bool) -> Re
 pub fn write(
     archive: &Archive,
     out: &Path,
-    registry: &Registry,
+    registry: &dyn SuiteReports,
     force: bool,
 ) -> Result<Vec<PathBuf>, ArchiveError> {
     let manifest = archive.open_verified()?;
@@ -434,14 +448,17 @@ pub fn write(
         manifest_blake3: archive.identity()?,
         revision: manifest.revision.clone(),
     };
-    let suite = registry.get(&manifest.suite).ok_or_else(|| ArchiveError::Invalid {
+    let unknown = || ArchiveError::Invalid {
         path: archive.manifest_path(),
         message: format!(
             "suite {:?} is not known to this build; expected one of {}",
             manifest.suite,
             registry.names().join(", ")
         ),
-    })?;
+    };
+    if !registry.names().contains(&manifest.suite.as_str()) {
+        return Err(unknown());
+    }
     let rows = frame::metrics(archive, &manifest)?;
     let summary = summarize(&rows);
     // The manifest lists the unfinished cells' ids; their labels and reasons are read only
@@ -461,7 +478,7 @@ pub fn write(
     };
     put("metrics.csv", csv(&summary).as_bytes())?;
     let view = ReportView { archive, manifest: &manifest, summary: &summary };
-    for (name, bytes) in suite.report(&view)? {
+    for (name, bytes) in registry.report(&manifest.suite, &view).ok_or_else(unknown)?? {
         let bytes = match &note {
             Some(n) => with_note(&name, bytes, n),
             None => bytes,

@@ -17,7 +17,7 @@ use plotters::prelude::*;
 use super::paper;
 use super::report::{self, Average, Group, Model};
 use crate::core::archive::ArchiveError;
-use crate::core::plan::MethodName;
+use crate::core::method::MethodName;
 use crate::core::report::frame;
 use crate::core::report::{Figure, ReportFile, display_name, render};
 use crate::core::stats;

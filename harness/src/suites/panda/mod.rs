@@ -25,7 +25,8 @@ use tasks::suite::demos::DemoConfig;
 use tasks::suite::{self, Task};
 
 use crate::core::archive::{ArchiveError, ColumnData, Columns};
-use crate::core::plan::{Cell, Job, MethodName};
+use crate::core::method::{Job, MethodName};
+use crate::core::plan::Cell;
 use crate::core::report::frame::{floats, strs, uints};
 use crate::core::report::{ReportFile, csv_field};
 use crate::core::settings::{Kind, Profile, Scope, SettingDef, Settings, Value};

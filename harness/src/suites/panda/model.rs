@@ -27,7 +27,8 @@ use tasks::suite::{self, Episode};
 use super::files::{DemoRows, read_demos};
 use super::key;
 use crate::core::archive::{CellDir, ColumnData, Columns, TrainedModel};
-use crate::core::plan::{Cell, Job, MethodName};
+use crate::core::method::{Job, MethodName};
+use crate::core::plan::Cell;
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
 use crate::learn::amalgam::FeatureSite;
@@ -768,7 +769,7 @@ pub fn step_cost(
     let data = random_windows(&cfg, batch, &mut seeded(0, "step cost data"));
     let optim = crate::learn::train::OptimConfig {
         batch_size: batch,
-        ..s.optim(crate::core::plan::MethodName::Expert, 1)
+        ..s.optim(crate::core::method::MethodName::Expert, 1)
     };
     let threads = compute.threads();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;

@@ -20,7 +20,7 @@ use polars::prelude::DataType;
 use super::paper::{self, Published, table1_tasks};
 use super::training;
 use crate::core::archive::ArchiveError;
-use crate::core::plan::MethodName;
+use crate::core::method::MethodName;
 use crate::core::report::frame::{self, ModelKey};
 use crate::core::report::{ReportFile, TableData, csv_field, display_name, latex, markdown};
 use crate::core::stats::{self, BOOTSTRAP_RESAMPLES, Runs};

@@ -18,7 +18,7 @@ use std::collections::BTreeMap;
 use super::key;
 use super::model::net_config;
 use crate::core::archive::ArchiveError;
-use crate::core::plan::MethodName;
+use crate::core::method::MethodName;
 use crate::core::report::frame::{self, ModelKey};
 use crate::core::report::{ReportFile, csv_field, display_name};
 use crate::core::settings::{Scalar, Settings, check};

@@ -16,8 +16,8 @@ fn opts(out: PathBuf) -> RunOptions {
 fn tiny() -> (Spec, Plan) {
     let text = "name: resume\nprofile: smoke\nmethods: [velocity]\nlambda: [1]\nseeds: [0]\n\
                 settings: {steps: 30, n_data: 64, n_eval: 100, sample_steps: 4, batch_size: 32}\n";
-    let spec = crate::core::spec::parse(text, std::path::Path::new("r.yaml"), &registry()).unwrap();
-    let plan = crate::core::plan::plan(&spec, &registry());
+    let spec = crate::core::specfile::parse(text, std::path::Path::new("r.yaml"), &registry()).unwrap();
+    let plan = registry().plan(&spec);
     (spec, plan)
 }
 
@@ -56,8 +56,8 @@ fn resume_after_a_simulated_crash_trains_only_the_lost_cell() {
 fn the_ready_queue_runs_what_others_wait_on_first_and_naive_last() {
     let text = "name: x\nsuite: panda\nprofile: smoke\ntask_sets: [[close_door, open_box]]\n\
                 methods: [expert, naive, amalgamation, target, velocity]\nlambda: [0.5]\nseeds: [0]\n";
-    let spec = crate::core::spec::parse(text, std::path::Path::new("x.yaml"), &registry()).unwrap();
-    let plan = crate::core::plan::plan(&spec, &registry());
+    let spec = crate::core::specfile::parse(text, std::path::Path::new("x.yaml"), &registry()).unwrap();
+    let plan = registry().plan(&spec);
     let todo: Vec<&Cell> = plan.cells.iter().collect();
     let queue = ReadyQueue::new(&todo);
     // One loop: cells in the order they are taken.

@@ -118,3 +118,156 @@ fn the_guard_fails_on_a_core_file_that_names_a_suite() {
     assert!(!files.iter().any(|p| p.ends_with("clean.rs")), "{found:#?}");
     assert!(found.iter().any(|f| f.contains("close_door")), "a test module is read too: {found:#?}");
 }
+
+/// The module of `core/` that `file` (under `core`) belongs to: `archive` for `archive.rs`,
+/// `report` for `report/mod.rs` and `report/frame.rs`.
+fn core_module(core: &Path, file: &Path) -> String {
+    let rel = file.strip_prefix(core).expect("a file of the core");
+    let first = rel.components().next().expect("a path").as_os_str().to_string_lossy().to_string();
+    first.trim_end_matches(".rs").to_string()
+}
+
+/// The modules of the core that one line of code names: `super::NAME` (`super::super::` from
+/// a submodule's file), `crate::core::NAME`, and each name of a `{...}` group after either.
+fn named_modules(code: &str, nested: bool) -> Vec<String> {
+    let mut out = Vec::new();
+    let prefixes: &[&str] =
+        if nested { &["super::super::", "crate::core::"] } else { &["super::", "crate::core::"] };
+    for prefix in prefixes {
+        for (i, _) in code.match_indices(prefix) {
+            // `super::super::x` also contains `super::x`: read only where a prefix starts.
+            let before = &code[..i];
+            if before.ends_with("super::")
+                || before.ends_with(|c: char| c.is_ascii_alphanumeric() || c == '_')
+            {
+                continue;
+            }
+            let rest = &code[i + prefix.len()..];
+            let ident = |s: &str| {
+                s.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect::<String>()
+            };
+            if let Some(group) = rest.strip_prefix('{') {
+                let (mut depth, mut start) = (0usize, 0usize);
+                for (j, c) in group.char_indices() {
+                    match c {
+                        '{' => depth += 1,
+                        '}' if depth == 0 => {
+                            out.push(ident(group[start..j].trim_start()));
+                            break;
+                        }
+                        '}' => depth -= 1,
+                        ',' if depth == 0 => {
+                            out.push(ident(group[start..j].trim_start()));
+                            start = j + 1;
+                        }
+                        _ => {}
+                    }
+                }
+            } else {
+                out.push(ident(rest));
+            }
+        }
+    }
+    out.retain(|m| !m.is_empty());
+    out
+}
+
+/// The import graph of the core's modules under `core`: which modules each one's files name
+/// in code (comments are prose), tests included.
+fn core_graph(core: &Path) -> std::collections::BTreeMap<String, std::collections::BTreeSet<String>> {
+    let files = rust_files(core);
+    let modules: std::collections::BTreeSet<String> =
+        files.iter().map(|f| core_module(core, f)).filter(|m| m != "mod").collect();
+    let mut graph: std::collections::BTreeMap<String, std::collections::BTreeSet<String>> =
+        modules.iter().map(|m| (m.clone(), Default::default())).collect();
+    for f in &files {
+        let from = core_module(core, f);
+        if from == "mod" {
+            continue; // core/mod.rs declares the modules
+        }
+        // A file in a module's folder other than its mod.rs reaches the core by `super::super::`.
+        let nested = f.parent() != Some(core) && f.file_name().is_some_and(|n| n != "mod.rs");
+        for line in std::fs::read_to_string(f).unwrap().lines() {
+            let l = line.trim_start();
+            if l.starts_with("//") {
+                continue;
+            }
+            let code = l.split(" //").next().unwrap_or(l);
+            for to in named_modules(code, nested) {
+                if to != from && modules.contains(&to) {
+                    graph.get_mut(&from).unwrap().insert(to);
+                }
+            }
+        }
+    }
+    graph
+}
+
+/// A circle of the graph (`a -> b -> a`), if it has one.
+fn circle(
+    graph: &std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
+) -> Option<Vec<String>> {
+    fn visit(
+        m: &str,
+        graph: &std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
+        path: &mut Vec<String>,
+        done: &mut std::collections::BTreeSet<String>,
+    ) -> Option<Vec<String>> {
+        if let Some(i) = path.iter().position(|p| p == m) {
+            let mut c = path[i..].to_vec();
+            c.push(m.to_string());
+            return Some(c);
+        }
+        if done.contains(m) {
+            return None;
+        }
+        path.push(m.to_string());
+        for to in &graph[m] {
+            if let Some(c) = visit(to, graph, path, done) {
+                return Some(c);
+            }
+        }
+        path.pop();
+        done.insert(m.to_string());
+        None
+    }
+    let mut done = std::collections::BTreeSet::new();
+    graph.keys().find_map(|m| visit(m, graph, &mut Vec::new(), &mut done))
+}
+
+/// The core's modules import each other without a circle (issue 35): from the bottom,
+/// `method`, `stats`, `memory`; `settings`; `provenance`; `spec`; `plan`; `archive`;
+/// `report`; the seam `suite`; and above it what reads specs and runs them (`specfile`,
+/// `tables`, `engine`, `slurm`, `compare`). ARCHITECTURE.md gives the layers.
+#[test]
+fn the_core_imports_without_a_circle() {
+    let core = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/core");
+    let graph = core_graph(&core);
+    assert!(graph["suite"].contains("archive") && graph["engine"].contains("suite"), "{graph:#?}");
+    if let Some(c) = circle(&graph) {
+        panic!("the core's modules import in a circle: {}\n{graph:#?}", c.join(" -> "));
+    }
+}
+
+/// The circle test catches a circle through a submodule's file and a `{...}` group, and
+/// passes names in comments and the same layering without the back edge.
+#[test]
+fn the_circle_test_fails_on_a_core_with_a_circle() {
+    let dir = tempfile::tempdir().unwrap();
+    let core = dir.path().join("core");
+    std::fs::create_dir_all(core.join("report")).unwrap();
+    std::fs::write(core.join("mod.rs"), "pub mod archive;\npub mod plan;\npub mod report;\n").unwrap();
+    std::fs::write(core.join("plan.rs"), "// super::report is prose\nuse crate::learn::X;\n").unwrap();
+    std::fs::write(core.join("report/mod.rs"), "pub mod frame;\nuse super::{archive::A, plan};\n").unwrap();
+    std::fs::write(core.join("archive.rs"), "use super::plan::Cell;\n").unwrap();
+    assert_eq!(circle(&core_graph(&core)), None, "{:#?}", core_graph(&core));
+    std::fs::write(
+        core.join("report/frame.rs"),
+        "use super::frame::X;\nfn f() { super::super::plan::g() }\n",
+    )
+    .unwrap();
+    assert_eq!(circle(&core_graph(&core)), None, "{:#?}", core_graph(&core));
+    std::fs::write(core.join("plan.rs"), "fn f() -> crate::core::report::frame::Row { todo!() }\n").unwrap();
+    let c = circle(&core_graph(&core)).expect("plan -> report -> plan is a circle");
+    assert!(c.contains(&"plan".to_string()) && c.contains(&"report".to_string()), "{c:?}");
+}

@@ -1,16 +1,17 @@
 //! `core::plan` through the real registry (moved from its own test module, which may not name a suite).
 
+use crate::core::method::Job;
 use crate::core::plan::*;
-use crate::core::spec;
 use crate::core::spec::Spec;
+use crate::core::specfile;
 use crate::suites::registry;
 use std::path::Path;
 
 fn parse(text: &str) -> Spec {
-    spec::parse(text, Path::new("t.yaml"), &registry()).unwrap_or_else(|e| panic!("{e}"))
+    specfile::parse(text, Path::new("t.yaml"), &registry()).unwrap_or_else(|e| panic!("{e}"))
 }
 fn plan_of(text: &str) -> Plan {
-    plan(&parse(text), &registry())
+    registry().plan(&parse(text))
 }
 
 const SNAPSHOT_SPEC: &str = "\
@@ -174,8 +175,8 @@ fn every_sweep_plans_the_ids_it_planned() {
     assert!(files.len() >= 10, "expected the sweeps of sweeps/, found {}", files.len());
     let mut out = String::new();
     for f in &files {
-        let s = spec::load(f, &registry()).unwrap_or_else(|e| panic!("{e}"));
-        let p = plan(&s, &registry());
+        let s = specfile::load(f, &registry()).unwrap_or_else(|e| panic!("{e}"));
+        let p = registry().plan(&s);
         let json = serde_json::to_string_pretty(&p).expect("plans serialise");
         let name = f.file_name().unwrap().to_string_lossy();
         out.push_str(&format!(

@@ -5,7 +5,7 @@ use crate::suites::registry;
 #[test]
 fn docs_settings_reference_is_the_tables() {
     let committed = include_str!("../../../../docs/settings.md");
-    let generated = crate::core::settings::reference(&registry());
+    let generated = registry().settings_reference();
     assert!(
         committed == generated,
         "docs/settings.md differs from the settings tables: regenerate it with \
@@ -23,7 +23,7 @@ fn no_setting_name_collides_with_a_key_column_or_another_row() {
         let mut names: Vec<&str> =
             crate::core::settings::LEARNING.iter().chain(s.settings()).map(|d| d.name).collect();
         for n in &names {
-            assert!(!crate::core::archive::KEY_COLUMNS.contains(n), "{}: `{n}` is a key column", s.name());
+            assert!(!crate::core::tables::KEY_COLUMNS.contains(n), "{}: `{n}` is a key column", s.name());
         }
         let len = names.len();
         names.sort();

@@ -9,7 +9,7 @@ use crate::learn::lambda::LambdaSchedule;
 use crate::suites::registry;
 
 fn parse(text: &str) -> Result<Spec, SpecError> {
-    crate::core::spec::parse(text, Path::new("s.yaml"), &registry())
+    crate::core::specfile::parse(text, Path::new("s.yaml"), &registry())
 }
 fn err(text: &str) -> SpecError {
     parse(text).expect_err("the spec is rejected")
@@ -48,7 +48,7 @@ fn exclude_leaves_out_a_variant_at_some_sizes_and_checks_its_entries() {
     let s = parse(&format!("{spec}exclude:\n  - {{hidden: 64, k: [2]}}\n")).unwrap();
     let wide = s.variants.iter().position(|v| v.axes.get("hidden") == Some(&Value::Int(64))).unwrap();
     assert!(s.excludes(wide, 2) && !s.excludes(wide, 3) && !s.excludes(1 - wide, 2));
-    let p = crate::core::plan::plan(&s, &registry());
+    let p = registry().plan(&s);
     let naive: Vec<_> =
         p.cells.iter().filter(|c| c.job.method().is_some()).map(|c| (c.tasks.len(), c.variant)).collect();
     assert_eq!(naive.len(), 3, "{naive:?}: 2 sizes x 2 widths less one");

@@ -11,7 +11,7 @@ use serde_saphyr::Spanned;
 use tasks::ToyTask;
 
 use crate::core::archive::ArchiveError;
-use crate::core::plan::MethodName;
+use crate::core::method::MethodName;
 use crate::core::report::ReportFile;
 use crate::core::settings::{Kind, POS, Scalar, Scope, SettingDef, Value};
 use crate::core::spec::{Ctx, SpecError, valid_name};

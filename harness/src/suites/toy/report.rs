@@ -1,7 +1,7 @@
 //! The toy's pieces of a report: its tables (`metrics.md`, `metrics.tex`) and its figure.
 
 use crate::core::archive::ArchiveError;
-use crate::core::plan::MethodName;
+use crate::core::method::MethodName;
 use crate::core::report::frame::ModelKey;
 use crate::core::report::{ReportFile, Style, Summary, TableData, display_name, fmt_agg, latex, markdown};
 use crate::core::suite::ReportView;

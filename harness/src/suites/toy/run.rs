@@ -15,7 +15,8 @@ use tasks::ToyTask;
 
 use super::key;
 use crate::core::archive::{ColumnData, Columns, TrainedModel};
-use crate::core::plan::{Cell, Job};
+use crate::core::method::Job;
+use crate::core::plan::Cell;
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
 use crate::learn::amalgam::FeatureSite;
@@ -461,15 +462,15 @@ fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::plan::{Plan, plan};
-    use crate::core::spec;
+    use crate::core::plan::Plan;
+    use crate::core::specfile;
     use crate::learn::train::{Batcher, OptimConfig};
     use crate::suites::registry;
     use burn::module::{ModuleVisitor, Param};
     use std::path::Path;
 
     fn plan_of(text: &str) -> Plan {
-        plan(&spec::parse(text, Path::new("t.yaml"), &registry()).unwrap(), &registry())
+        registry().plan(&specfile::parse(text, Path::new("t.yaml"), &registry()).unwrap())
     }
 
     fn metric(r: &ToyResult, name: &str, task: &str) -> f64 {
