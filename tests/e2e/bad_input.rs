@@ -443,3 +443,29 @@ fn every_shipped_sweep_validates() {
     }
     assert!(n >= 10, "{n} sweep files");
 }
+
+/// A reader that stops reading (`plan --json | head -c 100`) ends the command quietly: no
+/// panic, no backtrace (Rust ignores SIGPIPE unless the binary says otherwise).
+#[test]
+fn a_closed_stdout_ends_a_command_without_a_panic() {
+    use std::io::Read;
+    let sb = Sandbox::new();
+    let seeds: Vec<String> = (0..400).map(|s| s.to_string()).collect();
+    sb.write("spec.yaml", &tiny_spec("pipe", &format!("methods: [naive]\nseeds: [{}]\n", seeds.join(", "))));
+    // Far more than a pipe holds (64 KiB on Linux), so the writer is still writing when the
+    // reader goes.
+    let whole = sb.run(&["plan", "spec.yaml", "--json"]);
+    assert!(whole.status.success() && whole.stdout.len() > 256 << 10, "{}", stderr(&whole));
+    let mut child = sb
+        .command(&["plan", "spec.yaml", "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the binary starts");
+    let mut first = [0u8; 100];
+    child.stdout.take().expect("piped").read_exact(&mut first).expect("the plan's first bytes");
+    // The pipe's reading end is closed here (dropped), before the plan is all written.
+    let o = child.wait_with_output().expect("the binary ends");
+    let err = stderr(&o);
+    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+}
