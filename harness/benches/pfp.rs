@@ -196,7 +196,7 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
 fn training(c: &mut Criterion) {
     let s = profile("cpu");
     let cfg = net_config(&s, false, 0);
-    bench_size(c, "cpu_profile", &s, &cfg, s.count("batch_size"), 40);
+    bench_size(c, "cpu_profile", &s, &cfg, s.get(harness::core::settings::key::BATCH_SIZE), 40);
     if std::env::var_os("FLOWDISTILL_BENCH_PAPER").is_some() {
         let s = profile("paper");
         let cfg = net_config(&s, false, 0);
