@@ -174,8 +174,8 @@ pub struct CellOutput {
     pub log: Vec<String>,
 }
 
-/// Column `name` of `df` as strings (the reports read tables through `report::frame`).
-fn str_column(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<String>>> {
+/// Column `name` of `df` as strings (`report::frame::strs`).
+pub fn str_column(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<String>>> {
     Ok(df.column(name)?.as_materialized_series().str()?.iter().map(|s| s.map(str::to_string)).collect())
 }
 

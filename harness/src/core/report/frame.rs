@@ -9,9 +9,7 @@ fn col<'a>(df: &'a DataFrame, name: &str) -> PolarsResult<&'a Series> {
     Ok(df.column(name)?.as_materialized_series())
 }
 
-pub fn strs(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<String>>> {
-    Ok(col(df, name)?.str()?.iter().map(|s| s.map(str::to_string)).collect())
-}
+pub use super::super::archive::str_column as strs;
 
 pub fn floats(df: &DataFrame, name: &str) -> PolarsResult<Vec<Option<f64>>> {
     Ok(col(df, name)?.cast(&DataType::Float64)?.f64()?.iter().collect())

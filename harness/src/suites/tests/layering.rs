@@ -1,7 +1,11 @@
 //! The layering guard: no file of `core/` or `learn/`, its tests included, names a suite.
 //! It lives here, above both, so that it may name the suites it looks for.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
+
+/// Which core modules each core module imports.
+type Graph = BTreeMap<String, BTreeSet<String>>;
 
 use crate::suites::registry;
 
@@ -174,12 +178,11 @@ fn named_modules(code: &str, nested: bool) -> Vec<String> {
 
 /// The import graph of the core's modules under `core`: which modules each one's files name
 /// in code (comments are prose), tests included.
-fn core_graph(core: &Path) -> std::collections::BTreeMap<String, std::collections::BTreeSet<String>> {
+fn core_graph(core: &Path) -> Graph {
     let files = rust_files(core);
-    let modules: std::collections::BTreeSet<String> =
+    let modules: BTreeSet<String> =
         files.iter().map(|f| core_module(core, f)).filter(|m| m != "mod").collect();
-    let mut graph: std::collections::BTreeMap<String, std::collections::BTreeSet<String>> =
-        modules.iter().map(|m| (m.clone(), Default::default())).collect();
+    let mut graph: Graph = modules.iter().map(|m| (m.clone(), Default::default())).collect();
     for f in &files {
         let from = core_module(core, f);
         if from == "mod" {
@@ -204,14 +207,12 @@ fn core_graph(core: &Path) -> std::collections::BTreeMap<String, std::collection
 }
 
 /// A circle of the graph (`a -> b -> a`), if it has one.
-fn circle(
-    graph: &std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
-) -> Option<Vec<String>> {
+fn circle(graph: &Graph) -> Option<Vec<String>> {
     fn visit(
         m: &str,
-        graph: &std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
+        graph: &Graph,
         path: &mut Vec<String>,
-        done: &mut std::collections::BTreeSet<String>,
+        done: &mut BTreeSet<String>,
     ) -> Option<Vec<String>> {
         if let Some(i) = path.iter().position(|p| p == m) {
             let mut c = path[i..].to_vec();
@@ -231,7 +232,7 @@ fn circle(
         done.insert(m.to_string());
         None
     }
-    let mut done = std::collections::BTreeSet::new();
+    let mut done = BTreeSet::new();
     graph.keys().find_map(|m| visit(m, graph, &mut Vec::new(), &mut done))
 }
 
