@@ -150,7 +150,7 @@ fn bench_size(c: &mut Criterion, size: &str, s: &Settings, cfg: &PfpConfig, batc
     let n = threads();
     let mut g = c.benchmark_group("pfp_train_step");
     g.sample_size(10);
-    let optim = OptimConfig { batch_size: batch, ..s.optim(harness::core::method::MethodName::Naive, 1) };
+    let optim = OptimConfig { batch_size: batch, ..harness::core::learning::expert_optim(s) };
     let (encoder, unet) = cfg.forward_macs();
     FLOPS.lock().unwrap().insert(size.to_string(), 2.0 * 3.0 * batch as f64 * (encoder + unet) as f64);
     let data = random_set(cfg, 2 * batch);
@@ -296,7 +296,13 @@ fn evaluation(c: &mut Criterion) {
         let compute = Compute::new(backend, n).expect("built");
         let plain: Device = compute.plain().clone();
         let net = cfg.init(&mut ChaCha8Rng::seed_from_u64(0), &plain);
-        let mut policy = Learned::new(&net, s.sampler(), Vec::new(), plain.clone(), "bench".into());
+        let mut policy = Learned::new(
+            &net,
+            harness::core::learning::sampler(&s),
+            Vec::new(),
+            plain.clone(),
+            "bench".into(),
+        );
         for i in 0..100 {
             policy.seed_slot(i, i as u64);
         }
@@ -347,8 +353,13 @@ fn episodes(c: &mut Criterion) {
             b.iter_custom(|iters| {
                 let start = Instant::now();
                 for _ in 0..iters {
-                    let mut policy =
-                        Learned::new(&net, s.sampler(), Vec::new(), compute.plain().clone(), "bench".into());
+                    let mut policy = Learned::new(
+                        &net,
+                        harness::core::learning::sampler(&s),
+                        Vec::new(),
+                        compute.plain().clone(),
+                        "bench".into(),
+                    );
                     pool.install(|| {
                         compute.bind_thread();
                         black_box(evaluate(task, &eps, &mut policy, &eval_config(&s)).expect("runs"))

@@ -38,8 +38,10 @@ fn training(c: &mut Criterion) {
     let plain = Device::flex();
     let ad = plain.clone().autodiff();
     let data = data();
-    let optim = Settings::profile(Table { learning: true, suite: &[] }, false)
-        .optim(harness::core::method::MethodName::Naive, 1);
+    let optim = harness::core::learning::expert_optim(&Settings::profile(
+        Table { learning: true, suite: &[] },
+        false,
+    ));
     let steps = 50;
     let mut g = c.benchmark_group("toy_train");
     g.throughput(Throughput::Elements(steps as u64));

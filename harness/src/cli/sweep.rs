@@ -90,7 +90,7 @@ pub(super) fn plan(
             .map(|c| c.id.clone())
             .collect();
         let rebuild = engine::rebuilds(&here, &p, &to_run);
-        print!("{}", render_plan(&p, registry, &out, &copy, &rebuild));
+        print!("{}", render_plan(&p, &out, &copy, &rebuild));
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -269,7 +269,6 @@ fn run_local(args: &RunArgs, prep: Prepared, registry: &Registry) -> Result<Exit
 /// `rebuild` (`rebuild`), and comes before them.
 pub fn render_plan(
     p: &plan::Plan,
-    registry: &Registry,
     out: &Path,
     copy: &std::collections::BTreeMap<String, PathBuf>,
     rebuild: &std::collections::BTreeSet<String>,
@@ -282,7 +281,6 @@ pub fn render_plan(
         p.cells.len(),
         out.display()
     );
-    let suite = registry.get(p.suite);
     let rows: Vec<[String; 8]> = p
         .cells
         .iter()
@@ -305,7 +303,7 @@ pub fn render_plan(
                 method,
                 c.seed.map(|s| s.to_string()).unwrap_or_else(|| "-".into()),
                 if c.variant_label.is_empty() { "-".into() } else { c.variant_label.clone() },
-                suite.and_then(|x| x.budget(c)).unwrap_or_else(|| "-".into()),
+                c.learning.as_ref().map(|l| l.budget.label()).unwrap_or_else(|| "-".into()),
                 c.dependencies.len().to_string(),
                 status,
                 c.task_names().replace(',', ", "),

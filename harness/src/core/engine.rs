@@ -855,10 +855,7 @@ fn train_checkpoints<'a>(
     inputs: &BTreeMap<String, String>,
     compute: &Compute,
 ) -> Result<TrainCheckpoints<'a>, ArchiveError> {
-    let every = match cell.full_settings.lookup(super::settings::key::CHECKPOINT_EVERY) {
-        Some(n) if !cell.is_data() => n,
-        _ => 0,
-    };
+    let every = cell.learning.as_ref().map_or(0, |l| l.checkpoint_every);
     let mut tag = blake3::Hasher::new();
     tag.update(cell.id.as_bytes());
     for (id, digest) in inputs {

@@ -11,6 +11,7 @@
 pub mod archive;
 pub mod compare;
 pub mod engine;
+pub mod learning;
 pub mod memory;
 pub mod method;
 pub mod plan;

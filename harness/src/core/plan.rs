@@ -12,6 +12,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use super::learning::{Learning, Rules};
 use super::method::{Job, MethodName};
 use super::settings::{Reader, Settings, Value};
 use super::spec::{Spec, TaskDef};
@@ -73,6 +74,9 @@ pub struct Cell {
     /// Other names this cell answers to (e.g. `velocity[0]`, which is `naive`).
     pub aliases: Vec<String>,
     pub full_settings: Settings,
+    /// How a model cell learns, resolved from `full_settings` when it was planned (none
+    /// for a data cell); not serialised: it is a function of the settings and the job.
+    pub learning: Option<Learning>,
 }
 
 impl Serialize for Cell {
@@ -174,15 +178,26 @@ pub struct PlanBuilder<'s> {
     /// The suite's name and version ([`crate::core::suite::Suite::version`]), in every id.
     suite: &'static str,
     suite_version: &'static str,
+    /// The suite's rules of its models' learning, resolved into each model cell.
+    rules: Rules,
     cells: Vec<Cell>,
     index: BTreeMap<String, usize>,
     notes: Vec<String>,
 }
 
 impl<'s> PlanBuilder<'s> {
-    /// An empty plan of `spec`, whose suite is `suite` at `suite_version`.
-    pub fn new(spec: &'s Spec, suite: &'static str, suite_version: &'static str) -> Self {
-        Self { spec, suite, suite_version, cells: Vec::new(), index: BTreeMap::new(), notes: Vec::new() }
+    /// An empty plan of `spec`, whose suite is `suite` at `suite_version` with learning
+    /// `rules`.
+    pub fn new(spec: &'s Spec, suite: &'static str, suite_version: &'static str, rules: Rules) -> Self {
+        Self {
+            spec,
+            suite,
+            suite_version,
+            rules,
+            cells: Vec::new(),
+            index: BTreeMap::new(),
+            notes: Vec::new(),
+        }
     }
 
     /// The plan built.
@@ -237,6 +252,7 @@ impl<'s> PlanBuilder<'s> {
         let id = key(None, &settings, &dep_ids);
         if !self.index.contains_key(&id) {
             self.index.insert(id.clone(), self.cells.len());
+            let learning = Learning::of(&job, tasks.len(), &v.settings, self.rules);
             self.cells.push(Cell {
                 id: id.clone(),
                 suite: self.suite,
@@ -251,6 +267,7 @@ impl<'s> PlanBuilder<'s> {
                 train_id,
                 aliases: Vec::new(),
                 full_settings: v.settings.clone(),
+                learning,
             });
         }
         id

@@ -8,11 +8,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use super::method::{Job, MethodName};
-use crate::learn::amalgam::FeatureSite;
-use crate::learn::methods::Method;
-use crate::learn::sampler::{SamplerConfig, Solver, TimeGrid};
-use crate::learn::train::OptimConfig;
+use super::method::MethodName;
 
 /// A scalar as written in a spec.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -534,87 +530,6 @@ impl Settings {
     pub fn lookup<T: Read>(&self, key: Key<T>) -> Option<T> {
         self.values.get(key.name).copied().and_then(T::read)
     }
-
-    /// The optimiser of a model of `method` on `tasks` tasks, each with the budget `steps`
-    /// ([`Settings::optim_over`]).
-    pub fn optim(&self, method: MethodName, tasks: usize) -> OptimConfig {
-        self.optim_over(method, &vec![self.get(key::STEPS); tasks.max(1)])
-    }
-
-    /// The optimiser of a model of `method` whose tasks' experts train `per_task` steps each
-    /// (the one place a model's step count is decided). An expert trains its task's budget.
-    /// A student trains the sum (`budget` times it, or `budget` times `student_steps` when
-    /// that is set), its warm-up stretched by the same factor as its steps against one
-    /// expert's, its cosine over its own length, and its batches drawn from each task in
-    /// proportion to that task's budget (`task_steps`), so that it sees each task's examples
-    /// as often as the task's expert does.
-    pub fn optim_over(&self, method: MethodName, per_task: &[usize]) -> OptimConfig {
-        let warmup = self.get(key::WARMUP_STEPS);
-        let (steps, warmup_steps, task_steps) = if method == MethodName::Expert {
-            let steps = per_task.first().copied().unwrap_or(1).max(1);
-            (steps, warmup.min(steps), Vec::new())
-        } else {
-            let matched: usize = per_task.iter().sum::<usize>().max(1);
-            let fixed = self.get(key::STUDENT_STEPS);
-            let base = if fixed > 0 { fixed } else { matched };
-            let steps = ((base as f64 * self.get(key::BUDGET)).round() as usize).max(1);
-            // One expert's budget is matched / K: the warm-up keeps its fraction of it.
-            let stretch = steps as f64 * per_task.len() as f64 / matched as f64;
-            let warmup_steps = ((warmup as f64 * stretch).round() as usize).min(steps);
-            (steps, warmup_steps, if per_task.len() > 1 { per_task.to_vec() } else { Vec::new() })
-        };
-        OptimConfig {
-            steps,
-            batch_size: self.get(key::BATCH_SIZE),
-            lr: self.get(key::LR),
-            weight_decay: self.get(key::WEIGHT_DECAY),
-            beta1: self.get(key::BETA1),
-            beta2: self.get(key::BETA2),
-            eps: self.get(key::EPS),
-            warmup_steps,
-            cosine: self.get(key::COSINE),
-            ema_decay: self.get(key::EMA_DECAY),
-            ema_power: self.get(key::EMA_POWER),
-            divergence_threshold: self.get(key::DIVERGENCE_THRESHOLD),
-            task_steps,
-        }
-    }
-
-    /// What a model cell's job trains by, with amalgamation's block on `site`; none for a
-    /// data cell.
-    pub fn method(&self, job: &Job, site: FeatureSite) -> Option<Method> {
-        Some(match job {
-            Job::Data { .. } => return None,
-            Job::Expert { .. } | Job::Naive => Method::Cfm,
-            Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
-            // Eq. 7: per training example of task k, `target_samples_per_state` expert
-            // samples from fresh noise, added to task k's data.
-            Job::Target => Method::Target { per_state: self.get(key::TARGET_SAMPLES_PER_STATE) },
-            Job::Amalgamation => Method::Amalgamation {
-                weight: self.get(key::KA_WEIGHT),
-                hidden: self.get(key::KA_HIDDEN),
-                site,
-            },
-        })
-    }
-
-    pub fn sampler(&self) -> SamplerConfig {
-        SamplerConfig {
-            // The rows' choices: a spec with any other is refused where it is read.
-            solver: match self.get(key::SOLVER) {
-                "euler" => Solver::Euler,
-                "midpoint" => Solver::Midpoint,
-                "rk4" => Solver::Rk4,
-                other => unreachable!("solver {other:?} is not one of the row's choices"),
-            },
-            grid: match self.get(key::TIME_GRID) {
-                "uniform" => TimeGrid::Uniform,
-                "exp" => TimeGrid::Exp,
-                other => unreachable!("time_grid {other:?} is not one of the row's choices"),
-            },
-            steps: self.get(key::SAMPLE_STEPS),
-        }
-    }
 }
 
 #[cfg(test)]
@@ -640,7 +555,6 @@ mod tests {
                 };
                 assert!(check(d, &raw).is_ok(), "{} profile value {raw}", d.name);
             }
-            let _ = (s.optim(MethodName::Expert, 1), s.optim(MethodName::Naive, 8), s.sampler());
         }
     }
 
@@ -670,46 +584,6 @@ mod tests {
             assert!(!expert.contains_key(name), "{name}");
             assert!(s.relevant_to(Reader::Model(MethodName::Naive)).contains_key(name), "{name}");
         }
-    }
-
-    const STUDENTS: [MethodName; 4] =
-        [MethodName::Naive, MethodName::Amalgamation, MethodName::Target, MethodName::Velocity];
-
-    #[test]
-    fn a_student_trains_the_sum_of_its_experts_budgets() {
-        let mut s = Settings::profile(ALL, false);
-        s.set("steps", Value::Int(300));
-        s.set("warmup_steps", Value::Int(20));
-        let expert = s.optim(MethodName::Expert, 1);
-        assert_eq!((expert.steps, expert.warmup_steps, expert.task_steps.len()), (300, 20, 0));
-        for m in STUDENTS {
-            for k in [2, 8] {
-                let o = s.optim(m, k);
-                assert_eq!((o.steps, o.warmup_steps), (300 * k, 20 * k), "{m:?} K = {k}");
-                assert_eq!(o.task_steps, vec![300; k], "{m:?}: each task's share is its expert's budget");
-            }
-        }
-        // Experts of different budgets (the panda's epochs): the sum, shares in proportion.
-        let o = s.optim_over(MethodName::Naive, &[100, 300]);
-        assert_eq!((o.steps, o.warmup_steps, o.task_steps), (400, 40, vec![100, 300]));
-        // A fraction of the matched budget, warm-up alike.
-        s.set("budget", Value::Float(0.125));
-        let o = s.optim(MethodName::Velocity, 8);
-        assert_eq!((o.steps, o.warmup_steps), (300, 20));
-        assert_eq!(s.optim(MethodName::Expert, 1).steps, 300, "an expert keeps its budget");
-        // Fixed by hand: `student_steps` (times `budget`), the warm-up stretched as the steps.
-        s.set("budget", Value::Float(1.0));
-        s.set("student_steps", Value::Int(1200));
-        let o = s.optim(MethodName::Target, 2);
-        assert_eq!((o.steps, o.warmup_steps), (1200, 80));
-        assert_eq!(s.optim(MethodName::Expert, 1).steps, 300);
-        // A short fixed budget shortens the warm-up alike; it never outlasts the training.
-        s.set("student_steps", Value::Int(30));
-        assert_eq!(s.optim(MethodName::Naive, 2).warmup_steps, 2);
-        s.set("student_steps", Value::Int(0));
-        s.set("warmup_steps", Value::Int(500));
-        assert_eq!(s.optim(MethodName::Naive, 2).warmup_steps, 600);
-        assert_eq!(s.optim(MethodName::Expert, 1).warmup_steps, 300);
     }
 
     #[test]

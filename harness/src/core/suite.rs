@@ -137,10 +137,12 @@ pub trait Suite: Send + Sync {
     fn plan(&self, spec: &Spec, b: &mut PlanBuilder<'_>) {
         plan::standard(spec, self.data(), b)
     }
-    /// What a model cell trains for, as `plan` shows it (none for a data cell): by default
-    /// the steps [`super::settings::Settings::optim`] decides for its method and tasks.
-    fn budget(&self, cell: &Cell) -> Option<String> {
-        cell.job.method().map(|m| cell.full_settings.optim(m, cell.tasks.len()).steps.to_string())
+    /// What its nets and data decide of its models' learning: each task's budget rule and
+    /// where the amalgamation block sits (by default: `steps`, the last hidden layer).
+    /// Resolved into each model cell's [`Learning`](super::learning::Learning) when it is
+    /// planned.
+    fn rules(&self) -> super::learning::Rules {
+        super::learning::Rules::default()
     }
     /// Whether one point of a spec's settings can be built, checked when the spec is read
     /// (a constraint of the suite's nets, say); `Err` names the settings involved, the one
@@ -193,7 +195,7 @@ impl Registry {
     /// is here.
     pub fn plan(&self, spec: &Spec) -> Plan {
         let suite = self.get(spec.suite).expect("a validated spec names a registered suite");
-        let mut b = PlanBuilder::new(spec, suite.name(), suite.version());
+        let mut b = PlanBuilder::new(spec, suite.name(), suite.version(), suite.rules());
         suite.plan(spec, &mut b);
         b.finish()
     }

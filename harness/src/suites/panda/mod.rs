@@ -25,8 +25,8 @@ use tasks::suite::demos::DemoConfig;
 use tasks::suite::{self, Task};
 
 use crate::core::archive::{ArchiveError, ColumnData, Columns};
+use crate::core::learning::{PerTask, Rules};
 use crate::core::method::{Job, MethodName};
-use crate::core::plan::Cell;
 use crate::core::report::frame::{floats, strs, uints};
 use crate::core::report::{ReportFile, csv_field};
 use crate::core::settings::{Kind, Profile, Scope, SettingDef, Settings, Value};
@@ -123,6 +123,14 @@ const PROFILES: &[Profile] = &[
         ("steps", I(30)), ("batch_size", I(8)), ("lr", F(1e-3)), ("warmup_steps", I(5)), ("sample_steps", I(2)), ("ka_hidden", I(8)),
     ]},
 ];
+
+/// Each task's budget: `epochs` of its training windows when > 0, else `steps`.
+fn per_task(s: &Settings) -> PerTask {
+    match s.get(key::EPOCHS) {
+        0 => PerTask::of(s),
+        epochs => PerTask::Epochs(epochs),
+    }
+}
 
 /// The demo settings of a cell.
 pub fn demo_config(s: &Settings) -> DemoConfig {
@@ -224,23 +232,10 @@ impl Suite for Panda {
     fn data(&self) -> Option<DataKind> {
         Some(DataKind { name: "demos" })
     }
-    fn budget(&self, cell: &Cell) -> Option<String> {
-        let method = cell.job.method()?;
-        let s = &cell.full_settings;
-        let epochs = s.get(key::EPOCHS);
-        if epochs == 0 {
-            return Some(s.optim(method, cell.tasks.len()).steps.to_string());
-        }
-        // By epochs the steps follow the demos' windows, known once the demos exist.
-        if method == MethodName::Expert {
-            return Some(format!("{epochs} epochs"));
-        }
-        let (fixed, budget) = (s.get(key::STUDENT_STEPS), s.get(key::BUDGET));
-        Some(match fixed {
-            0 if budget == 1.0 => format!("{epochs} epochs of each task"),
-            0 => format!("{budget} x {epochs} epochs of each task"),
-            n => ((n as f64 * budget).round() as usize).max(1).to_string(),
-        })
+    /// Budgets by `epochs` of each task's training windows when set (PFP's recipe: the
+    /// steps follow the demos), else by `steps`; the amalgamation block on the condition.
+    fn rules(&self) -> Rules {
+        Rules { per_task, site: crate::learn::amalgam::FeatureSite::Condition }
     }
     fn run_cell(&self, cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
         let Job::Data { task, .. } = &cx.cell.job else {

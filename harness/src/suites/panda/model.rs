@@ -27,16 +27,16 @@ use tasks::suite::{self, Episode};
 use super::files::{DemoRows, read_demos};
 use super::key;
 use crate::core::archive::{CellDir, ColumnData, Columns, TrainedModel};
-use crate::core::method::{Job, MethodName};
+use crate::core::learning::{Learning, PerTask, expert_optim};
+use crate::core::method::Job;
 use crate::core::plan::Cell;
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
-use crate::learn::amalgam::FeatureSite;
 use crate::learn::methods::{Run, train_method, validation_batches};
 use crate::learn::net::NetError;
 use crate::learn::pfp::{PfpConfig, PfpNet, checkpoint_bytes, load_checkpoint, pfp_weights};
 use crate::learn::sampler::SamplerConfig;
-use crate::learn::train::{OptimConfig, TrainSet, Trained};
+use crate::learn::train::{TrainSet, Trained};
 use crate::learn::{sample_flow, seeded};
 
 /// The point every xyz is centred on (PFP: `norm_pcd_center`, [0.4, 0, 1.4] in RLBench's
@@ -186,10 +186,15 @@ fn task_row(given: bool, k: usize, n: usize) -> Vec<f32> {
     r
 }
 
+/// How the model cell learns (resolved when it was planned).
+fn learning(cell: &Cell) -> Result<&Learning, CellError> {
+    cell.learning.as_ref().ok_or_else(|| CellError::Other("a data cell trains no model".into()))
+}
+
 /// Whether the cell's model is given the task id, and its width.
-fn conditioning(cell: &Cell) -> (bool, usize) {
-    let given = !cell.is_expert() && cell.full_settings.get(key::CONDITION) == "task_id";
-    (given, if given { cell.tasks.len() } else { 0 })
+fn conditioning(cell: &Cell) -> Result<(bool, usize), CellError> {
+    let l = learning(cell)?;
+    Ok((l.task_id, l.task_id_width()))
 }
 
 /// A learned PFP policy in the evaluator: each query's history becomes an observation row;
@@ -306,16 +311,18 @@ pub fn eval_config(s: &Settings) -> EvalConfig {
 /// `eval_seed`, in one lock-step batch; with each episode's states ([`tasks::suite::eval::StepState`]).
 pub fn evaluate_on(
     net: &PfpNet,
-    s: &Settings,
+    cell: &Cell,
     task: &'static dyn suite::Task,
     task_id: Vec<f32>,
-    name: String,
     device: &Device,
 ) -> Result<Vec<suite::eval::EpisodeRun>, CellError> {
+    let s = &cell.full_settings;
     let seed = s.get(key::EVAL_SEED) as u64;
     let episodes: Vec<(u64, u64)> =
         (0..s.get(key::EVAL_EPISODES) as u64).map(|i| (i, suite::eval_seed(seed, i))).collect();
-    let mut policy = Learned::new(net, s.sampler(), task_id, device.clone(), name).in_frame(Frame::of(s));
+    let sampler = learning(cell)?.sampler;
+    let mut policy =
+        Learned::new(net, sampler, task_id, device.clone(), cell.job.label()).in_frame(Frame::of(s));
     evaluate(task, &episodes, &mut policy, &eval_config(s)).map_err(|e| CellError::Other(e.to_string()))
 }
 
@@ -338,12 +345,11 @@ pub fn rerun_episode(
         let names: Vec<&str> = cell.tasks.iter().map(|t| t.name.as_str()).collect();
         CellError::Other(format!("the cell has no task {task}; its tasks: {}", names.join(", ")))
     })?;
-    let (given, k_id) = conditioning(cell);
+    let (given, k_id) = conditioning(cell)?;
     let cfg = net_config(s, !cell.is_expert(), k_id);
     let net = load_checkpoint(&cfg, checkpoint, compute.plain())?;
     let t = suite::find(task).map_err(CellError::Other)?;
-    let runs =
-        evaluate_on(&net, s, t, task_row(given, k, cell.tasks.len()), cell.job.label(), compute.plain())?;
+    let runs = evaluate_on(&net, cell, t, task_row(given, k, cell.tasks.len()), compute.plain())?;
     runs.into_iter()
         .find(|r| r.record.index == index)
         .ok_or_else(|| CellError::Other(format!("the cell evaluated no episode {index} of {task}")))
@@ -411,7 +417,7 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let cell = cx.cell;
     let s = &cell.full_settings;
     let plain = cx.compute.plain();
-    let (given, k_id) = conditioning(cell);
+    let (given, k_id) = conditioning(cell)?;
     let cfg = net_config(s, !cell.is_expert(), k_id);
     let mut log = Vec::new();
     let (net, trained) = match &cx.reuse {
@@ -449,7 +455,7 @@ pub fn run_model(cx: &CellContext<'_>) -> Result<CellOutput, CellError> {
     let mut traces = Traces::default();
     for (k, t) in cell.tasks.iter().enumerate() {
         let task = suite::find(&t.name).map_err(CellError::Other)?;
-        let runs = evaluate_on(&net, s, task, task_row(given, k, cell.tasks.len()), cell.job.label(), plain)?;
+        let runs = evaluate_on(&net, cell, task, task_row(given, k, cell.tasks.len()), plain)?;
         traces.add(&runs);
         let records: Vec<_> = runs.into_iter().map(|r| r.record).collect();
         let wins = records.iter().filter(|r| r.success).count();
@@ -608,9 +614,19 @@ fn train_model(
     log.push(format!("{} training windows, {} validation windows", data.len(), val.len()));
     let expert_cfg = PfpConfig { extra_cond: 0, ..net_config(s, false, 0) };
     let teachers = experts_of(cx, &expert_cfg, plain)?;
-    let method = cell.job.method().ok_or_else(|| CellError::Other("a data cell trains no model".into()))?;
-    let optim = optim_of(s, method, &data, k, log);
-    let sampler = s.sampler();
+    let learning = learning(cell)?;
+    // Each task's training windows: the `epochs` rule's steps follow them.
+    let examples: Vec<usize> = (0..k).map(|t| data.task.iter().filter(|&&x| x == t).count()).collect();
+    let optim = learning.budget.optim(&examples);
+    if let PerTask::Epochs(epochs) = learning.budget.per_task {
+        log.push(format!(
+            "{epochs} epochs of {} windows at batch {}: {} steps (per task: {:?})",
+            data.len(),
+            optim.batch_size,
+            optim.steps,
+            learning.budget.per_task_steps(&examples)
+        ));
+    }
     let weights = pfp_weights(cfg.horizon);
     let label = cell.job.label();
     let mut init = seeded(seed, &format!("init/{label}"));
@@ -630,13 +646,10 @@ fn train_model(
         &mut seeded(seed, "validation"),
         plain,
     );
-    let method = s
-        .method(&cell.job, FeatureSite::Condition)
-        .ok_or_else(|| CellError::Other("not a model cell".into()))?;
     let run = Run {
         teachers: &teachers,
         optim: &optim,
-        sampler: &sampler,
+        sampler: &learning.sampler,
         weights: &weights,
         log_every: (optim.steps / 50).max(1),
         plain,
@@ -646,7 +659,7 @@ fn train_model(
     };
     let trained = cx.checkpoints.with(|checkpoints| {
         let run = Run { checkpoints, ..run };
-        train_method(&method, net, data, &run, &mut init, &mut train, &mut generate, log)
+        train_method(&learning.method, net, data, &run, &mut init, &mut train, &mut generate, log)
     });
     Ok(trained?)
 }
@@ -698,34 +711,6 @@ pub fn random_windows(cfg: &PfpConfig, n: usize, rng: &mut ChaCha8Rng) -> TrainS
     data
 }
 
-/// A model's optimiser: each task's expert trains `steps`, or with `epochs` > 0 that many
-/// epochs of the task's training windows (PFP's recipe); a student trains the sum over its
-/// tasks ([`Settings::optim_over`]), so by epochs it trains as many epochs of their union.
-fn optim_of(
-    s: &Settings,
-    method: MethodName,
-    data: &TrainSet,
-    k: usize,
-    log: &mut Vec<String>,
-) -> OptimConfig {
-    let epochs = s.get(key::EPOCHS);
-    if epochs == 0 {
-        return s.optim(method, k);
-    }
-    let batch = s.get(key::BATCH_SIZE);
-    let per_task: Vec<usize> = (0..k)
-        .map(|t| (epochs * data.task.iter().filter(|&&x| x == t).count()).div_ceil(batch).max(1))
-        .collect();
-    let optim = s.optim_over(method, &per_task);
-    log.push(format!(
-        "{epochs} epochs of {} windows at batch {}: {} steps (per task: {per_task:?})",
-        data.len(),
-        batch,
-        optim.steps
-    ));
-    optim
-}
-
 /// `steps` training steps (`optim`'s AdamW and EMA, PFP's loss) of a freshly initialised net
 /// on `data`, on `compute`; the time of the steps alone (the initialisation not counted).
 pub fn time_steps(
@@ -767,10 +752,7 @@ pub fn step_cost(
     let cfg = net_config(&s, false, 0);
     let batch = batch.unwrap_or(s.get(key::BATCH_SIZE)).max(1);
     let data = random_windows(&cfg, batch, &mut seeded(0, "step cost data"));
-    let optim = crate::learn::train::OptimConfig {
-        batch_size: batch,
-        ..s.optim(crate::core::method::MethodName::Expert, 1)
-    };
+    let optim = crate::learn::train::OptimConfig { batch_size: batch, ..expert_optim(&s) };
     let threads = compute.threads();
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
     let seconds_per_step = pool.install(|| {

@@ -190,3 +190,50 @@ fn every_sweep_plans_the_ids_it_planned() {
     }
     insta::assert_snapshot!(out);
 }
+
+/// A model cell carries its learning resolved when it was planned, by its suite's rules: a
+/// toy model budgets by `steps` with the amalgamation block on the hidden layer; a Panda
+/// model at the paper profile by its 1500 `epochs` (the steps follow its demos), at the cpu
+/// profile by `steps` (5000 an expert, 40000 a student of Table I's 8 tasks), the block on
+/// the condition. A data cell has none.
+#[test]
+fn every_model_cell_carries_its_learning_resolved_by_its_suite() {
+    use crate::core::learning::PerTask;
+    use crate::learn::amalgam::FeatureSite;
+    use crate::learn::methods::Method;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sweeps");
+    for (file, profile, per_task, site) in [
+        ("toy.yaml", None, PerTask::Steps(1500), FeatureSite::Hidden),
+        ("table1.yaml", Some("paper"), PerTask::Epochs(1500), FeatureSite::Condition),
+        ("table1.yaml", Some("cpu"), PerTask::Steps(5000), FeatureSite::Condition),
+    ] {
+        let path = dir.join(file);
+        let s = specfile::load_with_profile(&path, &registry(), profile).unwrap_or_else(|e| panic!("{e}"));
+        let p = registry().plan(&s);
+        let mut methods = 0;
+        for c in &p.cells {
+            let Some(l) = &c.learning else {
+                assert!(c.is_data(), "{file} {profile:?}: model cell {} has no learning", c.job.label());
+                continue;
+            };
+            assert!(!c.is_data(), "{file}: a data cell with learning");
+            assert_eq!((l.budget.per_task, l.budget.tasks), (per_task, c.tasks.len()), "{file} {profile:?}");
+            assert_eq!(l.budget.student.is_none(), c.is_expert());
+            match (&c.job, &l.method) {
+                (Job::Velocity { lambda }, Method::Velocity { lambda: m }) => assert_eq!(lambda, m),
+                (Job::Amalgamation, Method::Amalgamation { site: s, .. }) => assert_eq!(*s, site),
+                (Job::Target, Method::Target { .. }) | (Job::Expert { .. } | Job::Naive, Method::Cfm) => {}
+                (job, method) => panic!("{file}: {job:?} resolved as {method:?}"),
+            }
+            methods += 1;
+        }
+        assert!(methods > 0, "{file}: no model cell");
+        if profile == Some("cpu") {
+            let steps = |j: &str| {
+                let c = p.cells.iter().find(|c| c.job.label().starts_with(j)).unwrap();
+                c.learning.as_ref().unwrap().budget.optim(&[]).steps
+            };
+            assert_eq!((steps("expert"), steps("naive"), steps("velocity")), (5000, 40000, 40000));
+        }
+    }
+}

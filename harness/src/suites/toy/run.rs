@@ -15,11 +15,11 @@ use tasks::ToyTask;
 
 use super::key;
 use crate::core::archive::{ColumnData, Columns, TrainedModel};
+use crate::core::learning::Learning;
 use crate::core::method::Job;
 use crate::core::plan::Cell;
 use crate::core::settings::Settings;
 use crate::core::suite::{CellContext, CellError, CellOutput, Metric};
-use crate::learn::amalgam::FeatureSite;
 #[cfg(test)]
 use crate::learn::lambda::LambdaSchedule;
 use crate::learn::loss::DimWeights;
@@ -164,10 +164,15 @@ pub fn velocity_objective(
     methods::velocity_objective(m, teachers, b, lambda, plain, &WEIGHTS)
 }
 
+/// How the model cell learns (resolved when it was planned).
+fn learning(cell: &Cell) -> Result<&Learning, CellError> {
+    cell.learning.as_ref().ok_or_else(|| CellError::Other("the toy has no data cells".into()))
+}
+
 /// Whether `cell`'s students see the task id, and the conditioning width.
-fn conditioning(cell: &Cell) -> (bool, usize) {
-    let conditioned = !cell.is_expert() && cell.full_settings.get(key::CONDITION) == "task_id";
-    (conditioned, if conditioned { cell.tasks.len() } else { 0 })
+fn conditioning(cell: &Cell) -> Result<(bool, usize), CellError> {
+    let l = learning(cell)?;
+    Ok((l.task_id, l.task_id_width()))
 }
 
 /// The toy tasks of a cell.
@@ -261,7 +266,7 @@ pub fn evaluate_cell(
     checkpoints: Option<&Checkpoints<'_>>,
 ) -> Result<(ToyResult, TrainedModel, Vec<String>), CellError> {
     let plain = compute.plain();
-    let (conditioned, d_cond) = conditioning(cell);
+    let (conditioned, d_cond) = conditioning(cell)?;
     let mut log = Vec::new();
     let (model, curve, train_seconds) = match trained {
         Some(m) => {
@@ -278,7 +283,7 @@ pub fn evaluate_cell(
         }
     };
     let started = Instant::now();
-    let result = evaluate(cell, &model, conditioned, &cell.full_settings.sampler(), plain)?;
+    let result = evaluate(cell, &model, conditioned, &learning(cell)?.sampler, plain)?;
     let eval_seconds = started.elapsed().as_secs_f64();
     log.push(format!("trained in {train_seconds:.2} s, evaluated in {eval_seconds:.2} s"));
     let checkpoint = match trained {
@@ -302,10 +307,9 @@ fn train_cell(
     let ad = compute.autodiff();
     let tasks = cell_tasks(cell)?;
     let k = tasks.len();
-    let (conditioned, d_cond) = conditioning(cell);
-    let method = cell.job.method().ok_or_else(|| CellError::Other("a data cell trains no model".into()))?;
-    let optim = s.optim(method, k);
-    let sampler = s.sampler();
+    let (conditioned, d_cond) = conditioning(cell)?;
+    let learning = learning(cell)?;
+    let optim = learning.budget.optim(&[]);
 
     // Data: task k's examples are the same for its expert and every student of this seed.
     let seed = cell.seed.ok_or_else(|| CellError::Other("a toy model needs a training seed".into()))?;
@@ -335,13 +339,10 @@ fn train_cell(
     let need = cfg.training_peak_bytes(net.num_params(), frozen, optim.batch_size);
     let what = format!("training at batch {}", optim.batch_size);
     crate::core::memory::check_cell(compute.on_gpu(), &what, need).map_err(CellError::Other)?;
-    let method = s
-        .method(&cell.job, FeatureSite::Hidden)
-        .ok_or_else(|| CellError::Other("the toy has no data cells".into()))?;
     let run = Run {
         teachers: &teachers,
         optim: &optim,
-        sampler: &sampler,
+        sampler: &learning.sampler,
         weights: &WEIGHTS,
         log_every: (optim.steps / 20).max(1),
         plain,
@@ -349,7 +350,8 @@ fn train_cell(
         validation: &[],
         checkpoints,
     };
-    let trained = train_method(&method, net, data, &run, &mut init_rng, &mut train_rng, &mut gen_rng, log)?;
+    let trained =
+        train_method(&learning.method, net, data, &run, &mut init_rng, &mut train_rng, &mut gen_rng, log)?;
     Ok(trained)
 }
 
