@@ -408,6 +408,34 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
         let o = sb.run(&bad);
         assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
     }
+    // `task-loss`: each model's validation loss on each of its tasks, a student's beside its
+    // task's expert's on the same examples; the same numbers whichever cells are scored.
+    let r = sb.run(&["task-loss", "a", "--json", "--batches", "2"]);
+    assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&r.stdout).expect("JSON rows");
+    assert_eq!(rows.len(), 2 + 4 * 2, "a row per (model, task)");
+    let own: std::collections::BTreeMap<String, f64> = rows
+        .iter()
+        .filter(|r| r["model"].as_str().unwrap().starts_with("expert"))
+        .map(|r| (r["task"].as_str().unwrap().to_string(), r["loss"].as_f64().unwrap()))
+        .collect();
+    assert_eq!(own.len(), 2);
+    for row in &rows {
+        let loss = row["loss"].as_f64().unwrap();
+        assert!(loss.is_finite() && loss > 0.0, "{row}");
+        assert_eq!(row["expert_loss"].as_f64(), Some(own[row["task"].as_str().unwrap()]), "{row}");
+    }
+    let expert = rows.iter().find(|r| r["model"].as_str().unwrap().starts_with("expert")).unwrap();
+    let r =
+        sb.run(&["task-loss", "a", "--json", "--batches", "2", "--cell", expert["cell"].as_str().unwrap()]);
+    assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
+    let alone: Vec<serde_json::Value> = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(alone.len(), 1);
+    assert_eq!(alone[0]["loss"], expert["loss"], "scored alone, the same examples");
+    for bad in [vec!["task-loss", "a", "--batches", "0"], vec!["task-loss", "a", "--cell", "nope"]] {
+        let o = sb.run(&bad);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
+    }
     let again = sb.run(&["run", "x.yaml", "--out", "a"]);
     assert_eq!(again.status.code(), Some(0), "{}", stderr(&again));
     assert!(stderr(&again).contains("8 of 8 cells already finished"), "{}", stderr(&again));

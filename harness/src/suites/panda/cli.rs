@@ -1,4 +1,4 @@
-//! The Panda suite's own commands (`tasks ...`, `render`, `step-cost`), which reach the
+//! The Panda suite's own commands (`tasks ...`, `render`, `step-cost`, `task-loss`), which reach the
 //! command line through [`crate::suites::SuiteCommand`].
 
 use std::path::{Path, PathBuf};
@@ -45,6 +45,24 @@ pub enum Command {
         /// renderer runs.
         #[arg(long)]
         clouds: bool,
+    },
+    /// Each model's validation loss per task, from a full archive (it needs the weights and
+    /// the demos): the mean CFM loss on each task's validation windows, the same examples for
+    /// every model of the task, with a student's against the task's expert's (how much one
+    /// net for every task costs each task).
+    TaskLoss {
+        archive: PathBuf,
+        /// Model cells to score (ids) [default: every Panda model cell whose weights are here]
+        #[arg(long = "cell")]
+        cells: Vec<String>,
+        /// Validation batches of 256 windows per task.
+        #[arg(long, default_value_t = crate::suites::panda::model::TASK_LOSS_BATCHES)]
+        batches: usize,
+        #[arg(long, value_enum, default_value_t = Backend::Flex)]
+        backend: Backend,
+        /// Print JSON rows instead of the table.
+        #[arg(long)]
+        json: bool,
     },
     /// Time and peak memory of the Panda policy's training step at a profile's size, on random
     /// data: to choose a batch that fits a machine before a long run.
@@ -175,6 +193,9 @@ impl Command {
             }
             Command::StepCost { profile, batch, steps, backend, threads } => {
                 step_cost(&profile, batch, steps, backend, threads)
+            }
+            Command::TaskLoss { archive, cells, batches, backend, json } => {
+                task_loss(registry, &archive, &cells, batches, backend, json)
             }
             Command::Tasks { command } => tasks_command(command),
         }
@@ -467,6 +488,152 @@ fn render(
     say_fallback(fallback);
     write_out(out, &bytes)?;
     eprintln!("wrote {}", out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+/// One model's validation loss on one of its tasks ([`task_loss`]).
+#[derive(Debug, serde::Serialize)]
+struct TaskLoss {
+    cell: String,
+    model: String,
+    seed: Option<u64>,
+    variant: String,
+    task: String,
+    loss: f64,
+    /// The task's expert's loss on the same examples (its own task), when it was scored.
+    expert_loss: Option<f64>,
+}
+
+fn task_loss(
+    registry: &Registry,
+    archive: &Path,
+    ids: &[String],
+    batches: usize,
+    backend: Backend,
+    json: bool,
+) -> Result<ExitCode, Failure> {
+    use crate::core::plan::DepKind;
+    use crate::suites::panda::model;
+    if batches == 0 {
+        return Err(Failure::input("--batches must be at least 1"));
+    }
+    let a = Archive::new(archive);
+    let m = a.open_verified().map_err(Failure::archive)?;
+    let (_, p) = slurm::replan(&slurm::Submission::of_manifest(&m), registry).map_err(Failure::slurm)?;
+    let here = |c: &&crate::core::plan::Cell| a.cell(&c.id).checkpoint_path().is_file();
+    let cells: Vec<&crate::core::plan::Cell> = if ids.is_empty() {
+        p.cells.iter().filter(|c| c.suite == "panda" && !c.is_data()).filter(here).collect()
+    } else {
+        ids.iter()
+            .map(|id| {
+                let c = p.cell(id).ok_or_else(|| {
+                    Failure::input(format!("{}: no cell {id} in its plan", archive.display()))
+                })?;
+                if c.suite != "panda" || c.is_data() {
+                    return Err(Failure::input(format!(
+                        "{id} is not a Panda model cell: {}",
+                        engine::describe(c)
+                    )));
+                }
+                Ok(c)
+            })
+            .collect::<Result<_, _>>()?
+    };
+    if cells.is_empty() {
+        return Err(Failure::input(format!(
+            "{}: no model cell has its weights here (a light archive keeps only some; run its spec again)",
+            archive.display()
+        )));
+    }
+    let compute = Compute::new(backend, std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .map_err(Failure::input)?;
+    let mut demos: std::collections::BTreeMap<String, Vec<panda::DemoRows>> = Default::default();
+    let mut rows = Vec::new();
+    for c in &cells {
+        // Its weights and its demo cells, each checked against its record before it is read.
+        let checked = |id: &str| a.check_dependency(id, &m.pruned).map(|_| a.cell(id));
+        let dir = checked(&c.id).map_err(|e| Failure::input(format!("{}: {e}", c.id)))?;
+        let weights = dir.read_checkpoint().map_err(Failure::archive)?;
+        let mut per_task = Vec::new();
+        for t in &c.tasks {
+            let dep = c
+                .dependencies
+                .iter()
+                .find(|d| d.kind == DepKind::Data && d.task == t.name)
+                .ok_or_else(|| Failure::input(format!("{}: no demo cell for {}", c.id, t.name)))?;
+            if !demos.contains_key(&dep.id) {
+                let d = checked(&dep.id).map_err(|e| {
+                    Failure::input(format!(
+                        "demos of {} ({}): {e}; `run` its spec to rebuild them",
+                        t.name, dep.id
+                    ))
+                })?;
+                demos.insert(dep.id.clone(), panda::read_demos(&d.0).map_err(Failure::archive)?);
+            }
+            per_task.push(dep.id.clone());
+        }
+        let per_task: Vec<&[panda::DemoRows]> = per_task.iter().map(|id| demos[id].as_slice()).collect();
+        eprintln!("scoring {} on {} task(s)", engine::describe(c), c.tasks.len());
+        let losses =
+            model::task_losses(c, &weights, &per_task, batches, compute.plain()).map_err(Failure::failed)?;
+        for (t, loss) in c.tasks.iter().zip(losses) {
+            rows.push(TaskLoss {
+                cell: c.id.clone(),
+                model: c.job.label(),
+                seed: c.seed,
+                variant: c.variant_label.clone(),
+                task: t.name.clone(),
+                loss,
+                expert_loss: None,
+            });
+        }
+    }
+    // Each student's row beside its task's expert's: the expert it depends on, or (naive,
+    // which has none) the plan's expert of the task on the same demos and seed whose
+    // settings agree with the student's wherever both have them.
+    let expert_of = |c: &crate::core::plan::Cell, task: &str| {
+        let dep = |kind| c.dependencies.iter().find(|d| d.kind == kind && d.task == task);
+        if let Some(d) = dep(DepKind::Expert) {
+            return Some(d.id.clone());
+        }
+        let demos = dep(DepKind::Data)?;
+        p.cells
+            .iter()
+            .filter(|e| matches!(&e.job, crate::core::method::Job::Expert { task: t } if t == task))
+            .filter(|e| e.seed == c.seed && e.dependencies.first().is_some_and(|d| d.id == demos.id))
+            .find(|e| e.settings.iter().all(|(k, v)| c.settings.get(k).is_none_or(|w| w == v)))
+            .map(|e| e.id.clone())
+    };
+    let own: std::collections::BTreeMap<String, f64> =
+        rows.iter().filter(|r| r.model.starts_with("expert")).map(|r| (r.cell.clone(), r.loss)).collect();
+    for r in rows.iter_mut() {
+        let c = p.cell(&r.cell).expect("scored cells are the plan's");
+        r.expert_loss = if c.is_expert() {
+            Some(r.loss)
+        } else {
+            expert_of(c, &r.task).and_then(|e| own.get(&e).copied())
+        };
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows).expect("serialises"));
+    } else {
+        println!(
+            "{:<17} {:<30} {:>4} {:<24} {:>10} {:>10} {:>7}  variant",
+            "cell", "model", "seed", "task", "loss", "expert", "ratio"
+        );
+        for r in &rows {
+            let seed = r.seed.map_or("-".into(), |s| s.to_string());
+            let (e, ratio) = match r.expert_loss {
+                Some(e) => (format!("{e:.5}"), format!("{:.3}", r.loss / e)),
+                None => ("-".into(), "-".into()),
+            };
+            let variant = if r.variant.is_empty() { "-" } else { r.variant.as_str() };
+            println!(
+                "{:<17} {:<30} {:>4} {:<24} {:>10.5} {:>10} {:>7}  {variant}",
+                r.cell, r.model, seed, r.task, r.loss, e, ratio
+            );
+        }
+    }
     Ok(ExitCode::SUCCESS)
 }
 

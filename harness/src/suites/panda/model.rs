@@ -664,6 +664,57 @@ fn train_model(
     Ok(trained?)
 }
 
+/// Validation examples per task [`task_losses`] draws by default: 16 batches of 256.
+pub const TASK_LOSS_BATCHES: usize = 16;
+const TASK_LOSS_BATCH: usize = 256;
+
+/// The mean CFM loss (Eq. 4, PFP's weights) of the model cell `cell`, with the trained
+/// weights `checkpoint`, on each of its tasks' validation windows (`demos`: each task's
+/// demos, in task order; their validation split): `batches` batches of 256 windows with their
+/// noise and times, drawn from a stream named by the task alone, so that every model of a
+/// task (its expert, each student) is scored on the same examples, paired. A student's loss on
+/// a task against the task's expert's shows what sharing one net costs that task (issue 34:
+/// interference between tasks).
+pub fn task_losses(
+    cell: &Cell,
+    checkpoint: &[u8],
+    demos: &[&[DemoRows]],
+    batches: usize,
+    device: &Device,
+) -> Result<Vec<f64>, CellError> {
+    let s = &cell.full_settings;
+    let (given, k_id) = conditioning(cell)?;
+    let cfg = net_config(s, !cell.is_expert(), k_id);
+    let net = load_checkpoint(&cfg, checkpoint, device)?;
+    let (shape, frame, w) = (WindowShape::of(s), Frame::of(s), pfp_weights(cfg.horizon));
+    let k = cell.tasks.len();
+    if demos.len() != k {
+        return Err(CellError::Other(format!("{} tasks but demos of {}", k, demos.len())));
+    }
+    demos
+        .iter()
+        .enumerate()
+        .map(|(i, task_demos)| {
+            let name = &cell.tasks[i].name;
+            let mut val = TrainSet::new(cfg.flow_width(), cfg.obs_width(), cfg.extra_cond);
+            let id = task_row(given, i, k);
+            for d in task_demos.iter().filter(|d| d.validation) {
+                add_windows(&mut val, i, d, shape, frame, &id);
+            }
+            if val.is_empty() {
+                return Err(CellError::Other(format!("{name}: its demos have no validation split")));
+            }
+            let mut rng = seeded(0, &format!("task loss/{name}"));
+            let bs = validation_batches(&val, batches.max(1), TASK_LOSS_BATCH, &mut rng, device);
+            let total: f64 = bs
+                .iter()
+                .map(|b| crate::learn::methods::cfm_objective(&net, b, &w).into_scalar::<f32>() as f64)
+                .sum();
+            Ok(total / bs.len() as f64)
+        })
+        .collect()
+}
+
 /// Rebuilds a net from a checkpoint for these settings (an expert's: no task id).
 pub fn load_expert(s: &Settings, bytes: &[u8], device: &Device) -> Result<PfpNet, NetError> {
     load_checkpoint(&net_config(s, false, 0), bytes, device)
