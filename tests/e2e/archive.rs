@@ -286,6 +286,10 @@ fn demo_files_are_checked_and_a_pruned_archive_reports_what_the_full_one_did() {
     assert!(!a.join("cells").join(&steps).exists());
     let v = sb.run(&["verify", "a"]);
     assert!(v.status.success() && stdout(&v).contains("light"), "{}", stdout(&v));
+    // `plan` shows a cell as `copy` only from an archive a run would copy it from: not the
+    // light one, whose files are pruned, but the whole sibling after it in name order.
+    let plan = ok_stdout(&sb.run(&["plan", "x.yaml", "--out", "c"]));
+    assert!(plan.contains("copy b") && !plan.contains("copy a"), "{plan}");
     ok(&sb.run(&["report", "a", "--out", "light-report"]));
     assert_eq!(tree(&sb.path("light-report")), tree(&sb.path("full-report")), "the same report, to the byte");
     let c = sb.run(&["compare", "a", "full", "--json"]);

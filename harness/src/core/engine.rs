@@ -55,15 +55,42 @@ pub fn default_sources(out: &Path) -> Vec<PathBuf> {
 /// finished (`id -> source`). Cheap (no checksums): what `plan` shows.
 pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf]) -> BTreeMap<String, PathBuf> {
     let here = Archive::new(out);
-    let archives: Vec<Archive> = sources.iter().map(Archive::new).collect();
+    let sources = open_sources(sources);
     plan.cells
         .iter()
         .filter(|c| !here.cell(&c.id).is_done())
-        .filter_map(|c| {
-            let a = archives.iter().find(|a| a.cell(&c.id).is_done())?;
-            Some((c.id.clone(), a.root.clone()))
+        .filter_map(|c| Some((c.id.clone(), source_of(&c.id, &sources)?.root.clone())))
+        .collect()
+}
+
+/// The archives finished cells may be copied from, each with its manifest when it reads.
+fn open_sources(sources: &[PathBuf]) -> Vec<(Archive, Option<super::archive::Manifest>)> {
+    sources
+        .iter()
+        .map(|p| {
+            let a = Archive::new(p);
+            let m = a.read_manifest().ok();
+            (a, m)
         })
         .collect()
+}
+
+/// The first of `sources` that holds cell `id` finished and whole: pruned files cannot be
+/// copied, so only cells whose files are all there (a kept teacher's shared weights are its
+/// own), which is what a run copies ([`import_finished`]) and `plan` shows as `copy`.
+fn source_of<'a>(
+    id: &str,
+    sources: &'a [(Archive, Option<super::archive::Manifest>)],
+) -> Option<&'a Archive> {
+    let none = BTreeMap::new();
+    sources
+        .iter()
+        .find(|(a, m)| {
+            let listed = m.as_ref().and_then(|m| m.cells.get(id)).map(String::as_str);
+            let pruned = m.as_ref().map_or(&none, |m| &m.pruned);
+            a.cell(id).is_done() && a.importable(id, listed, pruned)
+        })
+        .map(|(a, _)| a)
 }
 
 /// What a run did.
@@ -349,29 +376,14 @@ pub fn import_finished(
     plan: &Plan,
     sources: &[PathBuf],
 ) -> Result<(BTreeMap<String, usize>, BTreeSet<String>), ArchiveError> {
-    let sources: Vec<(Archive, Option<super::archive::Manifest>)> = sources
-        .iter()
-        .map(|p| {
-            let a = Archive::new(p);
-            let m = a.read_manifest().ok();
-            (a, m)
-        })
-        .collect();
+    let sources = open_sources(sources);
     let mut imported: BTreeMap<String, usize> = BTreeMap::new();
     let mut ids = BTreeSet::new();
-    let none = BTreeMap::new();
     for cell in &plan.cells {
         if archive.cell(&cell.id).is_done() {
             continue;
         }
-        let intact = |(a, m): &&(Archive, Option<super::archive::Manifest>)| {
-            let listed = m.as_ref().and_then(|m| m.cells.get(&cell.id)).map(String::as_str);
-            let pruned = m.as_ref().map_or(&none, |m| &m.pruned);
-            // Pruned files cannot be copied: only cells whose files are all there (a kept
-            // teacher's shared weights are its own).
-            a.cell(&cell.id).is_done() && a.importable(&cell.id, listed, pruned)
-        };
-        if let Some((src, _)) = sources.iter().find(intact) {
+        if let Some(src) = source_of(&cell.id, &sources) {
             archive.import_cell(src, &cell.id, &cell.train_id)?;
             *imported.entry(src.root.display().to_string()).or_default() += 1;
             ids.insert(cell.id.clone());
