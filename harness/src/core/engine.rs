@@ -63,6 +63,13 @@ pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf]) -> BTreeMap<Stri
         .collect()
 }
 
+/// The first of the archives `sources` that holds cell `id` finished and whole, its files
+/// checked against its records ([`Archive::importable`]): what a run would copy the cell
+/// from.
+pub fn whole_copy(id: &str, sources: &[PathBuf]) -> Option<Archive> {
+    source_of(id, &open_sources(sources)).map(|a| Archive::new(&a.root))
+}
+
 /// The archives finished cells may be copied from, each with its manifest when it reads.
 fn open_sources(sources: &[PathBuf]) -> Vec<(Archive, Option<super::archive::Manifest>)> {
     sources

@@ -562,12 +562,20 @@ fn task_loss(
                 .find(|d| d.kind == DepKind::Data && d.task == t.name)
                 .ok_or_else(|| Failure::input(format!("{}: no demo cell for {}", c.id, t.name)))?;
             if !demos.contains_key(&dep.id) {
-                let d = checked(&dep.id).map_err(|e| {
-                    Failure::input(format!(
-                        "demos of {} ({}): {e}; `run` its spec to rebuild them",
-                        t.name, dep.id
-                    ))
-                })?;
+                // A light archive's demos are pruned: then a whole copy in an archive beside
+                // it (one a run would copy from, its files checked against its records).
+                let d = match checked(&dep.id) {
+                    Ok(d) => d,
+                    Err(e) => engine::whole_copy(&dep.id, &engine::default_sources(archive))
+                        .map(|src| src.cell(&dep.id))
+                        .ok_or_else(|| {
+                            Failure::input(format!(
+                                "demos of {} ({}): {e}, and no archive beside it holds them whole; \
+                                 `run` its spec to rebuild them",
+                                t.name, dep.id
+                            ))
+                        })?,
+                };
                 demos.insert(dep.id.clone(), panda::read_demos(&d.0).map_err(Failure::archive)?);
             }
             per_task.push(dep.id.clone());
