@@ -231,21 +231,6 @@ fn host() -> String {
 }
 
 /// Files under `dir` with their bytes, by path relative to it.
-fn tree(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    files_under(dir)
-        .into_iter()
-        .map(|p| (p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap()))
-        .collect()
-}
-
-fn copy_tree(from: &Path, to: &Path) {
-    for (rel, bytes) in tree(from) {
-        let p = to.join(rel);
-        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-        std::fs::write(p, bytes).unwrap();
-    }
-}
-
 /// A Panda smoke archive of every method on two tasks: a flipped byte in a demo file, then
 /// pruned to a light archive (at least 90% of its bytes go, `verify`, `report` and `compare`
 /// work on it and agree with the full archive), then tampering with the light archive.

@@ -117,31 +117,6 @@ fn tasks_render_draws_the_scripted_expert() {
 
 const SMOKE: &str = "name: demos_smoke\nsuite: panda\nprofile: smoke\ntask_sets:\n  - [close_door]\nsettings:\n  demos: 2\n  cloud_points: 64\n  camera_resolution: 24\n";
 
-/// Every file under `root`, as paths relative to it.
-fn files_under(root: &std::path::Path) -> Vec<std::path::PathBuf> {
-    let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p.strip_prefix(root).unwrap().to_path_buf());
-            }
-        }
-    }
-    out
-}
-
-/// A copy of the tree `from` at `to`.
-fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
-    for rel in files_under(from) {
-        std::fs::create_dir_all(to.join(&rel).parent().unwrap()).unwrap();
-        std::fs::copy(from.join(&rel), to.join(&rel)).unwrap();
-    }
-}
-
 /// The one demo cell folder of an archive.
 fn demo_cell(root: &std::path::Path) -> std::path::PathBuf {
     std::fs::read_dir(root.join("cells")).unwrap().next().unwrap().unwrap().path()
@@ -463,12 +438,13 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     }
     // A light archive's demos are pruned: they are read from a whole copy beside it, the
     // same numbers; with none there, exit 2. (`l` is `a` pruned, its weights put back.)
-    copy_dir(&sb.path("a"), &sb.path("light/l"));
-    copy_dir(&sb.path("a"), &sb.path("light/z"));
+    copy_tree(&sb.path("a"), &sb.path("light/l"));
+    copy_tree(&sb.path("a"), &sb.path("light/z"));
     assert_eq!(sb.run(&["prune", "light/l"]).status.code(), Some(0));
-    for rel in files_under(&sb.path("a")) {
-        if rel.extension().is_some_and(|x| x == "safetensors") && !sb.path("light/l").join(&rel).exists() {
-            std::fs::copy(sb.path("a").join(&rel), sb.path("light/l").join(&rel)).unwrap();
+    for (rel, bytes) in tree(&sb.path("a")) {
+        let to = sb.path("light/l").join(&rel);
+        if rel.extension().is_some_and(|x| x == "safetensors") && !to.exists() {
+            std::fs::write(to, bytes).unwrap();
         }
     }
     let r = sb.run(&["task-loss", "light/l", "--json", "--batches", "2"]);

@@ -51,8 +51,9 @@ pub fn default_sources(out: &Path) -> Vec<PathBuf> {
     v
 }
 
-/// For each cell of `plan` not finished in `out`: the first of `sources` that has it
-/// finished (`id -> source`). Cheap (no checksums): what `plan` shows.
+/// For each cell of `plan` not finished in `out`: the first of `sources` a run would copy
+/// it from (`id -> source`, [`source_of`]: its files checked against their records), what
+/// `plan` shows.
 pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf]) -> BTreeMap<String, PathBuf> {
     let here = Archive::new(out);
     let sources = open_sources(sources);

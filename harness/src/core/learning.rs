@@ -4,7 +4,7 @@
 //! checkpoint. Suites read these fields; none reads the learning rows of the settings
 //! table itself.
 
-use super::method::{Job, MethodName};
+use super::method::Job;
 use super::settings::{Settings, key};
 use crate::learn::amalgam::FeatureSite;
 use crate::learn::methods::Method;
@@ -140,9 +140,8 @@ impl Learning {
     /// A model cell's learning from its settings, on `tasks` tasks, under its suite's
     /// `rules`; none for a data cell.
     pub fn of(job: &Job, tasks: usize, s: &Settings, rules: Rules) -> Option<Self> {
-        let name = job.method()?;
         let Rules { per_task, site } = rules;
-        let per_task = per_task(s);
+        // A data cell first: a suite without models has no learning rows to read.
         let method = match job {
             Job::Data { .. } => return None,
             Job::Expert { .. } | Job::Naive => Method::Cfm,
@@ -154,7 +153,8 @@ impl Learning {
                 Method::Amalgamation { weight: s.get(key::KA_WEIGHT), hidden: s.get(key::KA_HIDDEN), site }
             }
         };
-        let expert = name == MethodName::Expert;
+        let expert = matches!(job, Job::Expert { .. });
+        let per_task = per_task(s);
         Some(Learning {
             method,
             budget: Budget {

@@ -612,10 +612,11 @@ fn task_loss(
             .find(|e| e.settings.iter().all(|(k, v)| c.settings.get(k).is_none_or(|w| w == v)))
             .map(|e| e.id.clone())
     };
+    let cell_of = |r: &TaskLoss| p.cell(&r.cell).expect("scored cells are the plan's");
     let own: std::collections::BTreeMap<String, f64> =
-        rows.iter().filter(|r| r.model.starts_with("expert")).map(|r| (r.cell.clone(), r.loss)).collect();
+        rows.iter().filter(|r| cell_of(r).is_expert()).map(|r| (r.cell.clone(), r.loss)).collect();
     for r in rows.iter_mut() {
-        let c = p.cell(&r.cell).expect("scored cells are the plan's");
+        let c = cell_of(r);
         r.expert_loss = if c.is_expert() {
             Some(r.loss)
         } else {
