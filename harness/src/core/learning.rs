@@ -1,21 +1,21 @@
-//! How a model cell learns, resolved from its settings once, when it is planned
-//! ([`Learning`]): its method's objective, its budget (the one place a model's step count
-//! is decided), its sampler, whether it is given its task id, and how often it saves a
-//! checkpoint. Suites read these fields; none reads the learning rows of the settings
-//! table itself.
+//! How a model cell learns, resolved from its settings once, when it is planned: its
+//! method's objective ([`method_of`], carried by its [`Job`]), and [`Learning`]: its budget
+//! (the one place a model's step count is decided), its sampler, whether it is given its
+//! task id, and how often it saves a checkpoint. Suites read these fields; none reads the
+//! learning rows of the settings table itself.
 
-use super::method::Job;
+use super::method::{Job, MethodName};
 use super::settings::{Settings, key};
 use crate::learn::amalgam::FeatureSite;
+use crate::learn::lambda::LambdaSchedule;
 use crate::learn::methods::Method;
 use crate::learn::sampler::{SamplerConfig, Solver, TimeGrid};
 use crate::learn::train::OptimConfig;
 
-/// What a model cell trains and samples by ([`Learning::of`]); a data cell has none.
+/// How a model cell trains and samples ([`Learning::of`]); a data cell has none. What it
+/// trains by is its job's [`Method`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct Learning {
-    /// The objective its training minimises (velocity's lambda is the job's).
-    pub method: Method,
     pub budget: Budget,
     /// How its samples are integrated (evaluation, and target distillation's experts).
     pub sampler: SamplerConfig,
@@ -136,27 +136,41 @@ impl Default for Rules {
     }
 }
 
+/// The objective of the method `name` (velocity's at `lambda`), with the settings it reads
+/// from `s` and the amalgamation site of the suite's `rules`; `None` for velocity without
+/// a lambda.
+pub fn method_of(
+    name: MethodName,
+    lambda: Option<LambdaSchedule>,
+    s: &Settings,
+    rules: Rules,
+) -> Option<Method> {
+    Some(match name {
+        MethodName::Expert | MethodName::Naive => Method::Cfm,
+        MethodName::Velocity => Method::Velocity { lambda: lambda? },
+        // Eq. 7: per training example of task k, `target_samples_per_state` expert samples
+        // from fresh noise, added to task k's data.
+        MethodName::Target => Method::Target { per_state: s.get(key::TARGET_SAMPLES_PER_STATE) },
+        MethodName::Amalgamation => Method::Amalgamation {
+            weight: s.get(key::KA_WEIGHT),
+            hidden: s.get(key::KA_HIDDEN),
+            site: rules.site,
+        },
+    })
+}
+
 impl Learning {
     /// A model cell's learning from its settings, on `tasks` tasks, under its suite's
     /// `rules`; none for a data cell.
     pub fn of(job: &Job, tasks: usize, s: &Settings, rules: Rules) -> Option<Self> {
-        let Rules { per_task, site } = rules;
         // A data cell first: a suite without models has no learning rows to read.
-        let method = match job {
+        let expert = match job {
             Job::Data { .. } => return None,
-            Job::Expert { .. } | Job::Naive => Method::Cfm,
-            Job::Velocity { lambda } => Method::Velocity { lambda: *lambda },
-            // Eq. 7: per training example of task k, `target_samples_per_state` expert
-            // samples from fresh noise, added to task k's data.
-            Job::Target => Method::Target { per_state: s.get(key::TARGET_SAMPLES_PER_STATE) },
-            Job::Amalgamation => {
-                Method::Amalgamation { weight: s.get(key::KA_WEIGHT), hidden: s.get(key::KA_HIDDEN), site }
-            }
+            Job::Expert { .. } => true,
+            Job::Student(_) => false,
         };
-        let expert = matches!(job, Job::Expert { .. });
-        let per_task = per_task(s);
+        let per_task = (rules.per_task)(s);
         Some(Learning {
-            method,
             budget: Budget {
                 per_task,
                 tasks,
@@ -226,11 +240,13 @@ mod tests {
 
     const ALL: Table = Table { learning: true, suite: &[] };
 
+    const NAIVE: Job = Job::Student(Method::Cfm);
+    const TARGET: Job = Job::Student(Method::Target { per_state: 1 });
     const STUDENTS: [Job; 4] = [
-        Job::Naive,
-        Job::Amalgamation,
-        Job::Target,
-        Job::Velocity { lambda: LambdaSchedule::Constant { value: 0.5 } },
+        NAIVE,
+        Job::Student(Method::Amalgamation { weight: 1.0, hidden: 8, site: FeatureSite::Hidden }),
+        TARGET,
+        Job::Student(Method::Velocity { lambda: LambdaSchedule::Constant { value: 0.5 } }),
     ];
 
     fn optim(s: &Settings, job: &Job, k: usize) -> OptimConfig {
@@ -267,15 +283,15 @@ mod tests {
         // Fixed by hand: `student_steps` (times `budget`), the warm-up stretched as the steps.
         s.set("budget", Value::Float(1.0));
         s.set("student_steps", Value::Int(1200));
-        let o = optim(&s, &Job::Target, 2);
+        let o = optim(&s, &TARGET, 2);
         assert_eq!((o.steps, o.warmup_steps), (1200, 80));
         assert_eq!(optim(&s, &EXPERT, 1).steps, 300);
         // A short fixed budget shortens the warm-up alike; it never outlasts the training.
         s.set("student_steps", Value::Int(30));
-        assert_eq!(optim(&s, &Job::Naive, 2).warmup_steps, 2);
+        assert_eq!(optim(&s, &NAIVE, 2).warmup_steps, 2);
         s.set("student_steps", Value::Int(0));
         s.set("warmup_steps", Value::Int(500));
-        assert_eq!(optim(&s, &Job::Naive, 2).warmup_steps, 600);
+        assert_eq!(optim(&s, &NAIVE, 2).warmup_steps, 600);
         assert_eq!(optim(&s, &EXPERT, 1).warmup_steps, 300);
     }
 
@@ -291,21 +307,21 @@ mod tests {
         assert_eq!(expert.label(), "2 epochs");
         // A student: the sum, its shares in proportion, its warm-up stretched K = 2 times
         // the steps against the mean expert's.
-        let b = learning(&s, &Job::Naive, 2, by).budget;
+        let b = learning(&s, &NAIVE, 2, by).budget;
         let o = b.optim(&[50, 150]);
         assert_eq!((o.steps, o.warmup_steps, o.task_steps), (40, 40, vec![10, 30]));
         assert_eq!(b.label(), "2 epochs of each task");
         // Epochs round up, and a task without examples still takes a step.
         assert_eq!(b.per_task_steps(&[51, 0]), vec![11, 1]);
         s.set("budget", Value::Float(0.5));
-        assert_eq!(learning(&s, &Job::Naive, 2, by).budget.label(), "0.5 x 2 epochs of each task");
+        assert_eq!(learning(&s, &NAIVE, 2, by).budget.label(), "0.5 x 2 epochs of each task");
         s.set("student_steps", Value::Int(64));
-        let fixed = learning(&s, &Job::Naive, 2, by).budget;
+        let fixed = learning(&s, &NAIVE, 2, by).budget;
         assert_eq!((fixed.label(), fixed.optim(&[50, 150]).steps), ("32".to_string(), 32));
         // Under the `steps` rule the label is the steps.
-        assert_eq!(learning(&s, &Job::Naive, 2, PerTask::Steps(7)).budget.label(), "32");
+        assert_eq!(learning(&s, &NAIVE, 2, PerTask::Steps(7)).budget.label(), "32");
         s.set("student_steps", Value::Int(0));
-        assert_eq!(learning(&s, &Job::Naive, 2, PerTask::Steps(7)).budget.label(), "7");
+        assert_eq!(learning(&s, &NAIVE, 2, PerTask::Steps(7)).budget.label(), "7");
     }
 
     #[test]
@@ -319,18 +335,36 @@ mod tests {
         let mut s = Settings::profile(ALL, true);
         let data = Job::Data { task: "a".into(), data: "demos" };
         assert!(Learning::of(&data, 1, &s, Rules::default()).is_none());
-        s.set("target_samples_per_state", Value::Int(3));
         s.set("condition", Value::Str("task_id"));
         s.set("checkpoint_every", Value::Int(40));
-        let target = learning(&s, &Job::Target, 4, PerTask::of(&s));
-        assert_eq!(target.method, Method::Target { per_state: 3 });
+        let target = learning(&s, &TARGET, 4, PerTask::of(&s));
         assert_eq!((target.task_id, target.task_id_width(), target.checkpoint_every), (true, 4, 40));
         let expert = learning(&s, &EXPERT, 1, PerTask::of(&s));
-        assert_eq!((&expert.method, expert.task_id, expert.task_id_width()), (&Method::Cfm, false, 0));
+        assert_eq!((EXPERT.method(), expert.task_id, expert.task_id_width()), (Some(&Method::Cfm), false, 0));
+    }
+
+    #[test]
+    fn a_method_reads_its_rows_and_its_suites_site() {
+        let mut s = Settings::profile(ALL, true);
+        s.set("target_samples_per_state", Value::Int(3));
+        s.set("ka_weight", Value::Float(0.25));
+        s.set("ka_hidden", Value::Int(24));
+        let by = |name| method_of(name, None, &s, Rules::default());
+        assert_eq!(by(MethodName::Target), Some(Method::Target { per_state: 3 }));
+        assert_eq!((by(MethodName::Expert), by(MethodName::Naive)), (Some(Method::Cfm), Some(Method::Cfm)));
+        assert_eq!(by(MethodName::Velocity), None, "velocity's lambda is the spec's");
         let rules = Rules { site: FeatureSite::Condition, ..Rules::default() };
-        let ka = Learning::of(&Job::Amalgamation, 2, &s, rules).unwrap();
-        assert!(matches!(ka.method, Method::Amalgamation { site: FeatureSite::Condition, .. }));
-        let v = learning(&s, &STUDENTS[3], 2, PerTask::of(&s));
-        assert_eq!(v.method, Method::Velocity { lambda: LambdaSchedule::Constant { value: 0.5 } });
+        let ka = method_of(MethodName::Amalgamation, None, &s, rules);
+        assert_eq!(ka, Some(Method::Amalgamation { weight: 0.25, hidden: 24, site: FeatureSite::Condition }));
+        let half = LambdaSchedule::Constant { value: 0.5 };
+        let v = method_of(MethodName::Velocity, Some(half), &s, rules);
+        assert_eq!(v, Some(Method::Velocity { lambda: half }));
+        // What the job says of itself: its name and lambda, from its method.
+        let job = Job::Student(v.unwrap());
+        assert_eq!(
+            (job.method_name(), job.lambda(), job.label()),
+            (Some(MethodName::Velocity), Some(&half), "velocity[0.5]".into())
+        );
+        assert_eq!((NAIVE.method_name(), NAIVE.label()), (Some(MethodName::Naive), "naive".into()));
     }
 }

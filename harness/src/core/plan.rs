@@ -12,10 +12,12 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use super::learning::{Learning, Rules};
+use super::learning::{self, Learning, Rules};
 use super::method::{Job, MethodName};
 use super::settings::{Reader, Settings, Value};
 use super::spec::{Spec, TaskDef};
+use crate::learn::lambda::LambdaSchedule;
+use crate::learn::methods::Method;
 
 /// A data cell a suite asks for on behalf of a task's models (the Panda's demos): the core
 /// plans one per task and settings, and makes every model of the task depend on it.
@@ -27,7 +29,7 @@ pub struct DataKind {
 
 /// Which settings a cell of `job` reads (`Scope` in the settings table).
 fn reader(job: &Job) -> Reader {
-    job.method().map(Reader::Model).unwrap_or(Reader::Data)
+    job.method_name().map(Reader::Model).unwrap_or(Reader::Data)
 }
 
 /// What a dependency is.
@@ -129,7 +131,7 @@ impl Cell {
         matches!(self.job, Job::Expert { .. })
     }
     pub fn is_data(&self) -> bool {
-        self.job.method().is_none()
+        self.job.method_name().is_none()
     }
 }
 
@@ -234,7 +236,7 @@ impl<'s> PlanBuilder<'s> {
             .collect();
         // A data cell (demos) is made by the suite alone: the learning core's version is not
         // part of it, so a change there retrains models without collecting demos again.
-        let version = if job.method().is_none() { "data" } else { crate::learn::LEARN_VERSION };
+        let version = if job.method_name().is_none() { "data" } else { crate::learn::LEARN_VERSION };
         let key = |purpose, settings, deps| {
             cell_id(&HashKey {
                 version,
@@ -271,6 +273,14 @@ impl<'s> PlanBuilder<'s> {
             });
         }
         id
+    }
+
+    /// The job of a student trained by the method `name` (velocity's at `lambda`), its
+    /// method's settings those of `variant` ([`learning::method_of`]); `None` for velocity
+    /// without a lambda.
+    pub fn student(&self, name: MethodName, lambda: Option<LambdaSchedule>, variant: usize) -> Option<Job> {
+        let s = &self.spec.variants[variant].settings;
+        learning::method_of(name, lambda, s, self.rules).map(Job::Student)
     }
 
     /// Another name the cell `id` answers to.
@@ -344,23 +354,21 @@ pub fn standard(spec: &Spec, data: Option<DataKind>, b: &mut PlanBuilder<'_>) {
                     match m {
                         MethodName::Expert => {}
                         MethodName::Naive => {
-                            b.add(Job::Naive, tasks.clone(), seed, variant, data_deps.clone());
+                            b.add(Job::Student(Method::Cfm), tasks.clone(), seed, variant, data_deps.clone());
                         }
-                        MethodName::Amalgamation => {
-                            b.add(Job::Amalgamation, tasks.clone(), seed, variant, with_experts.clone());
-                        }
-                        MethodName::Target => {
-                            b.add(Job::Target, tasks.clone(), seed, variant, with_experts.clone());
+                        MethodName::Amalgamation | MethodName::Target => {
+                            let job = b.student(m, None, variant).expect("only velocity takes a lambda");
+                            b.add(job, tasks.clone(), seed, variant, with_experts.clone());
                         }
                         MethodName::Velocity => {
                             for lambda in &spec.lambdas {
                                 if lambda.constant() == Some(0.0) {
-                                    let id =
-                                        b.add(Job::Naive, tasks.clone(), seed, variant, data_deps.clone());
+                                    let naive = Job::Student(Method::Cfm);
+                                    let id = b.add(naive, tasks.clone(), seed, variant, data_deps.clone());
                                     b.alias(&id, "velocity[0]".into());
                                     b.note("velocity with lambda = 0 is Eq. 4 on the pooled data, i.e. `naive`: it is trained once, as the naive cell");
                                 } else {
-                                    let job = Job::Velocity { lambda: *lambda };
+                                    let job = Job::Student(Method::Velocity { lambda: *lambda });
                                     b.add(job, tasks.clone(), seed, variant, with_experts.clone());
                                 }
                             }

@@ -615,6 +615,7 @@ fn train_model(
     let expert_cfg = PfpConfig { extra_cond: 0, ..net_config(s, false, 0) };
     let teachers = experts_of(cx, &expert_cfg, plain)?;
     let learning = learning(cell)?;
+    let method = cell.job.method().ok_or_else(|| CellError::Other("a data cell trains no model".into()))?;
     // Each task's training windows: the `epochs` rule's steps follow them.
     let examples: Vec<usize> = (0..k).map(|t| data.task.iter().filter(|&&x| x == t).count()).collect();
     let optim = learning.budget.optim(&examples);
@@ -659,7 +660,7 @@ fn train_model(
     };
     let trained = cx.checkpoints.with(|checkpoints| {
         let run = Run { checkpoints, ..run };
-        train_method(&learning.method, net, data, &run, &mut init, &mut train, &mut generate, log)
+        train_method(method, net, data, &run, &mut init, &mut train, &mut generate, log)
     });
     Ok(trained?)
 }

@@ -1,9 +1,10 @@
 //! `core::plan` through the real registry (moved from its own test module, which may not name a suite).
 
-use crate::core::method::Job;
+use crate::core::method::{Job, MethodName};
 use crate::core::plan::*;
 use crate::core::spec::Spec;
 use crate::core::specfile;
+use crate::learn::methods::Method;
 use crate::suites::registry;
 use std::path::Path;
 
@@ -79,7 +80,12 @@ fn experts_are_shared_between_task_sets_and_students() {
     let find = |k: usize| {
         students
             .iter()
-            .find(|c| c.tasks.len() == k && c.seed == Some(0) && c.variant == 0 && c.job == Job::Target)
+            .find(|c| {
+                c.tasks.len() == k
+                    && c.seed == Some(0)
+                    && c.variant == 0
+                    && c.job.method_name() == Some(MethodName::Target)
+            })
             .unwrap()
     };
     assert_eq!(find(2).deps()[..], find(3).deps()[..2]);
@@ -121,7 +127,12 @@ fn evaluation_settings_change_ids_but_not_training_ids() {
         assert_eq!(x.job, y.job);
         assert_ne!(x.id, y.id, "{}: results differ", x.job.label());
         // Target distillation samples its experts while it trains; nobody else does.
-        assert_eq!(x.train_id == y.train_id, x.job != Job::Target, "{}", x.job.label());
+        assert_eq!(
+            x.train_id == y.train_id,
+            x.job.method_name() != Some(MethodName::Target),
+            "{}",
+            x.job.label()
+        );
     }
     let c = cells("settings: {n_eval: 100}\n");
     assert!(a.iter().zip(&c).all(|(x, y)| x.train_id == y.train_id));
@@ -132,7 +143,7 @@ fn evaluation_settings_change_ids_but_not_training_ids() {
 #[test]
 fn lambda_zero_is_the_naive_cell() {
     let p = plan_of("name: z\nmethods: [naive, velocity]\nlambda: [0, 1]\nseeds: [0]\n");
-    let naive: Vec<&Cell> = p.cells.iter().filter(|c| c.job == Job::Naive).collect();
+    let naive: Vec<&Cell> = p.cells.iter().filter(|c| c.job == Job::Student(Method::Cfm)).collect();
     assert_eq!(naive.len(), 1);
     assert_eq!(naive[0].aliases, vec!["velocity[0]".to_string()]);
     assert!(p.notes.iter().any(|n| n.contains("lambda = 0")));
@@ -198,9 +209,8 @@ fn every_sweep_plans_the_ids_it_planned() {
 /// the condition. A data cell has none.
 #[test]
 fn every_model_cell_carries_its_learning_resolved_by_its_suite() {
-    use crate::core::learning::PerTask;
+    use crate::core::learning::{PerTask, Rules, method_of};
     use crate::learn::amalgam::FeatureSite;
-    use crate::learn::methods::Method;
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sweeps");
     for (file, profile, per_task, site) in [
         ("toy.yaml", None, PerTask::Steps(1500), FeatureSite::Hidden),
@@ -219,11 +229,13 @@ fn every_model_cell_carries_its_learning_resolved_by_its_suite() {
             assert!(!c.is_data(), "{file}: a data cell with learning");
             assert_eq!((l.budget.per_task, l.budget.tasks), (per_task, c.tasks.len()), "{file} {profile:?}");
             assert_eq!(l.budget.student.is_none(), c.is_expert());
-            match (&c.job, &l.method) {
-                (Job::Velocity { lambda }, Method::Velocity { lambda: m }) => assert_eq!(lambda, m),
-                (Job::Amalgamation, Method::Amalgamation { site: s, .. }) => assert_eq!(*s, site),
-                (Job::Target, Method::Target { .. }) | (Job::Expert { .. } | Job::Naive, Method::Cfm) => {}
-                (job, method) => panic!("{file}: {job:?} resolved as {method:?}"),
+            // The method the job carries is its name's, with the cell's settings.
+            let (name, method) = (c.job.method_name().unwrap(), c.job.method().unwrap());
+            let rules = Rules { site, ..Rules::default() };
+            let resolved = method_of(name, c.job.lambda().copied(), &c.full_settings, rules);
+            assert_eq!(resolved.as_ref(), Some(method), "{file}: {}", c.job.label());
+            if let Method::Amalgamation { site: s, .. } = method {
+                assert_eq!(*s, site, "{file}: the suite's site");
             }
             methods += 1;
         }

@@ -309,6 +309,7 @@ fn train_cell(
     let k = tasks.len();
     let (conditioned, d_cond) = conditioning(cell)?;
     let learning = learning(cell)?;
+    let method = cell.job.method().ok_or_else(|| CellError::Other("the toy has no data cells".into()))?;
     let optim = learning.budget.optim(&[]);
 
     // Data: task k's examples are the same for its expert and every student of this seed.
@@ -350,8 +351,7 @@ fn train_cell(
         validation: &[],
         checkpoints,
     };
-    let trained =
-        train_method(&learning.method, net, data, &run, &mut init_rng, &mut train_rng, &mut gen_rng, log)?;
+    let trained = train_method(method, net, data, &run, &mut init_rng, &mut train_rng, &mut gen_rng, log)?;
     Ok(trained)
 }
 
@@ -466,6 +466,7 @@ mod tests {
     use super::*;
     use crate::core::plan::Plan;
     use crate::core::specfile;
+    use crate::learn::methods::Method;
     use crate::learn::train::{Batcher, OptimConfig};
     use crate::suites::registry;
     use burn::module::{ModuleVisitor, Param};
@@ -563,7 +564,7 @@ mod tests {
         let p = plan_of(
             "name: v\nprofile: smoke\nmethods: [velocity]\nlambda: [1]\nseeds: [0]\nsettings: {n_data: 32}\n",
         );
-        let cell = p.cells.iter().find(|c| matches!(c.job, Job::Velocity { .. })).unwrap();
+        let cell = p.cells.iter().find(|c| matches!(c.job, Job::Student(Method::Velocity { .. }))).unwrap();
         let s = &cell.full_settings;
         let dev = Device::flex();
         let net = net_config(s, 0).init(&mut ChaCha8Rng::seed_from_u64(9), &dev);
