@@ -370,8 +370,27 @@ fn ok_stdout(o: &Output) -> String {
     stdout(o)
 }
 
+/// Whether `results/NAME` is not the committed archive: untracked (a run's scratch archive
+/// beside the committed ones) or modified in the working tree (a run in flight writing to
+/// it), by git; `false` where git cannot say (no checkout), so that every archive is checked.
+fn not_as_committed(root: &Path, name: &str) -> bool {
+    let git = |args: &[&str]| std::process::Command::new("git").arg("-C").arg(root).args(args).output().ok();
+    let manifest = format!("results/{name}/manifest.json");
+    let (Some(tracked), Some(status)) = (
+        git(&["ls-files", "--", &manifest]),
+        git(&["status", "--porcelain", "--", &format!("results/{name}"), &format!("reports/{name}")]),
+    ) else {
+        return false;
+    };
+    if !tracked.status.success() || !status.status.success() {
+        return false;
+    }
+    tracked.stdout.is_empty() || !status.stdout.is_empty()
+}
+
 /// Every light archive committed under `results/` regenerates its `reports/NAME/` byte for
-/// byte: what makes each committed run checkable from a fresh clone.
+/// byte: what makes each committed run checkable from a fresh clone. An archive that is not
+/// as committed (a live run's) is left out, and said so.
 #[test]
 fn every_committed_light_archive_regenerates_its_report() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -381,6 +400,10 @@ fn every_committed_light_archive_regenerates_its_report() {
             continue;
         }
         let name = e.file_name().to_string_lossy().into_owned();
+        if not_as_committed(&root, &name) {
+            eprintln!("results/{name}: untracked or modified in the working tree, not checked");
+            continue;
+        }
         let sb = Sandbox::new();
         let out = sb.path("report");
         let o = sb.run(&["report", e.path().to_str().unwrap(), "--out", out.to_str().unwrap()]);
