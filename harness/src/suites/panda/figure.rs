@@ -282,7 +282,10 @@ fn star(r: f64) -> Vec<(i32, i32)> {
 
 impl Figure for Lines {
     fn size(&self) -> (u32, u32) {
-        (1000, 620)
+        // Wide enough for the title (22 px font, about 12 px a character, and the margins):
+        // a budget panel's names its tasks.
+        let title = self.title.chars().count() as u32;
+        ((12 * title + 60).max(1000), 620)
     }
     fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<(), String>
     where
