@@ -17,7 +17,6 @@ use super::method::{Job, MethodName};
 use super::settings::{Reader, Settings, Value};
 use super::spec::{Spec, TaskDef};
 use crate::learn::lambda::LambdaSchedule;
-use crate::learn::methods::Method;
 
 /// A data cell a suite asks for on behalf of a task's models (the Panda's demos): the core
 /// plans one per task and settings, and makes every model of the task depend on it.
@@ -350,25 +349,30 @@ pub fn standard(spec: &Spec, data: Option<DataKind>, b: &mut PlanBuilder<'_>) {
                     Vec::new()
                 };
                 let with_experts: Vec<Dep> = data_deps.iter().chain(&experts).cloned().collect();
+                // Each student's job, its method from the variant's settings (`PlanBuilder::student`).
+                let student = |b: &PlanBuilder<'_>, m, lambda| {
+                    b.student(m, lambda, variant).expect("velocity is planned with its lambda")
+                };
                 for &m in &spec.methods {
                     match m {
                         MethodName::Expert => {}
                         MethodName::Naive => {
-                            b.add(Job::Student(Method::Cfm), tasks.clone(), seed, variant, data_deps.clone());
+                            let job = student(b, m, None);
+                            b.add(job, tasks.clone(), seed, variant, data_deps.clone());
                         }
                         MethodName::Amalgamation | MethodName::Target => {
-                            let job = b.student(m, None, variant).expect("only velocity takes a lambda");
+                            let job = student(b, m, None);
                             b.add(job, tasks.clone(), seed, variant, with_experts.clone());
                         }
                         MethodName::Velocity => {
                             for lambda in &spec.lambdas {
                                 if lambda.constant() == Some(0.0) {
-                                    let naive = Job::Student(Method::Cfm);
+                                    let naive = student(b, MethodName::Naive, None);
                                     let id = b.add(naive, tasks.clone(), seed, variant, data_deps.clone());
                                     b.alias(&id, "velocity[0]".into());
                                     b.note("velocity with lambda = 0 is Eq. 4 on the pooled data, i.e. `naive`: it is trained once, as the naive cell");
                                 } else {
-                                    let job = Job::Student(Method::Velocity { lambda: *lambda });
+                                    let job = student(b, m, Some(*lambda));
                                     b.add(job, tasks.clone(), seed, variant, with_experts.clone());
                                 }
                             }
