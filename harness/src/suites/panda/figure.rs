@@ -720,6 +720,10 @@ fn curves(view: &ReportView<'_>, models: &[Model]) -> Result<Option<Curves>, Arc
             let mut name = format!("{} (seed {seed})", display_name(&m.key));
             if !m.is(MethodName::Expert) {
                 name.push_str(&format!(", K = {}", m.key.task_set.split(',').count()));
+                // A swept student's panels tell apart by its variant (`budget=0.25`).
+                if !m.key.variant.is_empty() {
+                    name.push_str(&format!(", {}", m.key.variant));
+                }
             }
             panels.push((name, train, val));
         }
