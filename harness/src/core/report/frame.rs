@@ -174,6 +174,11 @@ pub fn table_strs(
 #[derive(Debug, Clone, PartialEq)]
 pub struct Unfinished {
     pub label: String,
+    /// The task-set size of a student (none for an expert or a data cell, whose label names
+    /// its task).
+    pub k: Option<u64>,
+    /// `k=v,...` of the swept settings (empty when none), as the report's groups name it.
+    pub variant: String,
     /// The training seed; none for a data cell.
     pub seed: Option<u64>,
     /// `failed` (which includes "not run") or `skipped`.
@@ -182,15 +187,22 @@ pub struct Unfinished {
 }
 
 /// The cells without a result, in plan order, and how many cells the plan has.
-pub fn unfinished(archive: &Archive) -> Result<(Vec<Unfinished>, usize), ArchiveError> {
+pub fn unfinished(archive: &Archive, manifest: &Manifest) -> Result<(Vec<Unfinished>, usize), ArchiveError> {
     let df = archive.read_table("cells")?;
     let read = || -> PolarsResult<Vec<Unfinished>> {
         let (label, seed, kind) = (strs(&df, "label")?, uints(&df, "seed")?, strs(&df, "kind")?);
+        let (method, k) = (strs(&df, "method")?, uints(&df, "k")?);
+        let variant = variant_labels(&df, &manifest.axes)?;
+        let student = |i: usize| {
+            kind[i].as_deref() == Some("model") && method[i].as_deref() != Some(MethodName::Expert.as_str())
+        };
         let (status, reason) = (strs(&df, "status")?, strs(&df, "reason")?);
         Ok((0..df.height())
             .filter(|&i| status[i].as_deref() != Some("ok"))
             .map(|i| Unfinished {
                 label: label[i].clone().unwrap_or_default(),
+                k: k[i].filter(|_| student(i)),
+                variant: variant[i].clone(),
                 seed: seed[i].filter(|_| kind[i].as_deref() == Some("model")),
                 status: status[i].clone().unwrap_or_default(),
                 reason: reason[i].clone().unwrap_or_default(),

@@ -466,7 +466,7 @@ pub fn write(
     let note = if manifest.failed.is_empty() && manifest.skipped.is_empty() {
         None
     } else {
-        let (unfinished, total) = frame::unfinished(archive)?;
+        let (unfinished, total) = frame::unfinished(archive, &manifest)?;
         unfinished_note(&unfinished, total)
     };
     let mut files = Vec::new();
@@ -502,7 +502,18 @@ pub fn unfinished_note(cells: &[frame::Unfinished], total: usize) -> Option<Stri
     let list: Vec<String> = cells
         .iter()
         .map(|c| {
-            let seed = c.seed.map(|s| format!(", seed {s}")).unwrap_or_default();
+            // What tells apart the cells of one label: a student's task-set size, the
+            // variant, the seed (`naive, K = 2, budget=0.125, seed 0`).
+            let mut at = String::new();
+            if let Some(k) = c.k {
+                at.push_str(&format!(", K = {k}"));
+            }
+            if !c.variant.is_empty() {
+                at.push_str(&format!(", {}", c.variant));
+            }
+            if let Some(s) = c.seed {
+                at.push_str(&format!(", seed {s}"));
+            }
             let reason = c.reason.lines().next().unwrap_or("").trim();
             let why = if reason == "not run" {
                 reason.to_string()
@@ -513,7 +524,7 @@ pub fn unfinished_note(cells: &[frame::Unfinished], total: usize) -> Option<Stri
             } else {
                 format!("{}: {reason}", c.status)
             };
-            format!("{}{seed} ({why})", c.label)
+            format!("{}{at} ({why})", c.label)
         })
         .collect();
     Some(format!(
@@ -573,6 +584,8 @@ mod tests {
     fn unfinished_cells_are_named_under_each_title() {
         let cell = |label: &str, seed, status: &str, reason: &str| frame::Unfinished {
             label: label.into(),
+            k: None,
+            variant: String::new(),
             seed,
             status: status.into(),
             reason: reason.into(),
@@ -593,6 +606,18 @@ mod tests {
             "Unfinished: 3 of the plan's 9 cells have no result, so their rows (and the comparisons \
              that need them) are missing here: naive, seed 1 (not run); demos[a] (failed: training \
              diverged); velocity[0.5], seed 1 (skipped: dependency demos[a] failed)."
+        );
+        // A swept student names its task-set size and variant, so the cells of one label
+        // (a budget study's naive students) tell apart.
+        let swept = frame::Unfinished {
+            k: Some(2),
+            variant: "budget=0.125".into(),
+            ..cell("naive", Some(0), "failed", "not run")
+        };
+        assert_eq!(
+            unfinished_note(&[swept], 32).unwrap(),
+            "Unfinished: 1 of the plan's 32 cells have no result, so their rows (and the comparisons \
+             that need them) are missing here: naive, K = 2, budget=0.125, seed 0 (not run)."
         );
         let put = |name: &str, text: &str| String::from_utf8(with_note(name, text.into(), "N.")).unwrap();
         assert_eq!(put("t.md", "# T\n\ncap\n"), "# T\n\nN.\n\ncap\n");
