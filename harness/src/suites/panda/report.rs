@@ -463,10 +463,11 @@ fn paired_entry(g: &Group<'_>, a: &Row<'_>, b: &Row<'_>) -> String {
     format!("{:+.1} [{:+.1}, {:+.1}]; {sig} of {} tasks", 100.0 * d, 100.0 * lo, 100.0 * hi, tasks.len())
 }
 
-/// Every row against the experts' row and against the naive student, on the same episodes.
+/// Every row against the experts' row and against each baseline student (naive,
+/// amalgamation, target: every method but the paper's velocity distillation), on the same
+/// episodes, so that each of the paper's rankings of velocity has its paired interval.
 fn paired_table(g: &Group<'_>) -> Option<TableData> {
-    let base: Vec<&Row<'_>> =
-        g.rows.iter().filter(|r| (r.method == "expert" || r.method == "naive") && r.complete()).collect();
+    let base: Vec<&Row<'_>> = g.rows.iter().filter(|r| r.method != "velocity" && r.complete()).collect();
     if base.is_empty() || g.rows.len() < 2 {
         return None;
     }
@@ -486,8 +487,8 @@ fn paired_table(g: &Group<'_>) -> Option<TableData> {
         .collect();
     Some(TableData {
         caption: format!(
-            "Paired differences, {}: each row (B) against the experts and the naive student (A) on the \
-             same evaluation episodes (task, training seed, episode seed): the task average's \
+            "Paired differences, {}: each row (B) against the experts and each baseline student (A: \
+             naive, amalgamation, target) on the same evaluation episodes (task, training seed, episode seed): the task average's \
              difference in points with its 95% paired bootstrap interval ({BOOTSTRAP_RESAMPLES} \
              seeded resamples of episode pairs within tasks), and the tasks whose success differs by \
              McNemar's exact test after Holm's correction (family-wise 5%).",
@@ -960,6 +961,19 @@ mod tests {
         let t = paired_table(g).unwrap();
         assert_eq!(t.header, ["Method", "B - Expert (single-task)", "B - Naive multi-task"]);
         assert_eq!(t.rows[1][2], "–", "naive against itself");
+        // A target student is a baseline: every row, velocity's included, is paired against
+        // it, and no velocity row is a column.
+        let mut models = fixture();
+        models.push(model("target", "a,b", None, &[("a", 0, 5), ("b", 0, 2), ("a", 1, 4), ("b", 1, 2)]));
+        let gs = groups(&models);
+        let t = paired_table(&gs[0]).unwrap();
+        assert_eq!(
+            t.header,
+            ["Method", "B - Expert (single-task)", "B - Naive multi-task", "B - Target distillation"]
+        );
+        let velocity = t.rows.iter().find(|r| r[0] == "Velocity λ=0.5").unwrap();
+        // Velocity 0.5 against target: a 18/20 vs 9/20, b 14/20 vs 4/20: (45 + 50) / 2 points.
+        assert!(velocity[3].starts_with("+47.5 ["), "{velocity:?}");
     }
 
     #[test]
