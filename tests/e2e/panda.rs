@@ -432,6 +432,18 @@ fn panda_smoke_sweep_runs_every_method_end_to_end() {
     let alone: Vec<serde_json::Value> = serde_json::from_slice(&r.stdout).unwrap();
     assert_eq!(alone.len(), 1);
     assert_eq!(alone[0]["loss"], expert["loss"], "scored alone, the same examples");
+    // A student named alone is scored beside its two experts: its ratio column is filled,
+    // with the same numbers as when every model is scored.
+    let student = rows.iter().find(|r| !r["model"].as_str().unwrap().starts_with("expert")).unwrap();
+    let r =
+        sb.run(&["task-loss", "a", "--json", "--batches", "2", "--cell", student["cell"].as_str().unwrap()]);
+    assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
+    let beside: Vec<serde_json::Value> = serde_json::from_slice(&r.stdout).unwrap();
+    let want: Vec<&serde_json::Value> = rows
+        .iter()
+        .filter(|r| r["model"].as_str().unwrap().starts_with("expert") || r["cell"] == student["cell"])
+        .collect();
+    assert_eq!(beside.iter().collect::<Vec<_>>(), want, "the student and its experts, in plan order");
     for bad in [vec!["task-loss", "a", "--batches", "0"], vec!["task-loss", "a", "--cell", "nope"]] {
         let o = sb.run(&bad);
         assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));

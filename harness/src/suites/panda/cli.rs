@@ -52,7 +52,8 @@ pub enum Command {
     /// net for every task costs each task).
     TaskLoss {
         archive: PathBuf,
-        /// Model cells to score (ids) [default: every Panda model cell whose weights are here]
+        /// Model cells to score (ids), a student beside its tasks' experts whose weights are
+        /// here [default: every Panda model cell whose weights are here]
         #[arg(long = "cell")]
         cells: Vec<String>,
         /// Validation batches of 256 windows per task.
@@ -521,7 +522,23 @@ fn task_loss(
     let m = a.open_verified().map_err(Failure::archive)?;
     let (_, p) = slurm::replan(&slurm::Submission::of_manifest(&m), registry).map_err(Failure::slurm)?;
     let here = |c: &&crate::core::plan::Cell| a.cell(&c.id).checkpoint_path().is_file();
-    let cells: Vec<&crate::core::plan::Cell> = if ids.is_empty() {
+    // Each student's row beside its task's expert's: the expert it depends on, or (naive,
+    // which has none) the plan's expert of the task on the same demos and seed whose
+    // settings agree with the student's wherever both have them.
+    let expert_of = |c: &crate::core::plan::Cell, task: &str| {
+        let dep = |kind| c.dependencies.iter().find(|d| d.kind == kind && d.task == task);
+        if let Some(d) = dep(DepKind::Expert) {
+            return Some(d.id.clone());
+        }
+        let demos = dep(DepKind::Data)?;
+        p.cells
+            .iter()
+            .filter(|e| matches!(&e.job, crate::core::method::Job::Expert { task: t } if t == task))
+            .filter(|e| e.seed == c.seed && e.dependencies.first().is_some_and(|d| d.id == demos.id))
+            .find(|e| e.settings.iter().all(|(k, v)| c.settings.get(k).is_none_or(|w| w == v)))
+            .map(|e| e.id.clone())
+    };
+    let mut cells: Vec<&crate::core::plan::Cell> = if ids.is_empty() {
         p.cells.iter().filter(|c| c.suite == "panda" && !c.is_data()).filter(here).collect()
     } else {
         ids.iter()
@@ -539,6 +556,18 @@ fn task_loss(
             })
             .collect::<Result<_, _>>()?
     };
+    if !ids.is_empty() {
+        // A student named alone is scored beside its tasks' experts whose weights are here,
+        // so that its ratio column is filled; the cells in plan order.
+        let mut wanted: std::collections::BTreeSet<&str> = cells.iter().map(|c| c.id.as_str()).collect();
+        let experts: Vec<String> = cells
+            .iter()
+            .filter(|c| !c.is_expert())
+            .flat_map(|c| c.tasks.iter().filter_map(|t| expert_of(c, &t.name)))
+            .collect();
+        wanted.extend(experts.iter().filter_map(|e| p.cell(e)).filter(here).map(|c| c.id.as_str()));
+        cells = p.cells.iter().filter(|c| wanted.contains(c.id.as_str())).collect();
+    }
     if cells.is_empty() {
         return Err(Failure::input(format!(
             "{}: no model cell has its weights here (a light archive keeps only some; run its spec again)",
@@ -596,22 +625,6 @@ fn task_loss(
             });
         }
     }
-    // Each student's row beside its task's expert's: the expert it depends on, or (naive,
-    // which has none) the plan's expert of the task on the same demos and seed whose
-    // settings agree with the student's wherever both have them.
-    let expert_of = |c: &crate::core::plan::Cell, task: &str| {
-        let dep = |kind| c.dependencies.iter().find(|d| d.kind == kind && d.task == task);
-        if let Some(d) = dep(DepKind::Expert) {
-            return Some(d.id.clone());
-        }
-        let demos = dep(DepKind::Data)?;
-        p.cells
-            .iter()
-            .filter(|e| matches!(&e.job, crate::core::method::Job::Expert { task: t } if t == task))
-            .filter(|e| e.seed == c.seed && e.dependencies.first().is_some_and(|d| d.id == demos.id))
-            .find(|e| e.settings.iter().all(|(k, v)| c.settings.get(k).is_none_or(|w| w == v)))
-            .map(|e| e.id.clone())
-    };
     let cell_of = |r: &TaskLoss| p.cell(&r.cell).expect("scored cells are the plan's");
     let own: std::collections::BTreeMap<String, f64> =
         rows.iter().filter(|r| cell_of(r).is_expert()).map(|r| (r.cell.clone(), r.loss)).collect();
