@@ -348,7 +348,7 @@ fn demo_files_are_checked_and_a_pruned_archive_reports_what_the_full_one_did() {
     ok(&sb.run(&["verify", k]));
     assert_eq!(metric_values(Path::new(k)), after, "the student the kept experts taught, to the bit");
     // A kept teacher is copied whole into an archive beside it (its shared weights from its
-    // own); the pruned students are not, and run again.
+    // own); the demos, pruned there, come as light copies: nothing that runs reads them.
     sb.write(
         "e.yaml",
         &crate::panda::EVERY_METHOD.replace(
@@ -359,10 +359,37 @@ fn demo_files_are_checked_and_a_pruned_archive_reports_what_the_full_one_did() {
     let e = sb.path("alone/e");
     let err = ok(&sb.run(&["run", "e.yaml", "--out", e.to_str().unwrap(), "--no-report"]));
     assert!(
-        err.contains("2 finished cells copied from") && err.contains("(2 run,"),
-        "only the demos run: {err}"
+        err.contains("4 finished cells copied from")
+            && err.contains("2 of them light")
+            && err.contains("(0 run,"),
+        "{err}"
     );
     ok(&sb.run(&["verify", e.to_str().unwrap()]));
+
+    // A run beside a light archive only (a committed run on a fresh machine): its finished
+    // cells are copied light, the artifacts a cell that runs reads are computed again, and
+    // only the new student trains, to the same bits as beside the full archive.
+    copy_tree(&sb.path("full"), &sb.path("solo/a"));
+    ok(&sb.run(&["prune", "solo/a"]));
+    let plan = ok_stdout(&sb.run(&["plan", "y.yaml", "--out", "solo/n"]));
+    assert!(
+        plan.contains(
+            "0 done, 8 to copy (8 light: their source pruned their artifacts), 1 to run, 4 to rebuild"
+        ),
+        "{plan}"
+    );
+    let rebuilt: Vec<&str> = plan.lines().filter(|l| l.contains("copy light solo/a, rebuild")).collect();
+    assert_eq!(rebuilt.len(), 4, "the new student's demos and experts: {plan}");
+    let err = ok(&sb.run(&["run", "y.yaml", "--out", "solo/n", "--no-report"]));
+    assert!(err.contains("8 finished cells copied from solo/a"), "{err}");
+    assert_eq!(err.matches("rebuilt identical").count(), 4, "{err}");
+    assert!(err.contains("(1 run, 0 evaluated with reused weights"), "only the new student trains: {err}");
+    let v = sb.run(&["verify", "solo/n"]);
+    assert!(v.status.success() && stdout(&v).contains("light"), "{}", stdout(&v));
+    assert_eq!(metric_values(&sb.path("solo/n")), after, "every row as beside the full archive");
+    // Pruned in its turn, it still verifies.
+    ok(&sb.run(&["prune", "solo/n"]));
+    ok(&sb.run(&["verify", "solo/n"]));
 }
 
 fn ok_stdout(o: &Output) -> String {

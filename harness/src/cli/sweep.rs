@@ -81,7 +81,7 @@ pub(super) fn plan(
         println!("{}", serde_json::to_string_pretty(&p).expect("plans serialise"));
     } else {
         let out = out.unwrap_or_else(|| PathBuf::from("results").join(&s.name));
-        let copy = engine::borrowable(&p, &out, &engine::default_sources(&out));
+        let copy = engine::borrowable(&p, &out, &engine::default_sources(&out), true);
         let here = Archive::new(&out);
         let to_run = p
             .cells
@@ -89,7 +89,10 @@ pub(super) fn plan(
             .filter(|c| !here.cell(&c.id).is_done() && !copy.contains_key(&c.id))
             .map(|c| c.id.clone())
             .collect();
-        let rebuild = engine::rebuilds(&here, &p, &to_run);
+        // A light copy that lacks its artifacts is rebuilt as this archive's own would be.
+        let lacking: std::collections::BTreeSet<String> =
+            copy.iter().filter(|(_, b)| b.lacks_artifacts).map(|(id, _)| id.clone()).collect();
+        let rebuild = engine::rebuilds_lacking(&here, &p, &to_run, &lacking);
         print!("{}", render_plan(&p, &out, &copy, &rebuild));
     }
     Ok(ExitCode::SUCCESS)
@@ -270,7 +273,7 @@ fn run_local(args: &RunArgs, prep: Prepared, registry: &Registry) -> Result<Exit
 pub fn render_plan(
     p: &plan::Plan,
     out: &Path,
-    copy: &std::collections::BTreeMap<String, PathBuf>,
+    copy: &std::collections::BTreeMap<String, engine::Borrowed>,
     rebuild: &std::collections::BTreeSet<String>,
 ) -> String {
     let here = Archive::new(out);
@@ -289,12 +292,16 @@ pub fn render_plan(
             if !c.aliases.is_empty() {
                 method.push_str(&format!(" (= {})", c.aliases.join(", ")));
             }
-            let status = if rebuild.contains(&c.id) {
+            let status = if let Some(b) = copy.get(&c.id) {
+                match (b.light, rebuild.contains(&c.id)) {
+                    (false, _) => format!("copy {}", b.from.display()),
+                    (true, false) => format!("copy light {}", b.from.display()),
+                    (true, true) => format!("copy light {}, rebuild", b.from.display()),
+                }
+            } else if rebuild.contains(&c.id) {
                 "rebuild".to_string()
             } else if here.cell(&c.id).is_done() {
                 "done".to_string()
-            } else if let Some(src) = copy.get(&c.id) {
-                format!("copy {}", src.display())
             } else {
                 "run".to_string()
             };
@@ -328,11 +335,19 @@ pub fn render_plan(
         rows.iter().filter(|r| r[6].starts_with("copy")).count(),
     );
     let rebuilt = rows.iter().filter(|r| r[6] == "rebuild").count();
+    let light = rows.iter().filter(|r| r[6].starts_with("copy light")).count();
+    let copied_rebuilt =
+        rows.iter().filter(|r| r[6].starts_with("copy") && r[6].ends_with(", rebuild")).count();
     s.push_str(&format!(
-        "{done} done, {copied} to copy, {} to run{}\n",
+        "{done} done, {copied} to copy{}, {} to run{}\n",
+        if light > 0 {
+            format!(" ({light} light: their source pruned their artifacts)")
+        } else {
+            String::new()
+        },
         rows.len() - done - copied - rebuilt,
-        if rebuilt > 0 {
-            format!(", {rebuilt} to rebuild (done, their pruned artifacts computed again)")
+        if rebuilt + copied_rebuilt > 0 {
+            format!(", {} to rebuild (done, their pruned artifacts computed again)", rebuilt + copied_rebuilt)
         } else {
             String::new()
         }

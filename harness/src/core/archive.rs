@@ -928,14 +928,17 @@ impl Archive {
         let (w2, m2) = self.model_paths(train_id);
         // A teacher a light archive kept has its own weights only ([`Archive::importable`]
         // checked they are the shared file's bytes).
+        // A light copy's record comes without its weights (the source pruned them).
         let w = if w.is_file() { w } else { from.join(CELL_WEIGHTS) };
-        if w.is_file() && m.is_file() && !m2.is_file() {
+        if m.is_file() && !m2.is_file() {
             let dir = self.root.join("models");
             fs::create_dir_all(&dir).map_err(io(&dir))?;
-            let tw = dir.join(format!(".tmp-import-{train_id}"));
-            let _ = fs::remove_file(&tw);
-            link(&w, &tw)?;
-            fs::rename(&tw, &w2).map_err(io(&w2))?;
+            if w.is_file() {
+                let tw = dir.join(format!(".tmp-import-{train_id}"));
+                let _ = fs::remove_file(&tw);
+                link(&w, &tw)?;
+                fs::rename(&tw, &w2).map_err(io(&w2))?;
+            }
             let tm = dir.join(format!(".tmp-import-{train_id}.json"));
             let _ = fs::remove_file(&tm);
             link(&m, &tm)?;
@@ -1150,6 +1153,26 @@ impl Archive {
         }
         out.left = dir_bytes(&self.root);
         Ok(out)
+    }
+
+    /// Adds `files` (light copies' files their sources pruned, [`crate::core::engine::import_finished`])
+    /// to the manifest's record of pruned files, so that the copied cells check as a light
+    /// archive's do; the record it has of a path stays. An archive with no manifest yet is
+    /// left as it is: its first tables record them ([`Archive::write_tables_recording`]).
+    /// The caller holds the archive's lock.
+    pub fn record_pruned(&self, files: &BTreeMap<String, PrunedFile>) -> Result<(), ArchiveError> {
+        if files.is_empty() || !self.manifest_path().is_file() {
+            return Ok(());
+        }
+        let mut m = self.read_manifest()?;
+        let before = m.pruned.len();
+        for (rel, p) in files {
+            m.pruned.entry(rel.clone()).or_insert_with(|| p.clone());
+        }
+        if m.pruned.len() != before {
+            atomic_write(&self.manifest_path(), &m.to_bytes())?;
+        }
+        Ok(())
     }
 
     /// What names this archive: the blake3 of its manifest, or for a light archive that of

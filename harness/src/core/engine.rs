@@ -51,16 +51,40 @@ pub fn default_sources(out: &Path) -> Vec<PathBuf> {
     v
 }
 
+/// Where a run would copy a cell from ([`borrowable`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Borrowed {
+    pub from: PathBuf,
+    /// A light copy: the source pruned some of the cell's files, so its record comes over
+    /// without them ([`source_of`]).
+    pub light: bool,
+    /// Of a light copy: the source pruned artifacts of the cell's own folder (a demo cell's
+    /// demos, a model's weights), which a dependent that runs makes the run compute again.
+    pub lacks_artifacts: bool,
+}
+
 /// For each cell of `plan` not finished in `out`: the first of `sources` a run would copy
 /// it from (`id -> source`, [`source_of`]: its files checked against their records), what
-/// `plan` shows.
-pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf]) -> BTreeMap<String, PathBuf> {
+/// `plan` shows. `light`: whether a light copy counts (a local run's; a Slurm submission
+/// copies whole cells only).
+pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf], light: bool) -> BTreeMap<String, Borrowed> {
     let here = Archive::new(out);
     let sources = open_sources(sources);
     plan.cells
         .iter()
         .filter(|c| !here.cell(&c.id).is_done())
-        .filter_map(|c| Some((c.id.clone(), source_of(&c.id, &sources)?.root.clone())))
+        .filter_map(|c| {
+            let copy = source_of(&c.id, &sources, light)?;
+            let own = format!("cells/{}/", c.id);
+            Some((
+                c.id.clone(),
+                Borrowed {
+                    from: copy.from.root.clone(),
+                    light: !copy.pruned.is_empty(),
+                    lacks_artifacts: copy.pruned.keys().any(|p| p.starts_with(&own)),
+                },
+            ))
+        })
         .collect()
 }
 
@@ -68,7 +92,7 @@ pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf]) -> BTreeMap<Stri
 /// checked against its records ([`Archive::importable`]): what a run would copy the cell
 /// from.
 pub fn whole_copy(id: &str, sources: &[PathBuf]) -> Option<Archive> {
-    source_of(id, &open_sources(sources)).map(|a| Archive::new(&a.root))
+    source_of(id, &open_sources(sources), false).map(|c| Archive::new(&c.from.root))
 }
 
 /// The archives finished cells may be copied from, each with its manifest when it reads.
@@ -83,22 +107,52 @@ fn open_sources(sources: &[PathBuf]) -> Vec<(Archive, Option<super::archive::Man
         .collect()
 }
 
-/// The first of `sources` that holds cell `id` finished and whole: pruned files cannot be
-/// copied, so only cells whose files are all there (a kept teacher's shared weights are its
-/// own), which is what a run copies ([`import_finished`]) and `plan` shows as `copy`.
+/// A finished cell to copy, and the record of the files its source pruned (empty for a
+/// whole copy): what the copy's archive records as pruned.
+struct Copy<'a> {
+    from: &'a Archive,
+    pruned: BTreeMap<String, super::archive::PrunedFile>,
+}
+
+/// The first of `sources` that holds cell `id` finished and whole: its files all there (a
+/// kept teacher's shared weights are its own), which is what a run copies
+/// ([`import_finished`]) and `plan` shows as `copy`. Else, with `light`, the first that holds
+/// it finished in a light archive: its record checks, each absent file as the source's
+/// manifest recorded it pruned, and those records come with it. A light copy is the
+/// record of a finished cell: its metrics and tables count, and an artifact it lacks is
+/// computed again only where a cell that runs reads it ([`rebuilds`]), as in the archive it
+/// came from.
 fn source_of<'a>(
     id: &str,
     sources: &'a [(Archive, Option<super::archive::Manifest>)],
-) -> Option<&'a Archive> {
+    light: bool,
+) -> Option<Copy<'a>> {
     let none = BTreeMap::new();
-    sources
+    let listed = |m: &Option<super::archive::Manifest>| m.as_ref().and_then(|m| m.cells.get(id)).cloned();
+    let pruned_of = |m: &'a Option<super::archive::Manifest>| m.as_ref().map_or(&none, |m| &m.pruned);
+    let whole = sources
         .iter()
-        .find(|(a, m)| {
-            let listed = m.as_ref().and_then(|m| m.cells.get(id)).map(String::as_str);
-            let pruned = m.as_ref().map_or(&none, |m| &m.pruned);
-            a.cell(id).is_done() && a.importable(id, listed, pruned)
-        })
-        .map(|(a, _)| a)
+        .find(|(a, m)| a.cell(id).is_done() && a.importable(id, listed(m).as_deref(), pruned_of(m)));
+    if let Some((a, _)) = whole {
+        return Some(Copy { from: a, pruned: BTreeMap::new() });
+    }
+    if !light {
+        return None;
+    }
+    sources.iter().find_map(|(a, m)| {
+        // A light archive only: a cell whose files are missing with no record is not one.
+        let pruned = pruned_of(m);
+        if pruned.is_empty() || !a.cell(id).is_done() {
+            return None;
+        }
+        let (r, _) = a.check_cell(id, listed(m).as_deref(), pruned, false).ok()?;
+        let files = r.files.keys().map(|n| format!("cells/{id}/{n}")).chain(r.models.keys().cloned());
+        let record = files
+            .filter(|rel| !a.root.join(rel).exists())
+            .filter_map(|rel| Some((rel.clone(), pruned.get(&rel)?.clone())))
+            .collect();
+        Some(Copy { from: a, pruned: record })
+    })
 }
 
 /// What a run did.
@@ -375,29 +429,41 @@ pub enum Outcome {
     Disk(ArchiveError),
 }
 
+/// What [`import_finished`] copied.
+#[derive(Debug, Default)]
+pub struct Imported {
+    /// Cells copied, per source.
+    pub per_source: BTreeMap<String, usize>,
+    pub ids: BTreeSet<String>,
+    /// Of the light copies, the files their sources pruned, as recorded there: the record
+    /// this archive's manifest takes on ([`Archive::record_pruned`]).
+    pub pruned: BTreeMap<String, super::archive::PrunedFile>,
+}
+
 /// Copies into `archive` every cell of `plan` that is not finished there but is finished,
 /// with every file matching its record (and its record the source's manifest, where that
-/// lists it), in one of `sources`; a cell whose files a light archive pruned is not copied.
-/// Returns the count per source and the ids copied.
+/// lists it), in one of `sources`; with `light`, a cell a light archive holds without some
+/// of its files too, with their pruning record ([`source_of`]).
 pub fn import_finished(
     archive: &Archive,
     plan: &Plan,
     sources: &[PathBuf],
-) -> Result<(BTreeMap<String, usize>, BTreeSet<String>), ArchiveError> {
+    light: bool,
+) -> Result<Imported, ArchiveError> {
     let sources = open_sources(sources);
-    let mut imported: BTreeMap<String, usize> = BTreeMap::new();
-    let mut ids = BTreeSet::new();
+    let mut out = Imported::default();
     for cell in &plan.cells {
         if archive.cell(&cell.id).is_done() {
             continue;
         }
-        if let Some(src) = source_of(&cell.id, &sources) {
-            archive.import_cell(src, &cell.id, &cell.train_id)?;
-            *imported.entry(src.root.display().to_string()).or_default() += 1;
-            ids.insert(cell.id.clone());
+        if let Some(copy) = source_of(&cell.id, &sources, light) {
+            archive.import_cell(copy.from, &cell.id, &cell.train_id)?;
+            *out.per_source.entry(copy.from.root.display().to_string()).or_default() += 1;
+            out.ids.insert(cell.id.clone());
+            out.pruned.extend(copy.pruned);
         }
     }
-    Ok((imported, ids))
+    Ok(out)
 }
 
 /// The finished cells of `plan` in `archive`, each checked before anything is built on it.
@@ -422,16 +488,24 @@ pub struct Checked {
 /// and nothing waits on it as finished); one whose dependency failed waits for that to run
 /// ([`Checked::pending`]).
 pub fn check_finished(archive: &Archive, plan: &Plan) -> Result<Checked, ArchiveError> {
-    check_cells(archive, plan, &BTreeSet::new())
+    check_cells(archive, plan, &BTreeSet::new(), &BTreeMap::new())
 }
 
 /// [`check_finished`]; the cells of `copied` were copied in from other archives since this
 /// one's manifest was written, so they are checked against their own records (and were
-/// against their source's manifest), not against the digest this manifest has for the cell.
-fn check_cells(archive: &Archive, plan: &Plan, copied: &BTreeSet<String>) -> Result<Checked, ArchiveError> {
+/// against their source's manifest), not against the digest this manifest has for the cell;
+/// `imported_pruned`: the files light copies came without, as their sources recorded them
+/// (in no manifest of this archive yet when it has none).
+fn check_cells(
+    archive: &Archive,
+    plan: &Plan,
+    copied: &BTreeSet<String>,
+    imported_pruned: &BTreeMap<String, super::archive::PrunedFile>,
+) -> Result<Checked, ArchiveError> {
     let manifest = archive.read_manifest().ok();
-    let none = BTreeMap::new();
-    let pruned = manifest.as_ref().map_or(&none, |m| &m.pruned);
+    let mut pruned = manifest.as_ref().map(|m| m.pruned.clone()).unwrap_or_default();
+    pruned.extend(imported_pruned.iter().map(|(k, v)| (k.clone(), v.clone())));
+    let pruned = &pruned;
     let mut out = Checked::default();
     for cell in &plan.cells {
         let dir = archive.cell(&cell.id);
@@ -485,20 +559,36 @@ fn stale_input(
 /// and that has no rebuilt copy yet. Cheap (the manifest's record of pruned files, no
 /// checksums): what `plan` shows as `rebuild`.
 pub fn rebuilds(archive: &Archive, plan: &Plan, to_run: &BTreeSet<String>) -> BTreeSet<String> {
-    let Ok(m) = archive.read_manifest() else { return BTreeSet::new() };
-    if m.pruned.is_empty() {
+    rebuilds_lacking(archive, plan, to_run, &BTreeSet::new())
+}
+
+/// [`rebuilds`], where the cells of `lacking` (light copies a run would make, whose sources
+/// pruned their artifacts: [`Borrowed::lacks_artifacts`]) lack theirs too: what `plan`
+/// shows before the copy.
+pub fn rebuilds_lacking(
+    archive: &Archive,
+    plan: &Plan,
+    to_run: &BTreeSet<String>,
+    lacking: &BTreeSet<String>,
+) -> BTreeSet<String> {
+    let m = archive.read_manifest().ok();
+    let pruned = m.as_ref().map(|m| m.pruned.clone()).unwrap_or_default();
+    if pruned.is_empty() && lacking.is_empty() {
         return BTreeSet::new();
     }
     // What a dependent reads is the dependency's folder (a model's `model.safetensors`, a
     // demo cell's files); the `models/` copy of its weights only serves reuse by training id.
     let lacks = |id: &str| {
+        if lacking.contains(id) {
+            return true;
+        }
         let Ok(r) = archive.cell(id).read_result() else { return false };
-        let pruned = r
+        let lacks = r
             .files
             .keys()
             .map(|n| format!("cells/{id}/{n}"))
-            .any(|p| m.pruned.contains_key(&p) && !archive.root.join(&p).exists());
-        pruned && archive.read_rebuilt(id, &m.pruned, true).is_none()
+            .any(|p| pruned.contains_key(&p) && !archive.root.join(&p).exists());
+        lacks && archive.read_rebuilt(id, &pruned, true).is_none()
     };
     let mut need = BTreeSet::new();
     // Dependents come after their dependencies: from the back, each cell that will run
@@ -547,33 +637,55 @@ pub struct Prepared {
     /// Cells finished and checked, with the digests they may have been consumed at.
     pub finished: BTreeMap<String, Vec<String>>,
     pub imported: usize,
+    /// The files light copies came without ([`Imported::pruned`]): in the manifest already
+    /// where the archive had one, else for the first tables to record.
+    pub pruned: BTreeMap<String, super::archive::PrunedFile>,
 }
 
 /// Checks the finished cells of `plan` ([`check_finished`], saying on stderr which were
-/// rejected and why), copies finished cells of `sources` that are not here, and checks
-/// again: what a run and a Slurm submission start from.
+/// rejected and why), copies finished cells of `sources` that are not here (with `light`,
+/// light copies too: [`source_of`]), and checks again: what a run and a Slurm submission
+/// start from.
 pub fn check_and_import(
     archive: &Archive,
     plan: &Plan,
     sources: &[PathBuf],
+    light: bool,
 ) -> Result<Prepared, ArchiveError> {
     let first = check_finished(archive, plan)?;
     // Finished cells of other archives with the same id (same inputs, same code version):
-    // copied in whole, after their checksums are checked, instead of being run again.
-    let (imported, copied) = import_finished(archive, plan, sources)?;
-    for (src, n) in &imported {
+    // copied in, after their checksums are checked, instead of being run again.
+    let imported = import_finished(archive, plan, sources, light)?;
+    for (src, n) in &imported.per_source {
         eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
     }
+    let lacking = imported
+        .ids
+        .iter()
+        .filter(|id| {
+            let own = format!("cells/{id}/");
+            imported.pruned.keys().any(|p| p.starts_with(&own))
+        })
+        .count();
+    if lacking > 0 {
+        eprintln!(
+            "{lacking} of them light (their source pruned their artifacts): recorded as pruned \
+             here, computed again only where a cell that runs reads them"
+        );
+    }
+    archive.record_pruned(&imported.pruned)?;
+    let copied = imported.ids;
     // With nothing copied the first check stands: a cell it rejected is gone already, and
     // its dependents, after it in plan order, were judged without it.
-    let again = if copied.is_empty() { None } else { Some(check_cells(archive, plan, &copied)?) };
+    let again =
+        if copied.is_empty() { None } else { Some(check_cells(archive, plan, &copied, &imported.pruned)?) };
     let rejected = first.rejected.iter().chain(again.iter().flat_map(|c| &c.rejected));
     for (id, why) in rejected {
         let what = plan.cell(id).map(describe).unwrap_or_default();
         eprintln!("not finished: {what} [{id}]: {why}; it runs again");
     }
     let finished = again.map_or(first.finished, |c| c.finished);
-    Ok(Prepared { finished, imported: imported.values().sum() })
+    Ok(Prepared { finished, imported: imported.per_source.values().sum(), pruned: imported.pruned })
 }
 
 /// Before a run (under the archive's lock): [`check_and_import`], then the tables and
@@ -586,8 +698,8 @@ pub fn prepare(
     suite: &dyn Suite,
     sources: &[PathBuf],
 ) -> Result<Prepared, ArchiveError> {
-    let prepared = check_and_import(archive, plan, sources)?;
-    archive.write_tables(spec, plan, suite)?;
+    let prepared = check_and_import(archive, plan, sources, true)?;
+    archive.write_tables_recording(spec, plan, suite, &prepared.pruned)?;
     Ok(prepared)
 }
 

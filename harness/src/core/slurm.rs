@@ -312,7 +312,8 @@ pub fn submit(
     let _lock = archive.lock()?;
     // As a local run does: the finished cells checked (a rejected one runs again), finished
     // cells of `reuse` copied in, checked again.
-    let checked = engine::check_and_import(&archive, plan, reuse)?;
+    // Whole copies only: a Slurm worker does not compute a light copy's artifacts again.
+    let checked = engine::check_and_import(&archive, plan, reuse, false)?;
     let copied = checked.imported;
     let sdir = dir(&archive);
     fs::create_dir_all(sdir.join("logs"))

@@ -25,6 +25,19 @@ impl Archive {
         plan: &Plan,
         suite: &dyn Suite,
     ) -> Result<Manifest, ArchiveError> {
+        self.write_tables_recording(spec, plan, suite, &BTreeMap::new())
+    }
+
+    /// [`Archive::write_tables`], its manifest recording as pruned, beside what it recorded
+    /// already, the files `imported` (light copies' files their sources pruned, copied into
+    /// an archive that had no manifest yet).
+    pub fn write_tables_recording(
+        &self,
+        spec: &Spec,
+        plan: &Plan,
+        suite: &dyn Suite,
+        imported: &BTreeMap<String, super::archive::PrunedFile>,
+    ) -> Result<Manifest, ArchiveError> {
         let s = |n: &str| (n.to_string(), ColumnData::Str(vec![]));
         let f = |n: &str| (n.to_string(), ColumnData::F64(vec![]));
         let u = |n: &str| (n.to_string(), ColumnData::U64(vec![]));
@@ -49,6 +62,9 @@ impl Archive {
         let (mut failed, mut skipped) = (Vec::new(), Vec::new());
         // A light archive's record of what was pruned stays for the files still absent.
         let mut pruned = self.read_manifest().map(|m| m.pruned).unwrap_or_default();
+        for (rel, p) in imported {
+            pruned.entry(rel.clone()).or_insert_with(|| p.clone());
+        }
         pruned.retain(|rel, _| !self.root.join(rel).exists());
         let pruned_now = pruned.clone();
         let mut digests = BTreeMap::new();
