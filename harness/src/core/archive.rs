@@ -1157,7 +1157,8 @@ impl Archive {
 
     /// Adds `files` (light copies' files their sources pruned, [`crate::core::engine::import_finished`])
     /// to the manifest's record of pruned files, so that the copied cells check as a light
-    /// archive's do; the record it has of a path stays. An archive with no manifest yet is
+    /// archive's do (a copy's record of a path replaces one the manifest had: the copy
+    /// replaced the cell's folder). An archive with no manifest yet is
     /// left as it is: its first tables record them ([`Archive::write_tables_recording`]).
     /// The caller holds the archive's lock.
     pub fn record_pruned(&self, files: &BTreeMap<String, PrunedFile>) -> Result<(), ArchiveError> {
@@ -1165,11 +1166,9 @@ impl Archive {
             return Ok(());
         }
         let mut m = self.read_manifest()?;
-        let before = m.pruned.len();
-        for (rel, p) in files {
-            m.pruned.entry(rel.clone()).or_insert_with(|| p.clone());
-        }
-        if m.pruned.len() != before {
+        let before = m.pruned.clone();
+        m.pruned.extend(files.iter().map(|(rel, p)| (rel.clone(), p.clone())));
+        if m.pruned != before {
             atomic_write(&self.manifest_path(), &m.to_bytes())?;
         }
         Ok(())

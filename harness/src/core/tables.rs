@@ -62,9 +62,7 @@ impl Archive {
         let (mut failed, mut skipped) = (Vec::new(), Vec::new());
         // A light archive's record of what was pruned stays for the files still absent.
         let mut pruned = self.read_manifest().map(|m| m.pruned).unwrap_or_default();
-        for (rel, p) in imported {
-            pruned.entry(rel.clone()).or_insert_with(|| p.clone());
-        }
+        pruned.extend(imported.iter().map(|(rel, p)| (rel.clone(), p.clone())));
         pruned.retain(|rel, _| !self.root.join(rel).exists());
         let pruned_now = pruned.clone();
         let mut digests = BTreeMap::new();
