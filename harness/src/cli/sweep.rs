@@ -334,10 +334,9 @@ pub fn render_plan(
         rows.iter().filter(|r| r[6] == "done").count(),
         rows.iter().filter(|r| r[6].starts_with("copy")).count(),
     );
+    // Of the cells to rebuild, those not also copied (a light copy rebuilt is counted as a copy).
     let rebuilt = rows.iter().filter(|r| r[6] == "rebuild").count();
-    let light = rows.iter().filter(|r| r[6].starts_with("copy light")).count();
-    let copied_rebuilt =
-        rows.iter().filter(|r| r[6].starts_with("copy") && r[6].ends_with(", rebuild")).count();
+    let light = copy.values().filter(|b| b.light).count();
     s.push_str(&format!(
         "{done} done, {copied} to copy{}, {} to run{}\n",
         if light > 0 {
@@ -346,8 +345,8 @@ pub fn render_plan(
             String::new()
         },
         rows.len() - done - copied - rebuilt,
-        if rebuilt + copied_rebuilt > 0 {
-            format!(", {} to rebuild (done, their pruned artifacts computed again)", rebuilt + copied_rebuilt)
+        if !rebuild.is_empty() {
+            format!(", {} to rebuild (done, their pruned artifacts computed again)", rebuild.len())
         } else {
             String::new()
         }

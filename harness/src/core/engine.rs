@@ -75,13 +75,12 @@ pub fn borrowable(plan: &Plan, out: &Path, sources: &[PathBuf], light: bool) -> 
         .filter(|c| !here.cell(&c.id).is_done())
         .filter_map(|c| {
             let copy = source_of(&c.id, &sources, light)?;
-            let own = format!("cells/{}/", c.id);
             Some((
                 c.id.clone(),
                 Borrowed {
                     from: copy.from.root.clone(),
                     light: !copy.pruned.is_empty(),
-                    lacks_artifacts: copy.pruned.keys().any(|p| p.starts_with(&own)),
+                    lacks_artifacts: lacks_own_files(&c.id, &copy.pruned),
                 },
             ))
         })
@@ -105,6 +104,13 @@ fn open_sources(sources: &[PathBuf]) -> Vec<(Archive, Option<super::archive::Man
             (a, m)
         })
         .collect()
+}
+
+/// Whether `pruned` (a light copy's record) holds files of cell `id`'s own folder: what a
+/// dependent reads, so what a run rebuilds where one runs.
+fn lacks_own_files(id: &str, pruned: &BTreeMap<String, super::archive::PrunedFile>) -> bool {
+    let own = format!("cells/{id}/");
+    pruned.keys().any(|p| p.starts_with(&own))
 }
 
 /// A finished cell to copy, and the record of the files its source pruned (empty for a
@@ -572,7 +578,8 @@ pub fn rebuilds_lacking(
     lacking: &BTreeSet<String>,
 ) -> BTreeSet<String> {
     let m = archive.read_manifest().ok();
-    let pruned = m.as_ref().map(|m| m.pruned.clone()).unwrap_or_default();
+    let none = BTreeMap::new();
+    let pruned = m.as_ref().map_or(&none, |m| &m.pruned);
     if pruned.is_empty() && lacking.is_empty() {
         return BTreeSet::new();
     }
@@ -588,7 +595,7 @@ pub fn rebuilds_lacking(
             .keys()
             .map(|n| format!("cells/{id}/{n}"))
             .any(|p| pruned.contains_key(&p) && !archive.root.join(&p).exists());
-        lacks && archive.read_rebuilt(id, &pruned, true).is_none()
+        lacks && archive.read_rebuilt(id, pruned, true).is_none()
     };
     let mut need = BTreeSet::new();
     // Dependents come after their dependencies: from the back, each cell that will run
@@ -659,14 +666,7 @@ pub fn check_and_import(
     for (src, n) in &imported.per_source {
         eprintln!("{n} finished cells copied from {src} (same ids: same inputs and code)");
     }
-    let lacking = imported
-        .ids
-        .iter()
-        .filter(|id| {
-            let own = format!("cells/{id}/");
-            imported.pruned.keys().any(|p| p.starts_with(&own))
-        })
-        .count();
+    let lacking = imported.ids.iter().filter(|id| lacks_own_files(id, &imported.pruned)).count();
     if lacking > 0 {
         eprintln!(
             "{lacking} of them light (their source pruned their artifacts): recorded as pruned \
