@@ -13,7 +13,7 @@
 //! 80% of its steps. Every number is a function of the archive (no timings), so the files
 //! regenerate to the same bytes.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use super::key;
 use super::model::net_config;
@@ -293,9 +293,19 @@ pub fn improving_note(trained: &[Trained]) -> Option<String> {
     if marked.is_empty() {
         return None;
     }
+    // Where the students span several task-set sizes (a budget study's K = 2 and 4), one
+    // label and variant names a student of each: its K tells them apart.
+    let student_ks: BTreeSet<usize> =
+        trained.iter().filter(|t| !t.key.is(MethodName::Expert)).map(|t| t.k).collect();
     let list: Vec<String> = marked
         .iter()
-        .map(|(t, c)| format!("{} (seed {}, {} loss {} lower)", name(t), t.seed, c.split, pct_drop(c)))
+        .map(|(t, c)| {
+            let k = match student_ks.len() > 1 && !t.key.is(MethodName::Expert) {
+                true => format!("K = {}, ", t.k),
+                false => String::new(),
+            };
+            format!("{} ({k}seed {}, {} loss {} lower)", name(t), t.seed, c.split, pct_drop(c))
+        })
         .collect();
     let mut note = format!(
         "Still improving when training stopped (loss down by more than {:.0}% over the last fifth \
@@ -397,6 +407,16 @@ mod tests {
             note.contains("One of them is an expert: twice their budget costs 5000 more expert steps"),
             "{note}"
         );
+        // Students of two sizes under one label each name their K; the experts do not.
+        let note = improving_note(&[
+            t("expert", "a", 5000.0),
+            t("naive", "a,b", 5000.0),
+            t("naive", "a,b,c,d", 5000.0),
+        ])
+        .unwrap();
+        assert!(note.contains("Naive multi-task (K = 2, seed 0, validation loss"), "{note}");
+        assert!(note.contains("Naive multi-task (K = 4, seed 0, validation loss"), "{note}");
+        assert!(note.contains("Expert (a) (seed 0"), "{note}");
     }
 
     #[test]
