@@ -300,9 +300,10 @@ pub fn improving_note(trained: &[Trained]) -> Option<String> {
     let list: Vec<String> = marked
         .iter()
         .map(|(t, c)| {
-            let k = match student_ks.len() > 1 && !t.key.is(MethodName::Expert) {
-                true => format!("K = {}, ", t.k),
-                false => String::new(),
+            let k = if student_ks.len() > 1 && !t.key.is(MethodName::Expert) {
+                format!("K = {}, ", t.k)
+            } else {
+                String::new()
             };
             format!("{} ({k}seed {}, {} loss {} lower)", name(t), t.seed, c.split, pct_drop(c))
         })
